@@ -1,0 +1,13 @@
+//! pyengine's native core.
+//!
+//! Plain Rust lives in the modules below; `python` (behind the `python`
+//! feature, which maturin enables) is the thin pyo3 layer that exposes them
+//! as `pyengine._native`.
+
+pub mod pixels;
+
+#[cfg(feature = "python")]
+mod python;
+
+/// Version of the native core (the crate version).
+pub const VERSION: &str = env!("CARGO_PKG_VERSION");
