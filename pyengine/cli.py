@@ -29,6 +29,20 @@ def command(name: str, help: str, configure):
     return deco
 
 
+# ---------------------------------------------------------------------- demo
+def _demo_args(p):
+    p.add_argument("-o", "--outdir", default="demo_out", help="where to write everything (default demo_out)")
+    p.add_argument("--frames", type=int, default=150, help="frames of each performance video (default 150)")
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+
+
+@command("demo", "run the whole job on the built-in demo data (the README's first command)", _demo_args)
+def cmd_demo(args):
+    from .demo import run_demo
+
+    run_demo(args.outdir, n_frames=args.frames, quiet=args.quiet)
+
+
 # ----------------------------------------------------------------- demo-data
 def _demo_data_args(p):
     p.add_argument("outdir", help="directory to write the subjects into")

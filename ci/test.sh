@@ -1,0 +1,28 @@
+#!/usr/bin/env bash
+# Set everything up and run every check: Rust format, lints and tests, Python
+# lint and tests. This is the README's test command and what CI runs.
+set -euo pipefail
+cd "$(dirname "${BASH_SOURCE[0]}")/.."
+bash ci/setup.sh
+source ci/env.sh
+mkdir -p "$POCL_CACHE_DIR" "$PYENGINE_CACHE"
+
+echo "== cargo fmt --check"
+cargo fmt --all -- --check
+echo "== cargo clippy -D warnings"
+cargo clippy --workspace --all-targets -- -D warnings
+cargo clippy --workspace --all-targets --features engine_rs/python -- -D warnings
+echo "== cargo test"
+cargo test --workspace
+echo "== ruff"
+ruff check pyengine tests ci
+echo "== pytest"
+set +e
+python -m pytest -q "$@"
+rc=$?
+set -e
+if [ "$rc" -eq 5 ]; then
+    echo "pytest collected no tests" >&2
+    exit 1
+fi
+exit "$rc"
