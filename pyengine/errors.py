@@ -54,3 +54,75 @@ class ModelFileError(PyengineError):
     """A model file is truncated, tampered with, or of the wrong version."""
 
     exit_code = 6
+
+
+# --- video input/output (io.py, pipeline.py) --------------------------------
+
+
+class VideoError(PyengineError):
+    """Base class of video input/output problems."""
+
+    exit_code = 10
+
+
+class NotAVideoError(VideoError):
+    """The input cannot be opened as a media container."""
+
+    exit_code = 11
+
+
+class NoVideoStreamError(VideoError):
+    """The container has no video stream."""
+
+    exit_code = 12
+
+
+class CorruptVideoError(VideoError):
+    """The input is truncated or damaged; frames before the damage were processed."""
+
+    exit_code = 13
+
+
+class EmptyVideoError(VideoError):
+    """The video stream holds no frames."""
+
+    exit_code = 14
+
+
+class UnsupportedVideoError(VideoError):
+    """Frame size or format the encoder cannot take (odd size, too large)."""
+
+    exit_code = 15
+
+
+class CodecError(VideoError):
+    """Unknown or unusable codec / container format name."""
+
+    exit_code = 16
+
+
+class AvatarSpecError(PyengineError):
+    """An avatar spec (``face=ogre,mouth=goblin,...``) names an unknown component or subject."""
+
+    exit_code = 7
+
+
+class ColourReferenceError(PyengineError):
+    """A user-given colour reference (a mean+covariance JSON or a sample image) is unusable."""
+
+    exit_code = 8
+
+
+# --- OpenCL (opencl.py, fit.py) ----------------------------------------------
+
+
+class OpenCLDeviceError(PyengineError):
+    """``--device`` / ``PYENGINE_OPENCL`` names no available OpenCL device."""
+
+    exit_code = 17
+
+
+class KernelBuildError(PyengineError):
+    """An OpenCL kernel failed to build; the message carries the compiler log."""
+
+    exit_code = 18

@@ -1,0 +1,346 @@
+"""Colour correction (paper Eq. 16) and the blending masks (Eq. 17).
+
+Stage "colour/blend" of DESIGN §1, §6.
+
+Colour matrices
+---------------
+Every colour transform here is a ``(3, 4)`` float32 matrix ``M`` acting on
+*normalised* colours (0..1): ``x' = M[:, :3] @ x + M[:, 3]``. On 0..255
+colours that reads ``x' = M[:, :3] @ x + 255 * M[:, 3]`` (:func:`apply`), and on
+premultiplied 0..255 pixels ``(c, a)`` it is exactly the compositor's rule
+``c' = M[:, :3] @ c + M[:, 3] * a`` (``render.Layer.color``), so a matrix from
+this module goes into a layer unchanged.
+
+Distributions (:class:`ColourDistribution`) are kept in 0..255 units.
+
+Masks
+-----
+On the canonical template grid (``landmarks.canonical_template()``):
+``W_c`` is the 7×7 Gaussian of the binary mask of all inner components,
+normalised to [0, 1] and kept inside the components' own coverage;
+``W_b = 1 − W_c``. Carried as the component layers' (premultiplied) alpha
+over an opaque bare face, source-over compositing *is* Eq. 17. The bare face
+layer's alpha is a feathered silhouette (:func:`silhouette_alpha`).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from functools import lru_cache
+
+import cv2
+import numpy as np
+
+from .errors import ColourReferenceError, InputFileError
+from .landmarks import INNER_COMPONENTS, canonical_template
+from .warp import rasterize
+
+METHODS = ("none", "pca", "mk")
+
+
+# --------------------------------------------------------------------------
+# Distributions
+
+
+@dataclass(frozen=True)
+class ColourDistribution:
+    """A normal colour distribution N(mean, cov) in RGB, 0..255 units."""
+
+    mean: np.ndarray  # (3,)
+    cov: np.ndarray  # (3, 3) symmetric positive semi-definite
+
+    def to_json(self) -> str:
+        return json.dumps({"mean": [float(v) for v in self.mean], "cov": np.asarray(self.cov).tolist()})
+
+
+def distribution(pixels: np.ndarray, weights: np.ndarray | None = None) -> ColourDistribution:
+    """Mean and covariance of ``pixels`` ((N, 3) RGB 0..255), optionally weighted."""
+    x = np.asarray(pixels, dtype=np.float64).reshape(-1, 3)
+    if weights is None:
+        w = np.ones(len(x))
+    else:
+        w = np.asarray(weights, dtype=np.float64).reshape(-1)
+        keep = w > 0
+        x, w = x[keep], w[keep]
+    if len(x) < 2 or w.sum() <= 0:
+        raise ValueError("a colour distribution needs at least two pixels")
+    w = w / w.sum()
+    mu = w @ x
+    d = x - mu
+    cov = (d * w[:, None]).T @ d
+    return ColourDistribution(mean=mu, cov=0.5 * (cov + cov.T))
+
+
+def load_reference_json(path) -> ColourDistribution:
+    """Read ``{"mean": [r, g, b], "cov": [[...], [...], [...]]}`` (0..255 units;
+    ``"covariance"`` is accepted for ``"cov"``)."""
+    try:
+        with open(path, encoding="utf-8") as f:
+            d = json.load(f)
+    except FileNotFoundError:
+        raise InputFileError("no such file", path) from None
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ColourReferenceError(f"not a JSON colour distribution: {e}", path) from None
+    if not isinstance(d, dict) or "mean" not in d or not ({"cov", "covariance"} & set(d)):
+        raise ColourReferenceError('expected {"mean": [r, g, b], "cov": [[3x3]]}', path)
+    try:
+        mu = np.asarray(d["mean"], dtype=np.float64)
+        cov = np.asarray(d.get("cov", d.get("covariance")), dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ColourReferenceError("mean/cov must be numbers", path) from None
+    if mu.shape != (3,) or cov.shape != (3, 3) or not (np.all(np.isfinite(mu)) and np.all(np.isfinite(cov))):
+        raise ColourReferenceError("mean must be 3 finite numbers and cov a finite 3x3 matrix", path)
+    if not np.allclose(cov, cov.T, atol=1e-6 * max(1.0, np.abs(cov).max())):
+        raise ColourReferenceError("cov is not symmetric", path)
+    if np.linalg.eigvalsh(cov).min() < -1e-6 * max(1.0, np.abs(cov).max()):
+        raise ColourReferenceError("cov is not positive semi-definite", path)
+    return ColourDistribution(mean=mu, cov=0.5 * (cov + cov.T))
+
+
+def load_reference_image(path) -> ColourDistribution:
+    """The colour distribution of a sample image (e.g. a skin patch). Pixels
+    with zero alpha (RGBA PNGs) are ignored."""
+    if not os.path.exists(path):
+        raise InputFileError("no such file", path)
+    img = cv2.imread(os.fspath(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise ColourReferenceError("not an image OpenCV can read", path)
+    if img.ndim == 2:
+        img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+    if img.shape[2] == 4:
+        keep = img[..., 3].reshape(-1) > 0
+        rgb = cv2.cvtColor(img, cv2.COLOR_BGRA2RGB).reshape(-1, 3)[keep]
+    else:
+        rgb = cv2.cvtColor(img, cv2.COLOR_BGR2RGB).reshape(-1, 3)
+    if len(rgb) < 2:
+        raise ColourReferenceError("the image has no opaque pixels", path)
+    return distribution(rgb)
+
+
+def load_reference(spec) -> ColourDistribution:
+    """A user-given reference: a ``.json`` distribution or a sample image."""
+    p = os.fspath(spec)
+    if p.lower().endswith(".json"):
+        return load_reference_json(p)
+    return load_reference_image(p)
+
+
+# --------------------------------------------------------------------------
+# Eq. 16 and the Monge–Kantorovich map
+
+
+def _guard(lam: np.ndarray, floor: float, rel: float) -> np.ndarray:
+    """Guard eigenvalues: never below ``floor`` (0..255 units²) nor ``rel`` of the largest."""
+    lam = np.asarray(lam, dtype=np.float64)
+    return np.maximum(lam, max(floor, rel * float(lam.max(initial=0.0))))
+
+
+def sorted_eig(cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Eigenpairs of a symmetric 3×3 matrix, eigenvalues descending, each
+    eigenvector (column) with its largest-magnitude entry positive."""
+    lam, e = np.linalg.eigh(0.5 * (cov + np.asarray(cov).T))
+    order = np.argsort(lam)[::-1]
+    lam, e = lam[order], e[:, order]
+    k = np.argmax(np.abs(e), axis=0)
+    e = e * np.sign(e[k, np.arange(3)])
+    return lam, e
+
+
+def _blocks(lam: np.ndarray, tol: float) -> list[list[int]]:
+    """Groups of consecutive (descending) eigenvalues whose ratio is within
+    ``tol``: their eigenvectors are not determined individually (a sampling
+    perturbation of a few % rotates them freely inside their span)."""
+    groups = [[0]]
+    for k in range(1, len(lam)):
+        if (lam[k - 1] - lam[k]) <= tol * max(float(lam[k - 1]), 1e-12):
+            groups[-1].append(k)
+        else:
+            groups.append([k])
+    return groups
+
+
+def _polar(a: np.ndarray) -> np.ndarray:
+    """The orthonormal factor of ``a`` (closest matrix with orthonormal columns)."""
+    u, _, vt = np.linalg.svd(a, full_matrices=False)
+    return u @ vt
+
+
+def _align_block(e_move: np.ndarray, e_fixed: np.ndarray, block: list[int]) -> None:
+    """Within a degenerate block of ``e_move``, pick the basis of its span that
+    is closest to ``e_fixed``'s columns (in place)."""
+    if len(block) < 2:
+        return
+    b = e_move[:, block]
+    proj = b @ (b.T @ e_fixed[:, block])  # the fixed vectors projected on the block's span
+    if np.linalg.matrix_rank(proj, tol=1e-9) < len(block):
+        return
+    e_move[:, block] = _polar(proj)
+
+
+def pca_matrix(
+    src: ColourDistribution,
+    ref: ColourDistribution,
+    floor: float = 0.25,
+    rel: float = 1e-4,
+    degenerate_tol: float = 0.15,
+) -> np.ndarray:
+    """Eq. 16: ``T = T_Tj · T_Rj · T_S · T_Ri · T_Ti`` as a (3, 4) colour matrix.
+
+    ``x' = μ_j + E_j Λ_j^½ Λ_i^−½ E_iᵀ (x − μ_i)``. Eigenpairs are sorted by
+    eigenvalue (descending) in both distributions; consecutive eigenvalues
+    within ``degenerate_tol`` (relative) form a block whose basis is chosen to
+    match the other distribution's (an eigenbasis of a near-degenerate block
+    is arbitrary: a small perturbation would otherwise rotate colours into
+    other channels; the price is that inside such a block the output
+    covariance matches the reference only up to the block's eigenvalue gap);
+    each reference eigenvector's sign is then fixed so that
+    ``e_k(j) · e_k(i) > 0``; eigenvalues are guarded (``floor`` in 0..255
+    units², ``rel`` of the largest) so a flat component is not blown up.
+    """
+    lam_i, e_i = sorted_eig(src.cov)
+    lam_j, e_j = sorted_eig(ref.cov)
+    for blk in _blocks(lam_j, degenerate_tol):
+        _align_block(e_j, e_i, blk)
+    for blk in _blocks(lam_i, degenerate_tol):
+        _align_block(e_i, e_j, blk)
+    signs = np.sign(np.sum(e_j * e_i, axis=0))
+    signs[signs == 0] = 1.0
+    e_j = e_j * signs
+    li, lj = _guard(lam_i, floor, rel), _guard(lam_j, floor, rel)
+    a = e_j @ np.diag(np.sqrt(lj / li)) @ e_i.T
+    return _affine(a, src.mean, ref.mean)
+
+
+def _sqrtm(cov: np.ndarray, floor: float, rel: float, inverse: bool = False) -> np.ndarray:
+    lam, e = np.linalg.eigh(0.5 * (cov + cov.T))
+    lam = _guard(lam, floor, rel)
+    s = 1.0 / np.sqrt(lam) if inverse else np.sqrt(lam)
+    return (e * s) @ e.T
+
+
+def mk_matrix(src: ColourDistribution, ref: ColourDistribution, floor: float = 0.25, rel: float = 1e-4) -> np.ndarray:
+    """The Monge–Kantorovich linear map (optimal transport between normals):
+    ``T = Σ_i^−½ (Σ_i^½ Σ_j Σ_i^½)^½ Σ_i^−½``, ``x' = μ_j + T (x − μ_i)``.
+    Symmetric positive definite, so it has no axis or sign ambiguity."""
+    si = _sqrtm(src.cov, floor, rel)
+    si_inv = _sqrtm(src.cov, floor, rel, inverse=True)
+    mid = _sqrtm(si @ ref.cov @ si, 0.0, 0.0)
+    a = si_inv @ mid @ si_inv
+    return _affine(0.5 * (a + a.T), src.mean, ref.mean)
+
+
+def _affine(a: np.ndarray, mu_i: np.ndarray, mu_j: np.ndarray) -> np.ndarray:
+    """(3, 4) matrix of ``x' = μ_j + A (x − μ_i)`` on normalised (0..1) colours."""
+    m = np.zeros((3, 4), dtype=np.float64)
+    m[:, :3] = a
+    m[:, 3] = (np.asarray(mu_j) - a @ np.asarray(mu_i)) / 255.0
+    return m.astype(np.float32)
+
+
+def identity_matrix() -> np.ndarray:
+    m = np.zeros((3, 4), dtype=np.float32)
+    m[:, :3] = np.eye(3)
+    return m
+
+
+def correction_matrix(src: ColourDistribution, ref: ColourDistribution, method: str = "pca") -> np.ndarray | None:
+    """The (3, 4) matrix for ``method`` (``none`` → None, ``pca`` = Eq. 16, ``mk``)."""
+    if method == "none":
+        return None
+    if method == "pca":
+        return pca_matrix(src, ref)
+    if method == "mk":
+        return mk_matrix(src, ref)
+    raise ValueError(f"unknown colour method {method!r}; choose one of {', '.join(METHODS)}")
+
+
+def apply(matrix: np.ndarray, rgb: np.ndarray) -> np.ndarray:
+    """Apply a (3, 4) colour matrix to RGB values in 0..255 (any leading shape)."""
+    m = np.asarray(matrix, dtype=np.float64)
+    x = np.asarray(rgb, dtype=np.float64)
+    return x @ m[:, :3].T + 255.0 * m[:, 3]
+
+
+# --------------------------------------------------------------------------
+# Eq. 17 masks and the silhouette, on the canonical grid
+
+
+def coverage(triangles: np.ndarray, points: np.ndarray | None = None, shape: tuple[int, int] | None = None):
+    """Boolean mask of the pixels covered by ``triangles`` on the canonical grid."""
+    t = canonical_template()
+    pts = t.points if points is None else points
+    return rasterize(pts, triangles, shape or t.grid_shape).mask()
+
+
+@dataclass(frozen=True)
+class Masks:
+    """Precomputed blending masks on the canonical grid (float32 in [0, 1])."""
+
+    w_c: np.ndarray  # (h, w) Eq. 17 weight of the inner components
+    w_b: np.ndarray  # (h, w) 1 − w_c
+    silhouette: np.ndarray  # (h, w) feathered alpha of the bare face layer
+    components: dict[str, np.ndarray]  # bool coverage of each inner component
+    holes: np.ndarray  # bool coverage of the missing-texture polygons
+    skin: np.ndarray  # bool: bare-face pixels away from the components (the default colour reference)
+
+
+def blend_weights(component_mask: np.ndarray, ksize: int = 7, inset: int | None = None) -> np.ndarray:
+    """``W_c``: a ``ksize``×``ksize`` Gaussian of the binary mask, normalised
+    to [0, 1], kept inside the mask.
+
+    ``inset`` (default ``ksize // 2``) erodes the mask before blurring so the
+    ramp ends at the coverage edge (W_c → 0 there) instead of stepping from
+    ½ to 0 where the component's texture stops; ``inset=0`` is the paper's
+    literal recipe.
+    """
+    m = np.asarray(component_mask, dtype=bool)
+    inset = ksize // 2 if inset is None else int(inset)
+    src = m.astype(np.uint8)
+    if inset > 0:
+        src = cv2.erode(src, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * inset + 1, 2 * inset + 1)))
+    g = cv2.GaussianBlur(src.astype(np.float32), (ksize, ksize), 0, borderType=cv2.BORDER_CONSTANT)
+    lo, hi = float(g.min()), float(g.max())
+    g = (g - lo) / (hi - lo) if hi > lo else np.zeros_like(g)
+    return np.where(m, g, 0.0).astype(np.float32)
+
+
+def silhouette_alpha(face_mask: np.ndarray, feather: float = 6.0) -> np.ndarray:
+    """Feathered alpha of the bare face: rises smoothly from 0 at the
+    silhouette to 1 at ``feather`` pixels inside (smoothstep of the distance)."""
+    m = np.asarray(face_mask, dtype=np.uint8)
+    if feather <= 0:
+        return m.astype(np.float32)
+    d = cv2.distanceTransform(np.pad(m, 1), cv2.DIST_L2, 5)[1:-1, 1:-1]
+    t = np.clip((d - 0.5) / feather, 0.0, 1.0)
+    return (t * t * (3.0 - 2.0 * t)).astype(np.float32) * (m > 0)
+
+
+@lru_cache(maxsize=4)
+def template_masks(ksize: int = 7, feather: float = 6.0, skin_margin: int = 4) -> Masks:
+    """The masks of the canonical template (computed once)."""
+    t = canonical_template()
+    comps = {c: coverage(t.component_triangles[c]) for c in INNER_COMPONENTS}
+    holes = np.zeros(t.grid_shape, dtype=bool)
+    for tris in t.hole_triangles.values():
+        holes |= coverage(tris)
+    inner = np.zeros(t.grid_shape, dtype=bool)
+    for m in comps.values():
+        inner |= m
+    # The openings belong to the "mask enclosing all facial components": the
+    # blend ramps only where a component meets the bare face, not at the
+    # openings (the missing-texture layer covers those).
+    w_c = np.where(holes, 0.0, blend_weights(inner | holes, ksize)).astype(np.float32)
+    inner &= ~holes
+    for c in comps:
+        comps[c] = comps[c] & ~holes
+    face = coverage(t.triangles)
+    sil = silhouette_alpha(face, feather)
+    k = 2 * skin_margin + 1
+    near = cv2.dilate((inner | holes).astype(np.uint8), np.ones((k, k), np.uint8)) > 0
+    skin = face & ~near & (sil >= 1.0)
+    w_b = (1.0 - w_c).astype(np.float32)
+    for m in (w_c, w_b, sil, holes, skin, *comps.values()):
+        m.setflags(write=False)
+    return Masks(w_c=w_c, w_b=w_b, silhouette=sil, components=comps, holes=holes, skin=skin)
