@@ -1,0 +1,297 @@
+"""Video in and out with PyAV (stage "io" of DESIGN §1, §8).
+
+:class:`Reader` opens a file, a URL or ``-`` (stdin) and yields, in demux
+order, decoded video frames and the packets of every other stream (audio,
+subtitles) untouched. :class:`Writer` encodes frames with the input's
+timestamps and time base, remuxes the other streams' packets without
+re-encoding, and writes to a temporary name that is renamed on success, so a
+failure never leaves a half file under the output's name.
+
+Every problem a user can act on becomes a :mod:`pyengine.errors` exception
+naming the file.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from dataclasses import dataclass
+from fractions import Fraction
+from pathlib import Path
+
+import av
+import av.error
+import numpy as np
+
+from .errors import (
+    CodecError,
+    CorruptVideoError,
+    EmptyVideoError,
+    InputFileError,
+    NotAVideoError,
+    NoVideoStreamError,
+    UnsupportedVideoError,
+    VideoError,
+)
+
+#: Largest frame the engine takes by default (pixels): 4K UHD.
+DEFAULT_MAX_PIXELS = 3840 * 2160
+
+#: Container formats for ``-o -`` (stdout) and their PyAV names.
+STREAM_FORMATS = {"mpegts": "mpegts", "matroska": "matroska", "mkv": "matroska", "mp4": "mp4"}
+
+_EXT_FORMATS = {".ts": "mpegts", ".mkv": "matroska", ".mp4": "mp4", ".mov": "mov", ".webm": "webm"}
+
+
+def _label(src) -> str:
+    return "<stdin>" if src == "-" else os.fspath(src)
+
+
+@dataclass(frozen=True)
+class VideoInfo:
+    """What the output must keep of the input's video stream."""
+
+    width: int
+    height: int
+    time_base: Fraction
+    rate: Fraction | None  # average frame rate, if known
+    frames: int  # declared frame count, 0 when unknown
+    codec: str
+    container: str
+
+
+class Reader:
+    """Demux and decode a video; yields ``("video", av.VideoFrame)`` and
+    ``("packet", av.Packet)`` items in stream order (see :meth:`items`)."""
+
+    def __init__(self, src: str | os.PathLike, format: str | None = None, max_pixels: int = DEFAULT_MAX_PIXELS):
+        self.src = src if src == "-" else os.fspath(src)
+        self.label = _label(self.src)
+        if self.src != "-" and "://" not in self.src:
+            p = Path(self.src)
+            if not p.exists():
+                raise InputFileError("no such file", self.label)
+            if p.is_dir():
+                raise InputFileError("is a directory, not a video", self.label)
+            if not os.access(p, os.R_OK):
+                raise InputFileError("permission denied", self.label)
+            if p.stat().st_size == 0:
+                raise NotAVideoError("empty file, not a video", self.label)
+        try:
+            target = sys.stdin.buffer if self.src == "-" else self.src
+            self.container = av.open(target, mode="r", format=format)
+        except av.error.FileNotFoundError:
+            raise InputFileError("no such file", self.label) from None
+        except (av.error.InvalidDataError, av.error.EOFError):
+            raise NotAVideoError("not a video (no container format recognised)", self.label) from None
+        except av.error.FFmpegError as e:
+            raise NotAVideoError(f"cannot open: {e.strerror or e}", self.label) from None
+        except ValueError as e:  # e.g. unknown format name
+            raise CodecError(f"cannot open with format {format!r}: {e}", self.label) from None
+        if not self.container.streams.video:
+            self.container.close()
+            raise NoVideoStreamError("has no video stream", self.label)
+        self.video = self.container.streams.video[0]
+        self.video.thread_type = "AUTO"
+        cc = self.video.codec_context
+        w, h = int(cc.width or 0), int(cc.height or 0)
+        if w <= 0 or h <= 0:
+            self.container.close()
+            raise NotAVideoError("video stream has no frame size (undecodable stream)", self.label)
+        if w % 2 or h % 2:
+            self.container.close()
+            raise UnsupportedVideoError(
+                f"odd frame size {w}x{h}: H.264/yuv420p needs even width and height", self.label
+            )
+        if w * h > max_pixels:
+            self.container.close()
+            raise UnsupportedVideoError(
+                f"frame size {w}x{h} is over the limit of {max_pixels} pixels (raise it with --max-pixels)",
+                self.label,
+            )
+        self.others = [
+            s for s in self.container.streams if s.index != self.video.index and s.type in ("audio", "subtitle")
+        ]
+        self.info = VideoInfo(
+            width=w,
+            height=h,
+            time_base=self.video.time_base or Fraction(1, 90000),
+            rate=self.video.average_rate or self.video.guessed_rate,
+            frames=int(self.video.frames or 0),
+            codec=cc.name,
+            container=self.container.format.name,
+        )
+        self.frames_decoded = 0
+
+    def items(self):
+        """Yield ``("video", frame)`` / ``("packet", packet)`` in demux order.
+
+        A decoding error ends the stream with :class:`CorruptVideoError`
+        after every frame before the damage has been yielded; a stream that
+        decodes no frame at all raises :class:`EmptyVideoError`.
+        """
+        streams = [self.video] + self.others
+        try:
+            for packet in self.container.demux(streams):
+                if packet.stream.index == self.video.index:
+                    for frame in packet.decode():
+                        self.frames_decoded += 1
+                        yield "video", frame
+                elif packet.dts is not None:
+                    yield "packet", packet
+        except av.error.FFmpegError as e:
+            raise CorruptVideoError(
+                f"damaged after {self.frames_decoded} frames ({e.strerror or e}); the frames before were processed",
+                self.label,
+            ) from None
+        if self.frames_decoded == 0:
+            raise EmptyVideoError("the video stream holds no frames", self.label)
+        if self.info.frames and self.frames_decoded < self.info.frames and self.src != "-":
+            raise CorruptVideoError(
+                f"truncated: {self.frames_decoded} of {self.info.frames} frames decoded; "
+                "the frames before were processed",
+                self.label,
+            )
+
+    def close(self):
+        self.container.close()
+
+
+class Writer:
+    """Encode video frames (input timestamps kept) and remux other packets.
+
+    ``dst`` is a path or ``-`` (stdout). Files are written under a temporary
+    name in the same directory and renamed by :meth:`close` on success.
+    """
+
+    def __init__(
+        self,
+        dst: str | os.PathLike,
+        info: VideoInfo,
+        copy_streams=(),
+        codec: str = "libx264",
+        crf: int | None = None,
+        preset: str | None = None,
+        format: str | None = None,
+        threads: int = 0,
+        keep_partial: bool = False,
+        rotation: float = 0.0,
+    ):
+        self.dst = dst if dst == "-" else os.fspath(dst)
+        self.label = "<stdout>" if self.dst == "-" else self.dst
+        self.keep_partial = keep_partial
+        try:
+            av.codec.Codec(codec, "w")
+        except (av.error.FFmpegError, ValueError, av.codec.codec.UnknownCodecError):
+            raise CodecError(f"unknown encoder {codec!r} (e.g. libx264, libx265, mpeg4, libvpx-vp9)") from None
+        if format is not None and format not in STREAM_FORMATS:
+            raise CodecError(f"unknown output format {format!r} (choose from {', '.join(sorted(STREAM_FORMATS))})")
+        options = {}
+        if self.dst == "-":
+            fmt = STREAM_FORMATS[format or "mpegts"]
+            target = sys.stdout.buffer
+            self.tmp = None
+        else:
+            ext = Path(self.dst).suffix.lower()
+            fmt = STREAM_FORMATS[format] if format else _EXT_FORMATS.get(ext)
+            d = Path(self.dst).resolve().parent
+            if not d.is_dir():
+                raise InputFileError("output directory does not exist", d)
+            self.tmp = str(d / f".{Path(self.dst).name}.partial-{os.getpid()}{ext}")
+            target = self.tmp
+        if fmt == "mp4" and (self.dst == "-" or keep_partial):
+            # fragmented mp4: playable up to the last fragment, streamable to a pipe
+            options["movflags"] = "frag_keyframe+empty_moov+default_base_moof"
+        try:
+            self.container = av.open(target, mode="w", format=fmt, options=options)
+        except (av.error.FFmpegError, ValueError) as e:
+            raise CodecError(f"cannot create output ({e})", self.label) from None
+        rate = info.rate if info.rate else Fraction(30)
+        try:
+            self.video = self.container.add_stream(codec, rate=rate)
+        except (av.error.FFmpegError, ValueError) as e:
+            self._abort()
+            raise CodecError(f"cannot use encoder {codec!r}: {e}", self.label) from None
+        self.video.width, self.video.height = info.width, info.height
+        self.video.time_base = info.time_base
+        self.video.codec_context.time_base = info.time_base
+        pix_fmts = [f.name for f in (self.video.codec.video_formats or [])]
+        self.video.pix_fmt = "yuv420p" if not pix_fmts or "yuv420p" in pix_fmts else pix_fmts[0]
+        self.video.thread_type = "AUTO"
+        if threads:
+            self.video.codec_context.thread_count = threads
+        opts = {}
+        if crf is not None:
+            opts["crf"] = str(crf)
+        if preset is not None:
+            opts["preset"] = preset
+        self.video.options = opts
+        self.stream_map = {}
+        for s in copy_streams:
+            try:
+                self.stream_map[s.index] = self.container.add_stream_from_template(s)
+            except (av.error.FFmpegError, ValueError) as e:
+                print(f"pyengine: warning: cannot copy {s.type} stream {s.index} into {fmt}: {e}", file=sys.stderr)
+        if rotation:
+            self.video.set_display_rotation(rotation)
+        self.frames_written = 0
+        self._closed = False
+
+    def write(self, frame: av.VideoFrame) -> None:
+        """Encode one frame; its ``pts``/``time_base`` must be set."""
+        try:
+            for p in self.video.encode(frame):
+                self.container.mux(p)
+        except av.error.FFmpegError as e:
+            raise VideoError(f"encoding failed at frame {self.frames_written}: {e}", self.label) from None
+        self.frames_written += 1
+
+    def write_packet(self, packet: av.Packet) -> None:
+        out = self.stream_map.get(packet.stream.index)
+        if out is None:
+            return
+        packet.stream = out
+        self.container.mux(packet)
+
+    def _abort(self):
+        try:
+            self.container.close()
+        except Exception:  # noqa: BLE001 - closing a broken container must not mask the real error
+            pass
+        if self.tmp and os.path.exists(self.tmp):
+            os.unlink(self.tmp)
+
+    def close(self, ok: bool = True) -> None:
+        """Finish the file. ``ok=False`` removes it (or, with ``keep_partial``,
+        keeps a valid file up to the last frame written)."""
+        if self._closed:
+            return
+        self._closed = True
+        if not ok and not self.keep_partial:
+            self._abort()
+            return
+        try:
+            for p in self.video.encode():
+                self.container.mux(p)
+            self.container.close()
+        except av.error.FFmpegError as e:
+            self._abort()
+            raise VideoError(f"finishing the output failed: {e}", self.label) from None
+        if self.tmp:
+            if self.frames_written == 0 and not ok:
+                os.unlink(self.tmp)
+                return
+            os.replace(self.tmp, self.dst)
+
+
+def frame_to_rgb(frame: av.VideoFrame) -> np.ndarray:
+    """(H, W, 3) uint8 RGB of a decoded frame."""
+    return frame.to_ndarray(format="rgb24")
+
+
+def rgb_to_frame(rgb: np.ndarray, like: av.VideoFrame) -> av.VideoFrame:
+    """A new frame from ``rgb`` carrying ``like``'s timestamps."""
+    out = av.VideoFrame.from_ndarray(np.ascontiguousarray(rgb[..., :3]), format="rgb24")
+    out.pts = like.pts
+    out.time_base = like.time_base
+    return out

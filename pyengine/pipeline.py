@@ -1,0 +1,328 @@
+"""The streaming engine (DESIGN §1, §8): decode ∥ analyse ∥ composite ∥ encode.
+
+Four threads joined by bounded queues, so memory stays flat however long the
+stream is. Every input frame yields exactly one output frame with the same
+``pts``; packets of the other streams (audio, subtitles) are remuxed in their
+demux order without re-encoding.
+
+The per-frame work is a *processor* with two steps, run in two threads:
+
+* ``analyse(rgb, index) -> state`` — fitting/tracking and transfer (the
+  expensive, mostly GIL-free part: OpenCL / numpy);
+* ``render(rgb, state) -> rgb`` — compositing the avatar into the frame.
+
+``state`` is ``None`` for a frame where no face is tracked; ``render`` must
+then return the frame unchanged. A processor may also expose ``stats()``
+(a dict merged into ``--stats``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+
+from .errors import PyengineError
+from .io import Reader, Writer, frame_to_rgb, rgb_to_frame
+
+_END = object()
+
+
+class IdentityProcessor:
+    """Passes every frame through (the codec-only ceiling)."""
+
+    def analyse(self, rgb, index):
+        return None
+
+    def render(self, rgb, state):
+        return rgb
+
+
+@dataclass
+class StageClock:
+    """Accumulated wall time of one stage."""
+
+    name: str
+    seconds: float = 0.0
+    count: int = 0
+
+    def add(self, dt: float) -> None:
+        self.seconds += dt
+        self.count += 1
+
+    def as_dict(self) -> dict:
+        ms = 1000.0 * self.seconds
+        return {"total_ms": round(ms, 3), "ms_per_frame": round(ms / self.count, 4) if self.count else None}
+
+
+@dataclass
+class RunStats:
+    frames_in: int = 0
+    frames_out: int = 0
+    packets_copied: int = 0
+    wall_s: float = 0.0
+    stages: dict = field(default_factory=dict)
+    processor: dict = field(default_factory=dict)
+
+    def as_dict(self) -> dict:
+        d = {
+            "frames_in": self.frames_in,
+            "frames_out": self.frames_out,
+            "packets_copied": self.packets_copied,
+            "wall_s": round(self.wall_s, 4),
+            "fps": round(self.frames_out / self.wall_s, 3) if self.wall_s > 0 else None,
+            "stages_ms": {k: v.as_dict() for k, v in self.stages.items()},
+        }
+        d.update(self.processor)
+        return d
+
+
+class Progress:
+    """A one-line progress bar on stderr (frames, fps, ETA, tracked %)."""
+
+    def __init__(self, total: int, enabled: bool):
+        self.total = total
+        self.enabled = enabled
+        self.t0 = time.perf_counter()
+        self.last = 0.0
+
+    def update(self, done: int, tracked: int | None = None, force: bool = False) -> None:
+        if not self.enabled:
+            return
+        now = time.perf_counter()
+        if not force and now - self.last < 0.25:
+            return
+        self.last = now
+        el = max(now - self.t0, 1e-9)
+        fps = done / el
+        parts = [f"{done}" + (f"/{self.total}" if self.total else "") + " frames", f"{fps:6.1f} fps"]
+        if self.total and fps > 0:
+            parts.append(f"ETA {max(self.total - done, 0) / fps:5.1f} s")
+        if tracked is not None and done:
+            parts.append(f"tracked {100.0 * tracked / done:5.1f}%")
+        bar = ""
+        if self.total:
+            n = int(30 * min(done / self.total, 1.0))
+            bar = "[" + "#" * n + "." * (30 - n) + "] "
+        sys.stderr.write("\r" + bar + "  ".join(parts) + "  ")
+        sys.stderr.flush()
+
+    def close(self) -> None:
+        if self.enabled:
+            sys.stderr.write("\n")
+            sys.stderr.flush()
+
+
+def _put(q: queue.Queue, item, stop: threading.Event) -> bool:
+    while not stop.is_set():
+        try:
+            q.put(item, timeout=0.1)
+            return True
+        except queue.Full:
+            continue
+    return False
+
+
+def _get(q: queue.Queue, stop: threading.Event):
+    while True:
+        try:
+            return q.get(timeout=0.1)
+        except queue.Empty:
+            if stop.is_set():
+                return _END
+
+
+def run(
+    src,
+    dst,
+    processor=None,
+    *,
+    input_format: str | None = None,
+    output_format: str | None = None,
+    codec: str = "libx264",
+    crf: int | None = None,
+    preset: str | None = None,
+    codec_threads: int = 0,
+    keep_partial: bool = False,
+    max_pixels: int | None = None,
+    progress: bool | None = None,
+    stats_path: str | None = None,
+    queue_size: int = 8,
+) -> RunStats:
+    """Stream ``src`` through ``processor`` into ``dst``; returns the stats.
+
+    On any error (or Ctrl-C) the output is removed (or, with
+    ``keep_partial``, finished as a valid file up to the last frame written)
+    and the error re-raised.
+    """
+    processor = processor or IdentityProcessor()
+    kw = {} if max_pixels is None else {"max_pixels": max_pixels}
+    reader = Reader(src, format=input_format, **kw)
+    info = reader.info
+    if progress is None:
+        progress = sys.stderr.isatty()
+    stats = RunStats(stages={n: StageClock(n) for n in ("decode", "analyse", "composite", "encode")})
+    stop = threading.Event()
+    errors: list[BaseException] = []
+    q_dec: queue.Queue = queue.Queue(maxsize=queue_size)
+    q_ana: queue.Queue = queue.Queue(maxsize=queue_size)
+    q_out: queue.Queue = queue.Queue(maxsize=queue_size)
+    # the writer is made once the first frame shows the rotation; create it
+    # here already when possible so bad codec names fail before any work
+    writer_box: dict = {}
+    bar = Progress(info.frames, progress)
+
+    def make_writer(rotation: float) -> Writer:
+        return Writer(
+            dst,
+            info,
+            copy_streams=reader.others,
+            codec=codec,
+            crf=crf,
+            preset=preset,
+            format=output_format,
+            threads=codec_threads,
+            keep_partial=keep_partial,
+            rotation=rotation,
+        )
+
+    def fail(e: BaseException) -> None:
+        errors.append(e)
+        stop.set()
+
+    def decode():
+        clock = stats.stages["decode"]
+        index = 0
+        try:
+            t = time.perf_counter()
+            for kind, obj in reader.items():
+                if kind == "video":
+                    rgb = frame_to_rgb(obj)
+                    clock.add(time.perf_counter() - t)
+                    if not _put(q_dec, ("video", index, obj, rgb), stop):
+                        return
+                    index += 1
+                elif not _put(q_dec, ("packet", obj), stop):
+                    return
+                t = time.perf_counter()
+        except BaseException as e:  # noqa: BLE001 - forwarded to the main thread
+            # frames before the damage are still processed: the error travels
+            # behind them in the queue
+            _put(q_dec, ("error", e), stop)
+            return
+        _put(q_dec, _END, stop)
+
+    def analyse():
+        clock = stats.stages["analyse"]
+        try:
+            while True:
+                item = _get(q_dec, stop)
+                if item is _END or item[0] != "video":
+                    if not _put(q_ana, item, stop) or item is _END or item[0] == "error":
+                        return
+                    continue
+                _, index, frame, rgb = item
+                t = time.perf_counter()
+                state = processor.analyse(rgb, index)
+                clock.add(time.perf_counter() - t)
+                if not _put(q_ana, ("video", index, frame, rgb, state), stop):
+                    return
+        except BaseException as e:  # noqa: BLE001
+            fail(e)
+
+    def composite():
+        clock = stats.stages["composite"]
+        try:
+            while True:
+                item = _get(q_ana, stop)
+                if item is _END or item[0] != "video":
+                    if not _put(q_out, item, stop) or item is _END or item[0] == "error":
+                        return
+                    continue
+                _, index, frame, rgb, state = item
+                t = time.perf_counter()
+                out = processor.render(rgb, state) if state is not None else rgb
+                clock.add(time.perf_counter() - t)
+                if not _put(q_out, ("video", index, frame, out), stop):
+                    return
+        except BaseException as e:  # noqa: BLE001
+            fail(e)
+
+    threads = [
+        threading.Thread(target=f, name=f"pyengine-{f.__name__}", daemon=True) for f in (decode, analyse, composite)
+    ]
+    t0 = time.perf_counter()
+    for th in threads:
+        th.start()
+    pending_packets = []
+    clock = stats.stages["encode"]
+    tracked_fn = getattr(processor, "tracked_count", None)
+    try:
+        while True:
+            item = _get(q_out, stop)
+            if item is _END:
+                break
+            kind = item[0]
+            if kind == "error":
+                raise item[1]
+            if kind == "packet":
+                w = writer_box.get("w")
+                if w is None:
+                    pending_packets.append(item[1])
+                else:
+                    w.write_packet(item[1])
+                    stats.packets_copied += 1
+                continue
+            _, index, frame, out = item
+            w = writer_box.get("w")
+            if w is None:
+                w = writer_box["w"] = make_writer(getattr(frame, "rotation", 0) or 0)
+                for p in pending_packets:
+                    w.write_packet(p)
+                    stats.packets_copied += 1
+                pending_packets.clear()
+            t = time.perf_counter()
+            w.write(rgb_to_frame(out, frame))
+            clock.add(time.perf_counter() - t)
+            stats.frames_out += 1
+            bar.update(stats.frames_out, tracked_fn() if tracked_fn else None)
+        if errors:
+            raise errors[0]
+        stats.frames_in = reader.frames_decoded
+        w = writer_box.get("w")
+        if w is None:  # cannot happen: the reader raises EmptyVideoError first
+            raise PyengineError("no frames were written", dst)
+        t = time.perf_counter()
+        w.close(ok=True)
+        clock.seconds += time.perf_counter() - t
+    except BaseException:
+        stop.set()
+        w = writer_box.get("w")
+        if w is not None:
+            try:
+                w.close(ok=False)
+            except PyengineError:
+                pass
+        raise
+    finally:
+        stop.set()
+        for th in threads:
+            th.join(timeout=5)
+        reader.close()
+        stats.wall_s = time.perf_counter() - t0
+        bar.update(stats.frames_out, tracked_fn() if tracked_fn else None, force=True)
+        bar.close()
+        if hasattr(processor, "stats"):
+            stats.processor = processor.stats()
+        if stats_path:
+            tmp = f"{stats_path}.tmp"
+            with open(tmp, "w") as f:
+                json.dump(stats.as_dict(), f, indent=1)
+            os.replace(tmp, stats_path)
+    if stats.frames_out != stats.frames_in:
+        raise PyengineError(f"internal error: {stats.frames_in} frames in but {stats.frames_out} out", dst)
+    return stats
