@@ -77,7 +77,7 @@ def cmd_train(args):
         variance=args.variance, max_shape_modes=args.shape_modes, max_appearance_modes=args.appearance_modes
     )
     images, shapes, names = load_training_set(args.directory)
-    model = train(images, shapes, cfg, name_hint=args.directory, progress=not args.quiet)
+    model = train(images, shapes, cfg, name_hint=args.directory, progress=not args.quiet, names=names)
     save_model(model, args.output)
     if not args.quiet:
         print(f"wrote {args.output}", file=sys.stderr)

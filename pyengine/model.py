@@ -348,7 +348,8 @@ def generalised_procrustes(
     """Generalised Procrustes alignment of ``shapes`` (N, n, 2) in the frame of
     ``reference``: align every shape to the reference, then iterate (mean ->
     align the mean to the reference -> realign every shape to the mean) to
-    convergence. Returns ``(aligned (N, n, 2), mean (n, 2))``."""
+    convergence. The mean of the aligned shapes is itself aligned to the
+    reference. Returns ``(aligned (N, n, 2), mean (n, 2))``."""
     ref = np.asarray(reference, dtype=np.float64)
     shapes = np.asarray(shapes, dtype=np.float64)
     aligned = np.stack([align_to(s, ref) for s in shapes])
@@ -360,6 +361,10 @@ def generalised_procrustes(
         aligned = new
         if change < tol:
             break
+    # Least-squares alignment to the mean shrinks the mean of the aligned shapes
+    # slightly; one common similarity puts that mean exactly onto the reference.
+    m, t = similarity_fit(aligned.mean(axis=0), ref)
+    aligned = aligned @ m.T + t
     return aligned, aligned.mean(axis=0)
 
 
