@@ -397,7 +397,12 @@ def pca(
     x = data - mu
     if n < 2:
         return mu, np.zeros((data.shape[1], 0)), np.zeros(0), 1.0
-    _, sv, vt = np.linalg.svd(x, full_matrices=False)
+    if x.shape[1] > 4 * n:  # wide (textures): thin QR first, then a small SVD (same result, ~2x faster)
+        q, r = np.linalg.qr(x.T)
+        _, sv, wt = np.linalg.svd(r.T)
+        vt = wt @ q.T
+    else:
+        _, sv, vt = np.linalg.svd(x, full_matrices=False)
     ev = sv**2 / (n - 1)
     total = float(ev.sum())
     if not total > 0:
@@ -844,7 +849,8 @@ class _Reader:
         try:
             return self.zf.read(info)
         except Exception as e:  # zipfile/zlib raise many types for corrupt data: BadZipFile, zlib.error, EOFError...
-            raise self.fail(f"array {name!r} is corrupt ({type(e).__name__}: {e})") from None
+            kind = "compressed data" if type(e).__name__ == "error" else type(e).__name__
+            raise self.fail(f"array {name!r} is corrupt, the file is damaged ({kind}: {e})") from None
 
     def array(self, name: str, dtype: str, shape: tuple[int, ...] | None, limit: int = _MAX_ARRAY_BYTES) -> np.ndarray:
         data = self.raw(name, limit)
@@ -863,12 +869,19 @@ class _Reader:
             raise self.fail(f"array {name!r} has dtype {dt.str}, expected {dtype}")
         if shape is not None and tuple(shp) != tuple(shape):
             raise self.fail(f"array {name!r} has shape {tuple(shp)}, expected {tuple(shape)}")
-        count = int(np.prod(shp, dtype=np.int64)) if len(shp) else 1
+        count = math.prod(int(v) for v in shp)
         if len(data) - f.tell() != count * dt.itemsize:
             raise self.fail(f"array {name!r}: data size does not match its shape {tuple(shp)} (truncated?)")
         a = np.frombuffer(data, dtype=dt, count=count, offset=f.tell())
         a = a.reshape(shp, order="F" if fortran else "C")
         return np.ascontiguousarray(a).copy()
+
+
+def _fraction(d, key, what) -> float:
+    v = float(_req(d, key, (int, float), what))
+    if not (math.isfinite(v) and 0.0 <= v <= 1.0 + 1e-9):
+        raise ValueError(f"{what}.{key} is not a fraction in [0, 1]: {v!r}")
+    return v
 
 
 def _req(d, key, types, what):
@@ -1038,8 +1051,8 @@ def _build_model(r: _Reader, header: dict) -> Model:
                 A=a["A"],
                 app_sd=a["app_sd"],
                 blur_sigma=float(blur),
-                shape_variance_kept=float(_req(lh, "shape_variance_kept", (int, float), w)),
-                appearance_variance_kept=float(_req(lh, "appearance_variance_kept", (int, float), w)),
+                shape_variance_kept=_fraction(lh, "shape_variance_kept", w),
+                appearance_variance_kept=_fraction(lh, "appearance_variance_kept", w),
             )
         )
 
@@ -1079,8 +1092,8 @@ def _build_model(r: _Reader, header: dict) -> Model:
             mean_texture=a["mean_texture"],
             texture_basis=a["texture_basis"],
             texture_sd=a["texture_sd"],
-            shape_variance_kept=float(_req(ch, "shape_variance_kept", (int, float), w)),
-            texture_variance_kept=float(_req(ch, "texture_variance_kept", (int, float), w)),
+            shape_variance_kept=_fraction(ch, "shape_variance_kept", w),
+            texture_variance_kept=_fraction(ch, "texture_variance_kept", w),
         )
     return Model(
         name=name,

@@ -766,8 +766,13 @@ def test_cli_bad_variance(train_dir, tmp_path, capsys):
     assert "variance must be in (0, 1]" in capsys.readouterr().err
 
 
-@pytest.mark.skipif(not hasattr(synth, "training_set"), reason="synth.training_set not available")
-def test_train_on_synth_training_set():
-    pairs = synth.training_set(synth.__dict__.get("DEMO_SUBJECTS", [None])[0], 13, 0)
-    m = train([p[0] for p in pairs], [p[1] for p in pairs], TrainingConfig(), progress=False)
-    assert len(m.components) == 5 and 8000 <= m.levels[0].n_pixels <= 12000
+def test_train_on_synth_training_set(tmp_path):
+    """The procedural renderer's training images (smaller frames, fewer images: fast)."""
+    pairs = synth.training_set("bob", 6, 0, size=(240, 320))
+    m = train([p[0] for p in pairs], [p[1] for p in pairs], TrainingConfig(), name_hint="bob", progress=False)
+    assert list(m.components) == list(COMPONENT_NAMES) and 8000 <= m.levels[0].n_pixels <= 12000
+    for lv in m.levels:
+        assert 1 <= lv.n_shape <= 5 and 1 <= lv.A.shape[1] <= 5 and lv.shape_variance_kept >= 0.98
+        np.testing.assert_allclose(lv.basis.T @ lv.basis, np.eye(lv.basis.shape[1]), atol=1e-6)
+    save_model(m, tmp_path / "bob.npz")
+    assert describe(load_model(tmp_path / "bob.npz")) == describe(m)
