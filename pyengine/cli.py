@@ -66,6 +66,8 @@ def _train_args(p):
     p.add_argument("--variance", type=float, default=0.98, help="retained variance (default 0.98)")
     p.add_argument("--shape-modes", type=int, default=None, help="cap on fitting shape modes")
     p.add_argument("--appearance-modes", type=int, default=None, help="cap on fitting appearance modes")
+    p.add_argument("--levels", type=int, default=2, help="fitting pyramid levels, each half the size (default 2)")
+    p.add_argument("--pixels", type=int, default=10000, help="fine-level reference-frame pixels (default 10000)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -74,7 +76,11 @@ def cmd_train(args):
     from .model import TrainingConfig, load_training_set, save_model, train
 
     cfg = TrainingConfig(
-        variance=args.variance, max_shape_modes=args.shape_modes, max_appearance_modes=args.appearance_modes
+        variance=args.variance,
+        max_shape_modes=args.shape_modes,
+        max_appearance_modes=args.appearance_modes,
+        n_levels=args.levels,
+        target_pixels=args.pixels,
     )
     images, shapes, names = load_training_set(args.directory)
     model = train(images, shapes, cfg, name_hint=args.directory, progress=not args.quiet, names=names)

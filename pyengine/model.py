@@ -225,7 +225,7 @@ def load_training_set(directory) -> tuple[list[np.ndarray], list[np.ndarray], li
     marks: dict[str, str] = {}
     for fn in entries:
         full = os.path.join(directory, fn)
-        if not os.path.isfile(full):
+        if fn.startswith(".") or not os.path.isfile(full):  # hidden files (.DS_Store, ._img.png) are not data
             continue
         stem, ext = os.path.splitext(fn)
         ext = ext.lower()

@@ -667,6 +667,7 @@ def test_load_training_set(tmp_path, small_set):
     for f in os.listdir(tmp_path / "s2"):
         os.rename(tmp_path / "s2" / f, d / f.replace("img0", "zz0"))
     (d / "notes.txt").write_text("ignored")
+    (d / "._img00.png").write_bytes(b"\x00\x05\x16\x07 AppleDouble")  # hidden: ignored
     images, shapes, names = load_training_set(d)
     assert names == ["img00", "img01", "zz00", "zz01"]
     for (img, pts), im, sh in zip(small_set, images, shapes, strict=True):
@@ -738,8 +739,11 @@ def test_cli_train_and_inspect(train_dir, tmp_path, capsys):
     assert sorted(d["components"]) == sorted(COMPONENT_NAMES) and d["training_images"] == 6
     # options reach the trainer
     out2 = tmp_path / "capped.npz"
-    assert main(["train", os.fspath(train_dir), "-o", os.fspath(out2), "--shape-modes", "1", "--quiet"]) == 0
-    assert all(lv.n_shape == 1 for lv in load_model(out2).levels)
+    args = ["--shape-modes", "1", "--levels", "3", "--pixels", "6000", "--quiet"]
+    assert main(["train", os.fspath(train_dir), "-o", os.fspath(out2), *args]) == 0
+    m2 = load_model(out2)
+    assert len(m2.levels) == 3 and all(lv.n_shape == 1 for lv in m2.levels)
+    assert 5000 < m2.levels[0].n_pixels < 7000
 
 
 def test_cli_errors_are_one_line(tmp_path, capsys):
