@@ -66,10 +66,12 @@ class Template:
     """The canonical 68-point mean face shared by every subject (DESIGN §3).
 
     ``points`` are pixel coordinates on the canonical synthesis grid of
-    ``grid_shape = (height, width)``. ``triangles`` is the face mesh;
-    ``component_triangles[c]`` the mesh of component ``c`` (indices into the
-    68 points, holes excluded); ``hole_triangles[h]`` the triangles of each
-    missing-texture polygon.
+    ``grid_shape = (height, width)``. ``triangles`` is the whole face mesh
+    (hole triangles included); ``component_triangles[c]`` the mesh of
+    component ``c`` (indices into the 68 points): holes excluded for the
+    inner components, while ``component_triangles["face"]`` is the whole face
+    mesh again (``model.component_triangles`` subtracts the holes);
+    ``hole_triangles[h]`` the triangles of each missing-texture polygon.
     """
 
     points: np.ndarray
