@@ -4,7 +4,12 @@
 //! feature, which maturin enables) is the thin pyo3 layer that exposes them
 //! as `pyengine._native`.
 
+pub mod compose;
 pub mod pixels;
+pub mod raster;
+pub mod skia;
+
+pub use compose::{composite, Backend, ComposeError, Frame, Layer};
 
 #[cfg(feature = "python")]
 mod python;

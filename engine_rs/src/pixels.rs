@@ -4,7 +4,7 @@
 ///
 /// Returns an error if the buffer length is not a multiple of 4.
 pub fn premultiply_rgba8(buf: &mut [u8]) -> Result<(), String> {
-    if buf.len() % 4 != 0 {
+    if !buf.len().is_multiple_of(4) {
         return Err(format!(
             "RGBA buffer length {} is not a multiple of 4",
             buf.len()

@@ -1,8 +1,14 @@
 //! Thin pyo3 layer: argument checking and GIL handling only.
 
-use numpy::{PyArrayMethods, PyReadwriteArray3, PyUntypedArrayMethods};
+use numpy::{
+    Element, PyArray, PyArrayDescrMethods, PyArrayMethods, PyReadonlyArray, PyReadwriteArray3,
+    PyUntypedArray, PyUntypedArrayMethods,
+};
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
+use pyo3::types::{PySequence, PyTuple};
+
+use crate::compose::{Backend, Frame, Layer};
 
 /// Premultiply an `(H, W, 4) uint8` C-contiguous RGBA array in place.
 #[pyfunction]
@@ -21,9 +27,226 @@ fn premultiply(py: Python<'_>, mut image: PyReadwriteArray3<'_, u8>) -> PyResult
         .map_err(PyValueError::new_err)
 }
 
+fn value_error(msg: String) -> PyErr {
+    PyValueError::new_err(msg)
+}
+
+/// `obj` as a numpy array of element `T` with `ndim` dimensions whose
+/// sizes match `want` (`None` = any), C-contiguous; a clear `ValueError`
+/// otherwise.
+fn typed_array<'py, T: Element, D: numpy::ndarray::Dimension>(
+    obj: &Bound<'py, PyAny>,
+    what: &str,
+    want: &[Option<usize>],
+    layout: &str,
+) -> PyResult<Bound<'py, PyArray<T, D>>> {
+    let py = obj.py();
+    let arr = obj.cast::<PyUntypedArray>().map_err(|_| {
+        let ty = obj
+            .get_type()
+            .name()
+            .map(|n| n.to_string())
+            .unwrap_or_else(|_| "?".into());
+        value_error(format!("{what}: expected a numpy {layout} array, got {ty}"))
+    })?;
+    let want_dtype = numpy::dtype::<T>(py);
+    if !arr.dtype().is_equiv_to(&want_dtype) {
+        return Err(value_error(format!(
+            "{what}: expected dtype {}, got {} (shape {:?})",
+            want_dtype,
+            arr.dtype(),
+            arr.shape()
+        )));
+    }
+    let shape = arr.shape();
+    let ok = shape.len() == want.len()
+        && shape
+            .iter()
+            .zip(want)
+            .all(|(&s, w)| w.is_none_or(|w| s == w));
+    if !ok {
+        return Err(value_error(format!(
+            "{what}: expected shape {layout}, got {shape:?}"
+        )));
+    }
+    if !arr.is_c_contiguous() {
+        return Err(value_error(format!(
+            "{what}: array must be C-contiguous (use numpy.ascontiguousarray)"
+        )));
+    }
+    Ok(arr.cast::<PyArray<T, D>>()?.clone())
+}
+
+fn readonly<'py, T: Element, D: numpy::ndarray::Dimension>(
+    arr: &Bound<'py, PyArray<T, D>>,
+    what: &str,
+) -> PyResult<PyReadonlyArray<'py, T, D>> {
+    arr.try_readonly().map_err(|e| {
+        value_error(format!(
+            "{what}: cannot be read while the frame is written ({e}); does it share memory with the frame?"
+        ))
+    })
+}
+
+fn slice<'a, T: Element, D: numpy::ndarray::Dimension>(
+    arr: &'a PyReadonlyArray<'_, T, D>,
+    what: &str,
+) -> PyResult<&'a [T]> {
+    arr.as_slice()
+        .map_err(|e| value_error(format!("{what}: {e}")))
+}
+
+/// The layer arrays, borrowed read-only for the duration of the call.
+struct LayerArrays<'py> {
+    texture: PyReadonlyArray<'py, u8, numpy::Ix3>,
+    src: PyReadonlyArray<'py, f32, numpy::Ix2>,
+    dst: PyReadonlyArray<'py, f32, numpy::Ix2>,
+    triangles: PyReadonlyArray<'py, i32, numpy::Ix2>,
+    color: Option<[f32; 12]>,
+}
+
+fn layer_arrays<'py>(item: &Bound<'py, PyAny>, li: usize) -> PyResult<LayerArrays<'py>> {
+    let tup = item.cast::<PyTuple>().map_err(|_| {
+        value_error(format!(
+            "layer {li}: expected a tuple (texture, src, dst, triangles, color)"
+        ))
+    })?;
+    if tup.len() != 5 {
+        return Err(value_error(format!(
+            "layer {li}: expected 5 items (texture, src, dst, triangles, color), got {}",
+            tup.len()
+        )));
+    }
+    let texture = typed_array::<u8, numpy::Ix3>(
+        &tup.get_item(0)?,
+        &format!("layer {li} texture"),
+        &[None, None, Some(4)],
+        "(h, w, 4) uint8",
+    )?;
+    let src = typed_array::<f32, numpy::Ix2>(
+        &tup.get_item(1)?,
+        &format!("layer {li} src"),
+        &[None, Some(2)],
+        "(n, 2) float32",
+    )?;
+    let n = src.shape()[0];
+    let dst = typed_array::<f32, numpy::Ix2>(
+        &tup.get_item(2)?,
+        &format!("layer {li} dst"),
+        &[Some(n), Some(2)],
+        &format!("({n}, 2) float32 (as many vertices as src)"),
+    )?;
+    let triangles = typed_array::<i32, numpy::Ix2>(
+        &tup.get_item(3)?,
+        &format!("layer {li} triangles"),
+        &[None, Some(3)],
+        "(T, 3) int32",
+    )?;
+    let color_obj = tup.get_item(4)?;
+    let color = if color_obj.is_none() {
+        None
+    } else {
+        let what = format!("layer {li} color");
+        let c = typed_array::<f32, numpy::Ix2>(
+            &color_obj,
+            &what,
+            &[Some(3), Some(4)],
+            "(3, 4) float32",
+        )?;
+        let c = readonly(&c, &what)?;
+        let s = slice(&c, &what)?;
+        let mut m = [0f32; 12];
+        m.copy_from_slice(s);
+        Some(m)
+    };
+    Ok(LayerArrays {
+        texture: readonly(&texture, &format!("layer {li} texture"))?,
+        src: readonly(&src, &format!("layer {li} src"))?,
+        dst: readonly(&dst, &format!("layer {li} dst"))?,
+        triangles: readonly(&triangles, &format!("layer {li} triangles"))?,
+        color,
+    })
+}
+
+/// Composite `layers` onto `frame` in place.
+///
+/// `frame`: C-contiguous, writeable `(H, W, 4) uint8` RGBA, written in place.
+/// `layers`: sequence of `(texture, src, dst, triangles, color)` tuples:
+/// texture `(h, w, 4) uint8` premultiplied RGBA, src and dst `(n, 2)
+/// float32` vertex positions (texture / frame pixels, pixel centres at
+/// integers), triangles `(T, 3) int32`, color `(3, 4) float32` or None.
+/// `backend`: one of `backends()` (default `DEFAULT_BACKEND`); `threads`:
+/// 0 = one per core. The GIL is released while drawing. Bad arguments raise
+/// `ValueError`.
+#[pyfunction]
+#[pyo3(signature = (frame, layers, backend=None, threads=0))]
+fn composite(
+    py: Python<'_>,
+    frame: &Bound<'_, PyAny>,
+    layers: &Bound<'_, PyAny>,
+    backend: Option<&str>,
+    threads: usize,
+) -> PyResult<()> {
+    let backend = match backend {
+        None => Backend::DEFAULT,
+        Some(name) => Backend::parse(name).map_err(|e| value_error(e.0))?,
+    };
+    let frame =
+        typed_array::<u8, numpy::Ix3>(frame, "frame", &[None, None, Some(4)], "(H, W, 4) uint8")?;
+    let mut frame = frame.try_readwrite().map_err(|e| {
+        value_error(format!(
+            "frame: cannot be written ({e}); is it a read-only array?"
+        ))
+    })?;
+    let seq = layers
+        .cast::<PySequence>()
+        .map_err(|_| value_error("layers: expected a sequence of layer tuples".into()))?;
+    let mut arrays = Vec::with_capacity(seq.len()?);
+    for li in 0..seq.len()? {
+        arrays.push(layer_arrays(&seq.get_item(li)?, li)?);
+    }
+    let mut views = Vec::with_capacity(arrays.len());
+    for (li, a) in arrays.iter().enumerate() {
+        let shape = a.texture.shape();
+        views.push(Layer {
+            texture: slice(&a.texture, &format!("layer {li} texture"))?,
+            tex_width: shape[1],
+            tex_height: shape[0],
+            src: slice(&a.src, &format!("layer {li} src"))?,
+            dst: slice(&a.dst, &format!("layer {li} dst"))?,
+            triangles: slice(&a.triangles, &format!("layer {li} triangles"))?,
+            color: a.color,
+        });
+    }
+    let shape = frame.shape().to_vec();
+    let data: &mut [u8] = if shape[0] * shape[1] == 0 {
+        &mut []
+    } else {
+        frame
+            .as_slice_mut()
+            .map_err(|e| value_error(format!("frame: {e}")))?
+    };
+    let mut fr = Frame {
+        data,
+        width: shape[1],
+        height: shape[0],
+    };
+    py.detach(|| crate::compose::composite(&mut fr, &views, backend, threads))
+        .map_err(|e| value_error(e.0))
+}
+
+/// Names of the compositor backends compiled into this build.
+#[pyfunction]
+fn backends() -> Vec<&'static str> {
+    Backend::all().into_iter().map(|b| b.name()).collect()
+}
+
 #[pymodule]
 fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", crate::VERSION)?;
+    m.add("DEFAULT_BACKEND", Backend::DEFAULT.name())?;
     m.add_function(wrap_pyfunction!(premultiply, m)?)?;
+    m.add_function(wrap_pyfunction!(composite, m)?)?;
+    m.add_function(wrap_pyfunction!(backends, m)?)?;
     Ok(())
 }

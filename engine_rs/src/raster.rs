@@ -1,0 +1,296 @@
+//! The fused half-space rasteriser: exact fixed-point edge functions with
+//! the top-left rule give each row's covered span directly; bilinear
+//! sampling, the colour matrix and source-over are fused per pixel. Rows are
+//! split into bands, one thread each; every band draws all layers in order,
+//! so no pixel is touched by two threads.
+
+use crate::compose::{bands, covered_rows, setup_layers, Frame, Layer, Tri};
+
+/// Rows per band below which another thread is not worth starting.
+const MIN_BAND_ROWS: usize = 16;
+
+/// A texture prepared for sampling.
+struct Tex<'a> {
+    data: &'a [u8],
+    w: usize,
+    /// Largest valid coordinate, `w − 1` / `h − 1`.
+    xmax: f32,
+    ymax: f32,
+    /// Largest valid top-left corner of a bilinear footprint.
+    x0max: usize,
+    y0max: usize,
+    color: Option<[f32; 12]>,
+    /// Byte offsets to the right and lower neighbours (0 for a 1-pixel dimension).
+    dx: usize,
+    dy: usize,
+}
+
+impl<'a> Tex<'a> {
+    fn new(l: &Layer<'a>) -> Self {
+        Tex {
+            data: l.texture,
+            w: l.tex_width,
+            xmax: (l.tex_width - 1) as f32,
+            ymax: (l.tex_height - 1) as f32,
+            x0max: l.tex_width.saturating_sub(2),
+            y0max: l.tex_height.saturating_sub(2),
+            color: l.color,
+            dx: if l.tex_width > 1 { 4 } else { 0 },
+            dy: if l.tex_height > 1 { l.tex_width * 4 } else { 0 },
+        }
+    }
+
+    /// The bilinear footprint of `(x, y)` (edge-clamped): byte index of its
+    /// top-left texel and the fractional weights.
+    #[inline(always)]
+    fn footprint(&self, x: f32, y: f32) -> (usize, f32, f32) {
+        // NaN clamps to NaN and casts to 0: still in bounds
+        let x = x.clamp(0.0, self.xmax);
+        let y = y.clamp(0.0, self.ymax);
+        let x0 = (x as usize).min(self.x0max);
+        let y0 = (y as usize).min(self.y0max);
+        ((y0 * self.w + x0) * 4, x - x0 as f32, y - y0 as f32)
+    }
+
+    /// Edge-clamped bilinear sample at `(x, y)`, premultiplied, 0..255,
+    /// with the colour matrix applied when `COLOR`.
+    #[inline(always)]
+    fn sample<const COLOR: bool>(&self, x: f32, y: f32) -> [f32; 4] {
+        let (i, fx, fy) = self.footprint(x, y);
+        let (dx, dy) = (self.dx, self.dy);
+        // SAFETY: x0 + dx/4 <= w - 1 and y0 + dy/(4w) <= h - 1 (clamped in
+        // `footprint`, `dx`/`dy` are 0 for a 1-pixel dimension), and
+        // `validate` checked that the texture holds w * h * 4 bytes.
+        let px = |k: usize| unsafe { *self.data.get_unchecked(k) } as f32;
+        let mut out = [0.0f32; 4];
+        for (c, o) in out.iter_mut().enumerate() {
+            let a = px(i + c);
+            let b = px(i + dx + c);
+            let top = a + (b - a) * fx;
+            let a = px(i + dy + c);
+            let b = px(i + dy + dx + c);
+            let bot = a + (b - a) * fx;
+            *o = top + (bot - top) * fy;
+        }
+        if COLOR {
+            if let Some(m) = &self.color {
+                out = apply_color(m, out);
+            }
+        }
+        out
+    }
+}
+
+/// `c' = M[:, :3]·c + M[:, 3]·a`, clamped to `[0, a]`; alpha unchanged.
+#[inline(always)]
+pub fn apply_color(m: &[f32; 12], s: [f32; 4]) -> [f32; 4] {
+    let a = s[3];
+    let mut out = [0.0, 0.0, 0.0, a];
+    for (i, o) in out.iter_mut().take(3).enumerate() {
+        let v = m[4 * i] * s[0] + m[4 * i + 1] * s[1] + m[4 * i + 2] * s[2] + m[4 * i + 3] * a;
+        *o = v.clamp(0.0, a);
+    }
+    out
+}
+
+/// Source-over of premultiplied `s` (0..255) onto `d`, rounded to nearest.
+#[inline(always)]
+pub fn blend(s: [f32; 4], d: &mut [u8]) {
+    let k = 1.0 - s[3] * (1.0 / 255.0);
+    for c in 0..4 {
+        // `as u8` saturates; +0.5 rounds to nearest (values are ≥ 0)
+        d[c] = (s[c] + d[c] as f32 * k + 0.5) as u8;
+    }
+}
+
+/// Portable per-pixel kernel for one span.
+#[inline(always)]
+fn shade_row_portable<const COLOR: bool>(
+    row: &mut [u8],
+    tex: &Tex<'_>,
+    u0: f32,
+    v0: f32,
+    du: f32,
+    dv: f32,
+) {
+    for (k, px) in row.chunks_exact_mut(4).enumerate() {
+        let kf = k as f32;
+        let s = tex.sample::<COLOR>(u0 + du * kf, v0 + dv * kf);
+        blend(s, px);
+    }
+}
+
+/// SSE2 kernel for one span: the same arithmetic, in the same order, as the
+/// portable kernel (bit-identical results), four channels per instruction.
+/// Needs a texture at least 2 pixels wide (one 8-byte load per texel pair).
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+fn shade_row_sse2<const COLOR: bool>(
+    row: &mut [u8],
+    tex: &Tex<'_>,
+    u0: f32,
+    v0: f32,
+    du: f32,
+    dv: f32,
+) {
+    use std::arch::x86_64::*;
+    debug_assert!(tex.dx == 4);
+    let base = tex.data.as_ptr();
+    // SAFETY: SSE2 is part of x86_64. Texture reads: `footprint` keeps the
+    // 2x2 block inside the texture (w >= 2 here, so x0 <= w - 2 and the
+    // 8-byte loads at i and i + dy read texels x0, x0 + 1 of rows y0, y1).
+    // Frame writes go through `chunks_exact_mut(4)` pointers.
+    unsafe {
+        let zero = _mm_setzero_si128();
+        let inv255 = _mm_set1_ps(1.0 / 255.0);
+        let one = _mm_set1_ps(1.0);
+        let half = _mm_set1_ps(0.5);
+        for (k, px) in row.chunks_exact_mut(4).enumerate() {
+            let kf = k as f32;
+            let (i, fx, fy) = tex.footprint(u0 + du * kf, v0 + dv * kf);
+            let t = _mm_unpacklo_epi8(_mm_loadl_epi64(base.add(i) as *const __m128i), zero);
+            let b = _mm_unpacklo_epi8(
+                _mm_loadl_epi64(base.add(i + tex.dy) as *const __m128i),
+                zero,
+            );
+            let p00 = _mm_cvtepi32_ps(_mm_unpacklo_epi16(t, zero));
+            let p01 = _mm_cvtepi32_ps(_mm_unpackhi_epi16(t, zero));
+            let p10 = _mm_cvtepi32_ps(_mm_unpacklo_epi16(b, zero));
+            let p11 = _mm_cvtepi32_ps(_mm_unpackhi_epi16(b, zero));
+            let fxv = _mm_set1_ps(fx);
+            let top = _mm_add_ps(p00, _mm_mul_ps(_mm_sub_ps(p01, p00), fxv));
+            let bot = _mm_add_ps(p10, _mm_mul_ps(_mm_sub_ps(p11, p10), fxv));
+            let mut s = _mm_add_ps(top, _mm_mul_ps(_mm_sub_ps(bot, top), _mm_set1_ps(fy)));
+            if COLOR {
+                if let Some(m) = &tex.color {
+                    let mut v = [0f32; 4];
+                    _mm_storeu_ps(v.as_mut_ptr(), s);
+                    s = _mm_loadu_ps(apply_color(m, v).as_ptr());
+                }
+            }
+            let sa = _mm_shuffle_ps::<0xFF>(s, s);
+            let kv = _mm_sub_ps(one, _mm_mul_ps(sa, inv255));
+            let d = (px.as_ptr() as *const u32).read_unaligned();
+            let d = _mm_unpacklo_epi16(_mm_unpacklo_epi8(_mm_cvtsi32_si128(d as i32), zero), zero);
+            let o = _mm_add_ps(_mm_add_ps(s, _mm_mul_ps(_mm_cvtepi32_ps(d), kv)), half);
+            let o = _mm_cvttps_epi32(o);
+            let o = _mm_packus_epi16(_mm_packs_epi32(o, zero), zero);
+            (px.as_mut_ptr() as *mut u32).write_unaligned(_mm_cvtsi128_si32(o) as u32);
+        }
+    }
+}
+
+/// Shade one span with the fastest kernel this build has (or the portable
+/// one when `portable`).
+#[inline(always)]
+fn shade_row(row: &mut [u8], tex: &Tex<'_>, u0: f32, v0: f32, du: f32, dv: f32, portable: bool) {
+    let color = tex.color.is_some();
+    #[cfg(target_arch = "x86_64")]
+    if !portable && tex.dx == 4 {
+        if color {
+            shade_row_sse2::<true>(row, tex, u0, v0, du, dv);
+        } else {
+            shade_row_sse2::<false>(row, tex, u0, v0, du, dv);
+        }
+        return;
+    }
+    let _ = portable;
+    if color {
+        shade_row_portable::<true>(row, tex, u0, v0, du, dv);
+    } else {
+        shade_row_portable::<false>(row, tex, u0, v0, du, dv);
+    }
+}
+
+/// What every band needs to know besides its rows.
+#[derive(Clone, Copy)]
+struct Ctx<'l, 'a> {
+    width: usize,
+    portable: bool,
+    layers: &'l [Layer<'a>],
+    tris: &'l [Vec<Tri>],
+}
+
+/// Draw one triangle's rows `[r0, r1)` of a band whose first row is `band_lo`.
+#[inline]
+fn draw_tri(
+    band: &mut [u8],
+    band_lo: usize,
+    rows: (usize, usize),
+    ctx: Ctx<'_, '_>,
+    tri: &Tri,
+    tex: &Tex<'_>,
+) {
+    let width = ctx.width;
+    let [ua, ub, uc, va, vb, vc] = tri.affine;
+    for r in rows.0..rows.1 {
+        let Some((lo, hi)) = tri.span(r as i64, width as i64) else {
+            continue;
+        };
+        let (lo, hi) = (lo as usize, hi as usize);
+        let yf = r as f64;
+        let u0 = (ua * lo as f64 + ub * yf + uc) as f32;
+        let v0 = (va * lo as f64 + vb * yf + vc) as f32;
+        let (du, dv) = (ua as f32, va as f32);
+        let start = ((r - band_lo) * width + lo) * 4;
+        let row = &mut band[start..start + (hi + 1 - lo) * 4];
+        shade_row(row, tex, u0, v0, du, dv, ctx.portable);
+    }
+}
+
+/// Draw every layer onto rows `[lo, hi)`, held in `band`.
+fn draw_band(band: &mut [u8], lo: usize, hi: usize, ctx: Ctx<'_, '_>) {
+    for (l, ts) in ctx.layers.iter().zip(ctx.tris) {
+        let tex = Tex::new(l);
+        for t in ts {
+            let r0 = t.row_lo.max(lo as i64);
+            let r1 = (t.row_hi + 1).min(hi as i64);
+            if r0 < r1 {
+                draw_tri(band, lo, (r0 as usize, r1 as usize), ctx, t, &tex);
+            }
+        }
+    }
+}
+
+/// Composite (arguments already validated).
+pub fn composite(frame: &mut Frame<'_>, layers: &[Layer<'_>], threads: usize) {
+    composite_with(frame, layers, threads, false)
+}
+
+/// [`composite`] with the choice of kernel: `portable` forces the plain
+/// Rust per-pixel kernel even where a SIMD one exists (for tests).
+pub fn composite_with(frame: &mut Frame<'_>, layers: &[Layer<'_>], threads: usize, portable: bool) {
+    let tris = setup_layers(layers);
+    let (lo, hi) = covered_rows(&tris, frame.height);
+    let stride = frame.width * 4;
+    let ctx = Ctx {
+        width: frame.width,
+        portable,
+        layers,
+        tris: &tris,
+    };
+    let bands = bands(lo, hi, threads, MIN_BAND_ROWS);
+    if bands.len() <= 1 {
+        if let Some(&(a, b)) = bands.first() {
+            draw_band(&mut frame.data[a * stride..b * stride], a, b, ctx);
+        }
+        return;
+    }
+    let mut rest = &mut frame.data[lo * stride..hi * stride];
+    let mut chunks = Vec::with_capacity(bands.len());
+    for &(a, b) in &bands {
+        let (head, tail) = rest.split_at_mut((b - a) * stride);
+        chunks.push((head, a, b));
+        rest = tail;
+    }
+    std::thread::scope(|s| {
+        let mut it = chunks.into_iter();
+        let first = it.next();
+        for (chunk, a, b) in it {
+            s.spawn(move || draw_band(chunk, a, b, ctx));
+        }
+        if let Some((chunk, a, b)) = first {
+            draw_band(chunk, a, b, ctx);
+        }
+    });
+}
