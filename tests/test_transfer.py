@@ -1,0 +1,316 @@
+"""Transfer (Eq. 9–15), hybrid composition, colour and seams on synthetic subjects."""
+
+import cv2
+import numpy as np
+import pytest
+
+from pyengine import colour, synth
+from pyengine.errors import AvatarSpecError
+from pyengine.landmarks import COMPONENTS, INNER_COMPONENTS, canonical_template, folded_triangles
+from pyengine.model import ComponentModel, TrainingConfig, pca, save_model, train
+from pyengine.transfer import (
+    Avatar,
+    component_shape_params,
+    component_transfer,
+    load_avatar_models,
+    parse_avatar_spec,
+    resolve_subject,
+    scaling_factor,
+    unfold,
+)
+from pyengine.warp import rasterize
+
+SUBJECTS = ("alice", "ogre", "joker")
+
+
+@pytest.fixture(scope="module")
+def models():
+    cfg = TrainingConfig(n_levels=1, target_pixels=2000)
+    out = {}
+    for name in SUBJECTS:
+        data = synth.training_set(name, n=8, seed=0)
+        out[name] = train([d[0] for d in data], [d[1] for d in data], cfg, name_hint=name, progress=False)
+    return out
+
+
+@pytest.fixture(scope="module")
+def subject_dir(models, tmp_path_factory):
+    d = tmp_path_factory.mktemp("subjects")
+    for name, m in models.items():
+        save_model(m, d / f"{name}.npz")
+    return d
+
+
+@pytest.fixture(scope="module")
+def frames():
+    return list(synth.performance("alice", n_frames=24, seed=1))[::6]
+
+
+# ----------------------------------------------------------------- specs
+
+
+def test_parse_avatar_spec():
+    p = parse_avatar_spec("face=ogre,mouth=goblin,nose=ogre,eyes=joker")
+    assert p == {"right_eye": "joker", "left_eye": "joker", "nose": "ogre", "mouth": "goblin", "face": "ogre"}
+    assert parse_avatar_spec("ogre") == dict.fromkeys(p, "ogre")
+    assert parse_avatar_spec(" face = ogre , mouth=joker ")["nose"] == "ogre"  # unnamed parts follow the face
+    assert parse_avatar_spec("mouth=joker")["face"] == "source"
+    with pytest.raises(AvatarSpecError, match="unknown component 'ears'.*right_eye, left_eye, nose, mouth, face, eyes"):
+        parse_avatar_spec("face=ogre,ears=goblin")
+    with pytest.raises(AvatarSpecError, match="given twice"):
+        parse_avatar_spec("eyes=joker,left_eye=ogre")
+    with pytest.raises(AvatarSpecError, match="names no subject"):
+        parse_avatar_spec("face=")
+
+
+def test_subject_names_resolve(subject_dir, models):
+    assert resolve_subject("ogre", subject_dir) == subject_dir / "ogre.npz"
+    assert resolve_subject(str(subject_dir / "joker.npz"), None) == subject_dir / "joker.npz"
+    with pytest.raises(AvatarSpecError, match="unknown subject 'shrek'.*subjects: alice, joker, ogre"):
+        resolve_subject("shrek", subject_dir)
+    got = load_avatar_models("face=ogre,eyes=joker,mouth=source", subject_dir, source=models["alice"])
+    assert got["mouth"] is models["alice"] and got["face"].name == "ogre" and got["left_eye"].name == "joker"
+    assert got["nose"] is got["face"]  # one subject is loaded once
+
+
+# ------------------------------------------------------------ Eq. 9, 12–15
+
+
+def test_scaling_factor_is_target_over_source():
+    x = np.array([[1.0, 0], [0, 2], [-1, 0], [0, -2]])  # distances to the centroid 1, 2, 1, 2
+    y = np.array([[3.0, 0], [0, 2], [-3, 0], [0, -2]]) + 5.0  # 3, 2, 3, 2
+    # hand-computed: mean(3/1, 2/2, 3/1, 2/2) = 2 (the printed, inverted formula would give 2/3)
+    assert scaling_factor(x, y) == pytest.approx(2.0)
+    assert scaling_factor(y, x) == pytest.approx(0.5 * (1 / 3 + 1))
+    # a landmark sitting on the source centroid is left out rather than dividing by ~0
+    x2 = np.vstack([x, [[0.0, 0.0]]])
+    y2 = np.vstack([y, [[5.0, 5.0]]])
+    assert scaling_factor(x2, y2) == pytest.approx(2.0)
+
+
+def test_self_transfer_reproduces_parameters(models, frames):
+    m = models["alice"]
+    rng = np.random.default_rng(0)
+    for c in ("mouth", "face", "right_eye"):
+        cm = m.components[c]
+        pair = component_transfer(cm, cm)
+        assert pair.alpha == pytest.approx(1.0)
+        p = rng.normal(size=cm.shape_basis.shape[1])
+        lam = rng.normal(size=cm.texture_basis.shape[1])
+        np.testing.assert_allclose(pair.shape_params(p), p, atol=1e-9)
+        np.testing.assert_allclose(pair.texture_params(lam), lam, atol=1e-9)
+    assert component_transfer(m.components["nose"], m.components["nose"]) is component_transfer(
+        m.components["nose"], m.components["nose"]
+    )  # precomputed once per (source, target, component)
+    av = Avatar(m, dict.fromkeys(("right_eye", "left_eye", "nose", "mouth", "face"), m))
+    for f, pts in frames:
+        ft = av.analyse(f, pts, colour_method="none")
+        for c in ft.shape_params:
+            np.testing.assert_allclose(ft.target_shape_params[c], ft.shape_params[c], atol=1e-9)
+        # person to itself: the reconstructed landmarks, back in the frame, sit on the source's (up to the model)
+        err = np.linalg.norm(ft.target_points - pts, axis=1).mean()
+        assert err < 0.03 * np.linalg.norm(pts[36] - pts[45])
+
+
+def _mouth_model(shapes: np.ndarray) -> ComponentModel:
+    idx = np.asarray(COMPONENTS["mouth"])
+    mean, basis, sd, _ = pca(shapes[:, idx].reshape(len(shapes), -1), 0.999)
+    n = 4
+    return ComponentModel(
+        name="mouth",
+        indices=idx,
+        mean_shape=mean.reshape(-1, 2),
+        shape_basis=basis,
+        shape_sd=sd,
+        pixel_index=np.arange(n),
+        mean_texture=np.zeros((n, 3)),
+        texture_basis=np.eye(3 * n)[:, :2],
+        texture_sd=np.ones(2),
+    )
+
+
+@pytest.mark.parametrize("factor", [2.0, 0.5])
+def test_larger_target_mouth_moves_more(factor):
+    """Fig. 10: a target mouth ``factor`` times the source's opens ``factor`` times as far."""
+    g = synth.Geometry()
+    exprs = [synth.Expression(mouth_open=o, smile=s) for o in (0.0, 0.3, 0.6, 0.9) for s in (0.0, 0.5)]
+    src = np.stack([synth.face_shape(g, e) * 100 for e in exprs])
+    idx = list(COMPONENTS["mouth"])
+    centre = src[:, idx].mean(axis=(0, 1))
+    tgt = src.copy()
+    tgt[:, idx] = (src[:, idx] - centre) * factor + centre + [7.0, -3.0]  # bigger (or smaller) and elsewhere
+    ms, mt = _mouth_model(src), _mouth_model(tgt)
+    pair = component_transfer(ms, mt)
+    assert pair.alpha == pytest.approx(factor, rel=1e-9)
+    probe = synth.face_shape(g, synth.Expression(mouth_open=0.75, smile=0.2)) * 100
+    out = pair.shape(component_shape_params(ms, probe))
+
+    def opening(m):  # inner-lip gap, points 62 and 66 (indices 14 and 18 of the mouth)
+        return np.linalg.norm(m[18] - m[14])
+
+    src_motion = opening(probe[idx]) - opening(ms.mean_shape)
+    tgt_motion = opening(out) - opening(mt.mean_shape)
+    assert src_motion > 5.0
+    assert tgt_motion == pytest.approx(factor * src_motion, rel=1e-6)
+
+
+# ------------------------------------------------------------------ hybrid
+
+
+def test_hybrid_placement_and_fold_free(models, frames):
+    av = Avatar(models["alice"], {"face": models["ogre"], "right_eye": models["joker"], "left_eye": models["joker"],
+                                  "nose": models["ogre"], "mouth": models["alice"]})
+    neutral = av.layout.neutral
+    face_mean = models["ogre"].components["face"].mean_shape
+    for c in INNER_COMPONENTS:  # each component's centroid sits where it sits in the bare-face subject's face
+        idx = list(COMPONENTS[c])
+        np.testing.assert_allclose(neutral[idx].mean(axis=0), face_mean[idx].mean(axis=0), atol=1e-6)
+        own = av.models[c].components[c].mean_shape
+        np.testing.assert_allclose(neutral[idx] - neutral[idx].mean(0), own - own.mean(0), atol=1e-6)
+    tris = canonical_template().triangles
+    for f, pts in frames:
+        ft = av.analyse(f, pts, colour_method="none")
+        assert not folded_triangles(ft.target_aligned, tris).any()
+        assert not folded_triangles(ft.target_points, tris).any()
+
+
+def test_unfold_scales_back_only_what_folds():
+    t = canonical_template()
+    base = t.points.copy()
+    target = base.copy()
+    mouth = list(COMPONENTS["mouth"])
+    c = base[mouth].mean(axis=0)
+    target[mouth] = (base[mouth] - c) * 3.0 + c  # a mouth far too wide: it crosses the jaw
+    target[list(COMPONENTS["nose"])] += [0.0, -2.0]  # a harmless nose move
+    assert folded_triangles(target).any()
+    out = unfold(base, target)
+    assert not folded_triangles(out).any()
+    np.testing.assert_allclose(out[list(COMPONENTS["nose"])], target[list(COMPONENTS["nose"])])
+    assert 1.0 < np.ptp(out[mouth][:, 0]) / np.ptp(base[mouth][:, 0]) < 3.0
+
+
+def test_pose_follows_the_source(models, frames):
+    av = Avatar(models["alice"], dict.fromkeys(("right_eye", "left_eye", "nose", "mouth", "face"), models["ogre"]))
+    f, pts = frames[1]
+    a = np.deg2rad(12.0)
+    r = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]) * 0.8
+    moved = pts @ r.T + [30.0, -10.0]
+    s0 = av.transfer_shape(pts)
+    s1 = av.transfer_shape(moved)
+    np.testing.assert_allclose(s1["target_aligned"], s0["target_aligned"], atol=1e-6)
+    np.testing.assert_allclose(s1["target_points"], s0["target_points"] @ r.T + [30.0, -10.0], atol=1e-6)
+
+
+def test_clone_and_reshape_textures(models, frames):
+    av = Avatar(models["alice"], dict.fromkeys(("right_eye", "left_eye", "nose", "mouth", "face"), models["ogre"]))
+    f, pts = frames[0]
+    clone = av.analyse(f, pts, mode="clone", colour_method="none")
+    reshape = av.analyse(f, pts, mode="reshape", colour_method="none")
+    for c in clone.textures:
+        np.testing.assert_array_equal(reshape.textures[c], reshape.source_textures[c])
+        expect = av.pairs[c].texture(clone.texture_params[c])
+        np.testing.assert_array_equal(clone.textures[c], expect)
+    # ogre's green skin in clone mode, alice's own skin in reshape mode
+    g_clone = clone.textures["face"].mean(axis=0)
+    g_reshape = reshape.textures["face"].mean(axis=0)
+    assert g_clone[1] > g_clone[0] and g_reshape[0] > g_reshape[1]
+    assert [lay.triangles.shape[0] for lay in clone.layers][-1] == 14  # the openings: 6 mouth + 2 × 4 eyes
+
+
+def test_missing_textures_come_from_the_source_frame(models, frames):
+    av = Avatar(models["alice"], dict.fromkeys(("right_eye", "left_eye", "nose", "mouth", "face"), models["joker"]))
+    f, pts = frames[2]
+    f = f.copy()
+    inner = np.round(pts[60:68]).astype(np.int32)
+    cv2.fillPoly(f, [inner], (0, 0, 255))
+    ft = av.analyse(f, pts)
+    out = av.render(f, pts)
+    hole = rasterize(ft.target_points, canonical_template().hole_triangles["mouth"], f.shape[:2]).mask()
+    core = cv2.erode(hole.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+    assert core.sum() > 20
+    assert np.all(out[core, 2] > 200) and np.all(out[core, 0] < 60)
+
+
+# ------------------------------------------------------- colour and seams
+
+
+def _lab(rgb):
+    return cv2.cvtColor(rgb.astype(np.float32) / 255.0, cv2.COLOR_RGB2Lab)
+
+
+def _seam_measures(av, frames, **kw):
+    """Mean gradient magnitude (Lab) on the 3-px band across each foreign
+    component's outline, and the ΔE (CIE76) between the component and the
+    bare-face skin around it, over the frames."""
+    grads, des = [], []
+    tris = canonical_template().component_triangles
+    k3, k5, k9 = (np.ones((k, k), np.uint8) for k in (3, 5, 9))
+    for f, pts in frames:
+        ft = av.analyse(f, pts, **kw)
+        out = av.render(f, pts, **kw)
+        lab = _lab(out)
+        gx = cv2.Sobel(lab, cv2.CV_32F, 1, 0, ksize=3) / 8
+        gy = cv2.Sobel(lab, cv2.CV_32F, 0, 1, ksize=3) / 8
+        mag = np.sqrt((gx**2 + gy**2).sum(axis=-1))
+        for c in INNER_COMPONENTS:
+            if av.models[c] is av.models["face"]:
+                continue
+            m = rasterize(ft.target_points, tris[c], f.shape[:2]).mask().astype(np.uint8)
+            band = (cv2.dilate(m, k3) > 0) & ~(cv2.erode(m, k3) > 0)
+            grads.append(mag[band].mean())
+            inside = cv2.erode(m, k5) > 0
+            ring = (cv2.dilate(m, k9) > 0) & ~(cv2.dilate(m, k3) > 0)
+            des.append(np.linalg.norm(lab[inside].mean(axis=0) - lab[ring].mean(axis=0)))
+    return float(np.mean(grads)), float(np.mean(des))
+
+
+@pytest.fixture(scope="module")
+def hybrid(models):
+    return Avatar(models["alice"], {"face": models["ogre"], "right_eye": models["joker"], "left_eye": models["joker"],
+                                    "nose": models["joker"], "mouth": models["alice"]})
+
+
+def test_blending_softens_component_boundaries(hybrid, frames):
+    hard, _ = _seam_measures(hybrid, frames, colour_method="none", blend=False)
+    soft, _ = _seam_measures(hybrid, frames, colour_method="none", blend=True)
+    print(f"boundary gradient: {hard:.2f} without blending, {soft:.2f} with Eq. 17 masks")
+    assert soft < 0.75 * hard
+
+
+@pytest.mark.parametrize("method", ["pca", "mk"])
+def test_colour_correction_brings_components_to_the_skin(hybrid, frames, method):
+    _, before = _seam_measures(hybrid, frames, colour_method="none")
+    _, after = _seam_measures(hybrid, frames, colour_method=method)
+    print(f"ΔE component vs bare-face skin: {before:.1f} without, {after:.1f} with {method}")
+    assert after < 0.6 * before
+
+
+def test_colour_matrices_go_to_the_foreign_components_only(hybrid, frames):
+    f, pts = frames[0]
+    ft = hybrid.analyse(f, pts, colour_method="pca")
+    assert ft.colour_matrices["face"] is None and ft.colour_matrices["mouth"] is not None  # alice's mouth is foreign
+    layers = {lay.triangles.shape[0]: lay for lay in ft.layers}
+    assert any(lay.color is not None for lay in layers.values())
+    # after Eq. 16 the joker nose's colour distribution is the ogre skin's
+    g = colour.template_masks()
+    from pyengine.transfer import grid_image
+
+    skin = colour.distribution(grid_image(ft.textures["face"], "face")[g.skin])
+    w = g.w_c.reshape(-1)[np.asarray(hybrid.models["nose"].components["nose"].pixel_index)]
+    nose = colour.distribution(colour.apply(ft.colour_matrices["nose"], ft.textures["nose"]), weights=w)
+    np.testing.assert_allclose(nose.mean, skin.mean, atol=1e-2)
+    np.testing.assert_allclose(nose.cov, skin.cov, atol=0.05 * np.abs(skin.cov).max())
+
+
+def test_user_reference_colours_the_face_too(models, frames):
+    ref = colour.ColourDistribution(np.array([200.0, 60.0, 60.0]), np.diag([40.0, 20.0, 20.0]))
+    av = Avatar(models["alice"], dict.fromkeys(("right_eye", "left_eye", "nose", "mouth", "face"), models["ogre"]),
+                reference=ref)
+    f, pts = frames[0]
+    ft = av.analyse(f, pts, colour_method="mk")
+    assert ft.colour_matrices["face"] is not None and ft.colour_matrices["nose"] is ft.colour_matrices["face"]
+    out = av.render(f, pts, colour_method="mk")
+    m = rasterize(ft.target_points, canonical_template().triangles, f.shape[:2]).mask()
+    core = cv2.erode(m.astype(np.uint8), np.ones((15, 15), np.uint8)) > 0
+    r, g, _ = out[core].astype(float).mean(axis=0)
+    assert r > g + 60  # the green ogre turned red
