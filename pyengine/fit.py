@@ -1,0 +1,763 @@
+"""Project-out inverse compositional AAM fitting (DESIGN §4), numpy and OpenCL.
+
+Precompute, once per model level (:func:`precompute`):
+
+* ``∇A0`` on the reference frame (central differences inside the mask),
+  the warp Jacobian ``J_k(x) = Σ_v bary_v(x) B_k(v)`` and the steepest-descent
+  images ``SD_k = ∇A0 · J_k`` (kernel ``sd_images``);
+* ``SD`` projected out of ``Q = orth{1, A0, A_1..m}`` (``Q`` by a QR on the
+  host; the projection by the ``row_dots`` and ``combine_rows`` kernels),
+  the Hessian ``H = SDᵀSD`` (``row_dots``; inverted on the host, it is
+  ``K × K``) and the update matrix ``R = H⁻¹SDᵀ`` (``combine_rows``).
+
+Per iteration, for every face of a batch in one launch:
+
+* ``warp_error``: the position of every reference pixel under the face's
+  parameters, ``x(c) = x0 + J c`` (level coordinates), a bilinear sample of
+  the level image and ``e = I(W(x; c)) − A0``;
+* ``row_dots``: ``Δc = R e``.
+
+The update is composed on the host: ``"first_order"`` is ``c ← c − Δc``
+(menpofit's first-order composition); ``"similarity"`` (the default) first
+maps the reference-frame displacement ``BΔc`` of every landmark through the
+current pose's 2×2 similarity before subtracting it and projecting back on
+the basis, which is the inverse-compositional update to first order when
+the face is not at the reference frame's scale and rotation (it is, here:
+the fine level samples the image at full resolution while the reference
+frame has ~10k pixels). The fit stops when the largest landmark move is
+below ``tol`` level pixels or after ``max_iters`` iterations per level.
+
+Coarse to fine: each level looks at :func:`pyengine.model.level_image` of a
+crop around the face (crop origin and size aligned to the pyramid factors,
+so the result equals the whole image's pyramid inside the crop); shapes
+move between levels through image coordinates and are projected on each
+level's basis (``c = Bᵀ(s − s0)``; the basis is orthonormal).
+
+At the end: ``λ = Aᵀ(I(W) − A0)`` and the **quality** score, the normalised
+residual ``‖r‖ / ‖I(W) − mean I(W)‖`` where ``r`` is the part of the warped
+texture outside ``span{1, A0, A}``. It lies in [0, 1], 0 is a perfect
+reconstruction, and it is blind to global gain and bias. Lower is better.
+
+Each OpenCL kernel (``kernels/fit.cl``) has its numpy reference with the
+same maths right above its wrapper (``*_ref``); the ``numpy`` backend runs
+the references (float64), the ``opencl`` backend the kernels (float32).
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import weakref
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .landmarks import canonical_template
+from .model import FitLevel, Model, from_level, level_image, to_grey, to_level
+
+BACKENDS = ("numpy", "opencl")
+COMPOSITIONS = ("similarity", "first_order")
+PAD = 64  # reference pixels are padded to a multiple of this (the warp kernels' local size)
+LOCAL_DOTS = 16  # work-group size of the row_dots reduction (a power of 2)
+KERNEL_FILE = "fit.cl"
+
+
+def _pad_to(n: int, m: int = PAD) -> int:
+    return ((n + m - 1) // m) * m
+
+
+# ============================================================================
+# numpy references (identical maths to kernels/fit.cl)
+
+
+def gradient_ref(a0img: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``∇`` of a frame image: central differences where both neighbours lie in
+    ``mask``, one-sided where one does, 0 where none does (as ``sd_images``)."""
+    a = np.asarray(a0img, dtype=np.float64)
+    m = np.asarray(mask, dtype=bool)
+    h, w = a.shape
+    gx = np.zeros_like(a)
+    gy = np.zeros_like(a)
+    inl = np.zeros_like(m)
+    inr = np.zeros_like(m)
+    inl[:, 1:] = m[:, :-1]
+    inr[:, :-1] = m[:, 1:]
+    left = np.zeros_like(a)
+    right = np.zeros_like(a)
+    left[:, 1:] = a[:, :-1]
+    right[:, :-1] = a[:, 1:]
+    gx = np.where(inl & inr, 0.5 * (right - left), np.where(inr, right - a, np.where(inl, a - left, 0.0)))
+    inu = np.zeros_like(m)
+    ind = np.zeros_like(m)
+    inu[1:, :] = m[:-1, :]
+    ind[:-1, :] = m[1:, :]
+    up = np.zeros_like(a)
+    down = np.zeros_like(a)
+    up[1:, :] = a[:-1, :]
+    down[:-1, :] = a[1:, :]
+    gy = np.where(inu & ind, 0.5 * (down - up), np.where(ind, down - a, np.where(inu, a - up, 0.0)))
+    return gx, gy
+
+
+def sd_images_ref(a0img, mask, pix, tri_v, bary, basis) -> tuple[np.ndarray, np.ndarray]:
+    """Warp Jacobian ``J`` (K, 2, P) and steepest-descent images ``SD`` (K, P).
+
+    ``a0img`` (h, w) is A0 scattered into the reference frame, ``mask`` its
+    coverage, ``pix`` (P,) flat pixel indices, ``tri_v`` (P, 3) the vertices of
+    each pixel's triangle, ``bary`` (P, 3), ``basis`` (136, K).
+    """
+    gx, gy = gradient_ref(a0img, mask)
+    gx, gy = gx.ravel()[pix], gy.ravel()[pix]
+    b = np.asarray(basis, dtype=np.float64)
+    bx, by = b[0::2], b[1::2]  # (68, K)
+    bary = np.asarray(bary, dtype=np.float64)
+    jx = np.einsum("pv,pvk->kp", bary, bx[tri_v])
+    jy = np.einsum("pv,pvk->kp", bary, by[tri_v])
+    J = np.ascontiguousarray(np.stack([jx, jy], axis=1))  # (K, 2, P)
+    SD = np.ascontiguousarray(gx[None, :] * jx + gy[None, :] * jy)
+    return J, SD
+
+
+def combine_rows_ref(X, Y, C, a: float) -> np.ndarray:
+    """``out[k, p] = a X[k, p] + Σ_j C[k, j] Y[j, p]`` (kernel ``combine_rows``)."""
+    out = np.asarray(C, dtype=np.float64) @ np.asarray(Y, dtype=np.float64)
+    if a != 0.0:
+        out = out + a * np.asarray(X, dtype=np.float64)
+    return out
+
+
+def row_dots_ref(X, Y) -> np.ndarray:
+    """``out[n, m] = Σ_p X[m, p] Y[n, p]`` (kernel ``row_dots``); ``Δc = R e`` is
+    ``row_dots_ref(R, e)`` with ``e`` (F, P)."""
+    return np.asarray(Y, dtype=np.float64) @ np.asarray(X, dtype=np.float64).T
+
+
+def final_stats_ref(Ze: np.ndarray, ee: np.ndarray, nq: int, m: int, a0_sq: float, a0_sum: float, P: int):
+    """Texture parameters ``λ`` (F, m) and quality (F,) from ``Ze = row_dots(Z, e)``
+    (``Z`` rows ``[Qᵀ; Aᵀ; A0; 1]``) and ``ee = ‖e‖²``, ``e = I(W) − A0``.
+
+    ``‖r‖² = ‖e‖² − ‖Qᵀe‖²`` (``A0 ∈ span Q``, so ``r`` is also ``I(W)``'s
+    residual); the normaliser is ``‖I(W) − mean I(W)‖``.
+    """
+    Ze = np.asarray(Ze, dtype=np.float64)
+    ee = np.asarray(ee, dtype=np.float64)
+    qe = Ze[:, :nq]
+    lam = Ze[:, nq : nq + m]
+    e_a0 = Ze[:, nq + m]
+    e_sum = Ze[:, nq + m + 1]
+    r2 = np.maximum(ee - (qe * qe).sum(axis=1), 0.0)
+    iw2 = ee + 2.0 * e_a0 + a0_sq
+    den2 = iw2 - (e_sum + a0_sum) ** 2 / P
+    with np.errstate(divide="ignore", invalid="ignore"):
+        q = np.where(den2 > 1e-9, np.sqrt(r2 / np.maximum(den2, 1e-300)), 1.0)
+    return lam, np.minimum(q, 1.0)
+
+
+def warp_error_ref(images, face_of, params, x0, J, A0) -> np.ndarray:
+    """``e[f] = I_{face_of[f]}(x0 + J c_f) − A0`` (kernel ``warp_error``).
+
+    ``images`` is a list of 2-D level images, ``params`` (F, K), ``x0``
+    (2, P), ``J`` (K, 2, P). Bilinear, edge-clamped, pixel centres at
+    integer coordinates (``pyengine.warp.bilinear``).
+    """
+    params = np.asarray(params, dtype=np.float64)
+    K, _, P = J.shape
+    disp = params @ J.reshape(K, 2 * P)  # (F, 2P): J c
+    disp[~np.isfinite(disp)] = 0.0
+    out = np.empty((len(params), P))
+    for f in range(len(params)):
+        img = images[face_of[f]]
+        h, w = img.shape
+        x = x0[0] + disp[f, :P]
+        y = x0[1] + disp[f, P:]
+        x = np.clip(x, 0.0, w - 1.0)
+        y = np.clip(y, 0.0, h - 1.0)
+        ix = np.minimum(x.astype(np.int64), w - 2)
+        iy = np.minimum(y.astype(np.int64), h - 2)
+        fx = x - ix
+        fy = y - iy
+        flat = img.ravel()
+        i00 = iy * w + ix
+        v00 = flat[i00]
+        v01 = flat[i00 + 1]
+        v10 = flat[i00 + w]
+        v11 = flat[i00 + w + 1]
+        top = v00 + (v01 - v00) * fx
+        bot = v10 + (v11 - v10) * fx
+        out[f] = top + (bot - top) * fy - A0
+    return out
+
+
+# ============================================================================
+# OpenCL kernel wrappers
+
+
+def _f32(a) -> np.ndarray:
+    """A C-contiguous float32 copy/view; refuses non-finite input (a float64
+    array copied raw into a float buffer would give garbage)."""
+    out = np.ascontiguousarray(a, dtype=np.float32)
+    if not np.all(np.isfinite(out)):
+        raise ValueError("non-finite values in a device upload")
+    return out
+
+
+def _i32(a) -> np.ndarray:
+    return np.ascontiguousarray(a, dtype=np.int32)
+
+
+class CLKernels:
+    """The compiled ``kernels/fit.cl`` on one context, with typed wrappers.
+
+    Every wrapper keeps Python references to the buffers it enqueues on
+    (``self._keep``) until the next blocking read.
+    """
+
+    def __init__(self, ctx, queue):
+        import pyopencl as cl
+
+        from .opencl import build_program
+
+        self.cl = cl
+        self.ctx = ctx
+        self.queue = queue
+        self.program = build_program(ctx, KERNEL_FILE)
+        self.k_sd = cl.Kernel(self.program, "sd_images")
+        self.k_combine = cl.Kernel(self.program, "combine_rows")
+        self.k_dots = cl.Kernel(self.program, "row_dots")
+        self.k_warp = cl.Kernel(self.program, "warp_error")
+        self._keep: list = []
+        self.lock = threading.Lock()
+
+    # -- buffers
+    def upload(self, host: np.ndarray):
+        cl = self.cl
+        if host.dtype not in (np.float32, np.int32, np.uint8) or not host.flags.c_contiguous:
+            raise TypeError(f"device uploads are float32/int32/uint8 C-contiguous, got {host.dtype}")
+        if host.nbytes == 0:
+            host = np.zeros(1, dtype=host.dtype)
+        return cl.Buffer(self.ctx, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR, hostbuf=host)
+
+    def empty(self, nbytes: int):
+        cl = self.cl
+        return cl.Buffer(self.ctx, cl.mem_flags.READ_WRITE, size=max(int(nbytes), 4))
+
+    def write(self, buf, host: np.ndarray) -> None:
+        """Non-blocking write of ``host`` into ``buf`` (the array is kept alive)."""
+        if host.dtype not in (np.float32, np.int32):
+            raise TypeError(f"expected float32/int32, got {host.dtype}")
+        self._keep.append(host)
+        self.cl.enqueue_copy(self.queue, buf, host, is_blocking=False)
+
+    def read(self, buf, shape, dtype=np.float32) -> np.ndarray:
+        out = np.empty(shape, dtype=dtype)
+        self.cl.enqueue_copy(self.queue, out, buf, is_blocking=True)
+        self._keep.clear()
+        return out
+
+    def _run(self, kernel, gsize, lsize, *args):
+        kernel.set_args(*args)
+        self.cl.enqueue_nd_range_kernel(self.queue, kernel, gsize, lsize)
+
+    # -- kernels (numpy references above: same names with _ref)
+    def sd_images(self, a0img, mask, pix, tri_v, bary, basis, w: int, h: int, P: int, PP: int, K: int):
+        """Device ``J`` (K, 2, PP) and ``SD`` (K, PP) buffers; see :func:`sd_images_ref`."""
+        ins = [
+            self.upload(_f32(a0img)),
+            self.upload(np.ascontiguousarray(mask, dtype=np.uint8)),
+            self.upload(_i32(pix)),
+            self.upload(_i32(tri_v)),
+            self.upload(_f32(bary)),
+            self.upload(_f32(basis)),
+        ]
+        J = self.empty(4 * K * 2 * PP)
+        SD = self.empty(4 * K * PP)
+        i32 = np.int32
+        self._run(self.k_sd, (PP,), (PAD,), *ins, i32(w), i32(h), i32(P), i32(PP), i32(K), J, SD)
+        self._keep.extend(ins)
+        return J, SD
+
+    def combine_rows(self, X, Y, C: np.ndarray, a: float, K: int, PP: int):
+        """Device ``out`` (K, PP) = ``a X + C Y``; see :func:`combine_rows_ref`."""
+        C = _f32(C)
+        nj = C.shape[1]
+        cbuf = self.upload(C)
+        out = self.empty(4 * K * PP)
+        self._run(self.k_combine, (PP, K), (PAD, 1), X, Y, cbuf, np.float32(a), np.int32(nj), np.int32(PP), out)
+        self._keep.append(cbuf)
+        return out
+
+    def row_dots(self, X, Y, M: int, N: int, PP: int, out=None):
+        """Device ``out`` (N, M) with ``out[n, m] = Σ_p X[m, p] Y[n, p]``; see :func:`row_dots_ref`."""
+        if PP % 8:
+            raise ValueError("row length must be a multiple of 8")
+        if out is None:
+            out = self.empty(4 * M * N)
+        L = LOCAL_DOTS
+        self._run(
+            self.k_dots, (L, M * N), (L, 1), X, Y, np.int32(M), np.int32(PP // 8), out, self.cl.LocalMemory(4 * L)
+        )
+        return out
+
+    def warp_error(self, images, info, face_of, params, x0, J, A0, P: int, PP: int, K: int, F: int, err):
+        """``err`` (F, PP) = warped level images − A0; see :func:`warp_error_ref`."""
+        i32 = np.int32
+        self._run(
+            self.k_warp, (PP, F), (PAD, 1), images, info, face_of, params, x0, J, A0, i32(P), i32(PP), i32(K), err
+        )
+
+
+# ============================================================================
+# Precompute
+
+
+@dataclass
+class LevelData:
+    """Everything the iteration needs for one level (host side, float64)."""
+
+    level: FitLevel
+    P: int
+    PP: int
+    K: int
+    x0: np.ndarray  # (2, P) reference pixel centres
+    J: np.ndarray  # (K, 2, P)
+    SD: np.ndarray  # (K, P) projected-out steepest-descent images
+    H: np.ndarray  # (K, K)
+    R: np.ndarray  # (K, P) update matrix
+    Q: np.ndarray  # (P, q) orthonormal basis of span{1, A0, A}
+    sim: np.ndarray  # (4, 4): raw similarity coefficients (scale-1, rotation, tx, ty) = sim @ c[:4]
+    Z: np.ndarray  # (q + m + 2, P) rows [Qᵀ; Aᵀ; A0; 1] for the final statistics
+    device: object = None  # _CLLevel when the OpenCL backend is used
+
+    def __post_init__(self):
+        a0 = np.asarray(self.level.A0, dtype=np.float64)
+        self.a0_sq = float(np.sum(a0 * a0))
+        self.a0_sum = float(np.sum(a0))
+
+
+def _frame_inputs(level: FitLevel):
+    h, w = level.frame_shape
+    pix = np.asarray(level.pixel_index, dtype=np.int64)
+    a0img = np.zeros(h * w)
+    a0img[pix] = level.A0
+    mask = np.zeros(h * w, dtype=bool)
+    mask[pix] = True
+    tris = canonical_template().triangles
+    tri_v = tris[np.asarray(level.pixel_tri)]  # (P, 3)
+    return a0img.reshape(h, w), mask.reshape(h, w), pix, tri_v
+
+
+def appearance_span(level: FitLevel) -> np.ndarray:
+    """Orthonormal ``Q`` (P, q) spanning ``{1, A0, A_1..m}`` (QR, dependent columns dropped)."""
+    P = level.n_pixels
+    M = np.concatenate([np.ones((P, 1)), level.A0[:, None], np.asarray(level.A, dtype=np.float64)], axis=1)
+    q, r = np.linalg.qr(M)
+    d = np.abs(np.diag(r))
+    keep = d > 1e-9 * max(d.max(), 1e-300)
+    return np.ascontiguousarray(q[:, keep])
+
+
+def similarity_coefficients(level: FitLevel) -> np.ndarray:
+    """``G`` (4, 4) with ``[a, b, tx, ty] = G c[:4]`` where the similarity part
+    ``s0 + B[:, :4] c[:4]`` equals ``(1 + a) s0 + b rot90(s0) + t`` (rotation and
+    scale about the origin of the level's coordinates)."""
+    s0 = np.asarray(level.s0, dtype=np.float64)
+    raw = np.stack(
+        [s0.ravel(), np.stack([-s0[:, 1], s0[:, 0]], 1).ravel(), np.tile([1.0, 0.0], 68), np.tile([0.0, 1.0], 68)],
+        axis=1,
+    )
+    B4 = np.asarray(level.basis[:, :4], dtype=np.float64)
+    G, *_ = np.linalg.lstsq(raw, B4, rcond=None)
+    if np.abs(raw @ G - B4).max() > 1e-6 * max(np.abs(B4).max(), 1.0):
+        raise ValueError("the first 4 basis columns do not span the similarity transforms of s0")
+    return G
+
+
+def _inv_hessian(H: np.ndarray) -> np.ndarray:
+    H = 0.5 * (H + H.T)
+    return np.linalg.inv(H)
+
+
+def precompute(level: FitLevel, kernels: CLKernels | None = None) -> LevelData:
+    """The per-level precompute: numpy references, or the OpenCL kernels when
+    ``kernels`` is given (device buffers in ``.device``, host copies in float64)."""
+    a0img, mask, pix, tri_v = _frame_inputs(level)
+    basis = np.asarray(level.basis, dtype=np.float64)
+    P, K = level.n_pixels, basis.shape[1]
+    PP = _pad_to(P)
+    w = level.frame_shape[1]
+    x0 = np.stack([pix % w, pix // w]).astype(np.float64)
+    Q = appearance_span(level)
+    G = similarity_coefficients(level)
+    Z = np.ascontiguousarray(
+        np.concatenate([Q.T, np.asarray(level.A, dtype=np.float64).T, level.A0[None, :], np.ones((1, P))])
+    )
+    if kernels is None:
+        J, SD = sd_images_ref(a0img, mask, pix, tri_v, level.pixel_bary, basis)
+        QtSD = row_dots_ref(Q.T, SD)  # (K, q): [k, j] = Q_j . SD_k
+        SD = combine_rows_ref(SD, Q.T, -QtSD, 1.0)
+        H = row_dots_ref(SD, SD)
+        R = combine_rows_ref(None, SD, _inv_hessian(H), 0.0)
+        return LevelData(level, P, PP, K, x0, J, SD, H, R, Q, G, Z)
+    dev = _CLLevel(kernels, level, a0img, mask, pix, tri_v, basis, x0, Q, Z)
+    return LevelData(level, P, PP, K, x0, dev.J_host, dev.SD_host, dev.H, dev.R_host, Q, G, Z, device=dev)
+
+
+def _padded(a: np.ndarray, PP: int) -> np.ndarray:
+    """Rows of ``a`` (..., P) zero-padded to PP, float32."""
+    a = np.asarray(a, dtype=np.float32)
+    out = np.zeros(a.shape[:-1] + (PP,), dtype=np.float32)
+    out[..., : a.shape[-1]] = a
+    return out
+
+
+class _CLLevel:
+    """Device buffers of one level, built by the precompute kernels."""
+
+    def __init__(self, kern: CLKernels, level, a0img, mask, pix, tri_v, basis, x0, Q, Z):
+        P, K = level.n_pixels, basis.shape[1]
+        PP = _pad_to(P)
+        h, w = level.frame_shape
+        self.P, self.PP, self.K = P, PP, K
+        with kern.lock:
+            J, SD = kern.sd_images(a0img, mask, pix, tri_v, level.pixel_bary, basis, w, h, P, PP, K)
+            q = Q.shape[1]
+            Qrows = kern.upload(_padded(Q.T, PP))
+            QtSD = kern.read(kern.row_dots(Qrows, SD, q, K, PP), (K, q)).astype(np.float64)
+            SDpo = kern.combine_rows(SD, Qrows, -QtSD, 1.0, K, PP)
+            H = kern.read(kern.row_dots(SDpo, SDpo, K, K, PP), (K, K)).astype(np.float64)
+            self.H = H
+            R = kern.combine_rows(SDpo, SDpo, _inv_hessian(H), 0.0, K, PP)
+            self.x0 = kern.upload(_padded(x0, PP))
+            self.A0 = kern.upload(_padded(level.A0, PP))
+            self.Z = kern.upload(_padded(Z, PP))
+            self.J, self.R, self.SD = J, R, SDpo
+            self.J_host = kern.read(J, (K, 2, PP))[:, :, :P].astype(np.float64)
+            self.SD_host = kern.read(SDpo, (K, PP))[:, :P].astype(np.float64)
+            self.R_host = kern.read(R, (K, PP))[:, :P].astype(np.float64)
+            self._keep = (Qrows,)
+
+
+# ============================================================================
+# Fitting
+
+
+@dataclass
+class FitResult:
+    """One fitted face (image coordinates of the input image)."""
+
+    shape: np.ndarray  # (68, 2)
+    params: np.ndarray  # (K,) fine-level parameters c (similarity first)
+    shape_params: np.ndarray  # (n,) similarity-free shape parameters (Procrustes-aligned to s0)
+    appearance: np.ndarray  # (m,) λ = Aᵀ(I(W) − A0) at the fine level
+    quality: float  # normalised residual, 0 (perfect) .. 1; lower is better
+    iterations: int  # total over levels
+    level_iterations: tuple[int, ...] = field(default=())  # per level, coarse first
+    converged: bool = False  # the fine level met the tolerance
+    diverged: bool = False  # parameters became non-finite
+    shape_sigmas: np.ndarray | None = None  # shape_params / shape_sd (the ±3σ test)
+
+
+def _crop_box(shape: np.ndarray, img_h: int, img_w: int, margin: float, f: int) -> tuple[int, int, int, int]:
+    """Crop ``(x0, y0, x1, y1)`` around ``shape`` with ``margin`` × its size,
+    origin and size multiples of ``f``, inside the image, at least 2f wide."""
+    s = np.asarray(shape, dtype=np.float64)
+    if not np.all(np.isfinite(s)):
+        s = np.array([[0.0, 0.0], [img_w - 1.0, img_h - 1.0]])
+    lo, hi = s.min(axis=0), s.max(axis=0)
+    m = margin * float(max(hi - lo)) + 2.0 * f
+    wf, hf = (img_w // f) * f, (img_h // f) * f
+    if wf < 2 * f or hf < 2 * f:  # a tiny image: use it all
+        return 0, 0, img_w, img_h
+    x0 = int(math.floor((lo[0] - m) / f)) * f
+    y0 = int(math.floor((lo[1] - m) / f)) * f
+    x1 = int(math.ceil((hi[0] + m) / f)) * f
+    y1 = int(math.ceil((hi[1] + m) / f)) * f
+    x0, y0 = min(max(x0, 0), wf - 2 * f), min(max(y0, 0), hf - 2 * f)
+    x1, y1 = min(max(x1, x0 + 2 * f), wf), min(max(y1, y0 + 2 * f), hf)
+    return x0, y0, x1, y1
+
+
+class Fitter:
+    """Coarse-to-fine project-out IC fitting of one model (or one level).
+
+    ``backend``: ``"opencl"``, ``"numpy"`` or ``"auto"`` (OpenCL when a
+    platform exists, else numpy after saying so once). ``device`` names the
+    OpenCL device (see :func:`pyengine.opencl.get_context`).
+    """
+
+    def __init__(
+        self,
+        model: Model | FitLevel,
+        backend: str = "auto",
+        device: str | None = None,
+        max_iters: int | tuple[int, ...] = 30,
+        tol: float = 0.05,
+        composition: str = "similarity",
+        crop_margin: float = 0.4,
+    ):
+        if isinstance(model, FitLevel):
+            self.levels = [model]
+            self.model = None
+        else:
+            self.levels = list(model.levels)
+            self.model = model
+        if not self.levels:
+            raise ValueError("the model has no fitting levels")
+        if composition not in COMPOSITIONS:
+            raise ValueError(f"composition must be one of {COMPOSITIONS}, got {composition!r}")
+        if backend not in ("auto",) + BACKENDS:
+            raise ValueError(f"backend must be auto, numpy or opencl, got {backend!r}")
+        self.kernels = None
+        if backend in ("auto", "opencl"):
+            from .opencl import get_context
+
+            cq = get_context(device)
+            if cq is not None:  # else get_context said once that numpy it is
+                self.kernels = _shared_kernels(*cq)
+        self.backend = "opencl" if self.kernels is not None else "numpy"
+        self.data = [precompute(lv, self.kernels) for lv in self.levels]
+        n = len(self.levels)
+        mi = (max_iters,) * n if isinstance(max_iters, int) else tuple(max_iters)
+        if len(mi) != n:
+            raise ValueError(f"max_iters needs {n} values (fine first), got {len(mi)}")
+        self.max_iters = mi  # fine first, like levels
+        self.tol = float(tol)
+        self.composition = composition
+        self.crop_margin = float(crop_margin)
+        scales = [lv.image_scale for lv in self.levels]
+        self._factor = max(1, int(round(1.0 / min(scales))))
+        self._buffers: dict = {}
+
+    # ------------------------------------------------------------------ helpers
+    def project(self, li: int, shape_level: np.ndarray) -> np.ndarray:
+        """Parameters ``c = Bᵀ(s − s0)`` of level-coordinate shapes (..., 68, 2)."""
+        lv = self.levels[li]
+        d = np.asarray(shape_level, dtype=np.float64) - lv.s0
+        return d.reshape(d.shape[:-2] + (136,)) @ lv.basis
+
+    def shape_of(self, li: int, c: np.ndarray) -> np.ndarray:
+        lv = self.levels[li]
+        c = np.asarray(c, dtype=np.float64)
+        return lv.s0 + (c @ lv.basis.T).reshape(c.shape[:-1] + (68, 2))
+
+    def compose(self, li: int, c: np.ndarray, dc: np.ndarray) -> np.ndarray:
+        """The inverse-compositional update of parameters ``c`` (F, K) by ``Δc``."""
+        if self.composition == "first_order":
+            return c - dc
+        lv, ld = self.levels[li], self.data[li]
+        s = self.shape_of(li, c)  # (F, 68, 2)
+        d = (dc @ lv.basis.T).reshape(-1, 68, 2)
+        raw = c[:, :4] @ ld.sim.T  # (F, 4): a, b, tx, ty
+        a = 1.0 + raw[:, 0:1]
+        b = raw[:, 1:2]
+        dx = a * d[:, :, 0] - b * d[:, :, 1]
+        dy = b * d[:, :, 0] + a * d[:, :, 1]
+        s_new = s - np.stack([dx, dy], axis=-1)
+        return self.project(li, s_new)
+
+    def shape_params(self, li: int, shape_level: np.ndarray) -> np.ndarray:
+        """Similarity-free shape parameters: the shape aligned to ``s0`` by the
+        best similarity, projected on the PCA columns."""
+        from .model import align_to
+
+        lv = self.levels[li]
+        aligned = align_to(shape_level, lv.s0)
+        return (aligned - lv.s0).ravel() @ lv.basis[:, 4:]
+
+    def final_stats(self, li: int, e, F: int) -> tuple[np.ndarray, np.ndarray]:
+        """``(λ (F, m), quality (F,))`` of warped texture errors ``e = I(W) − A0``
+        (host (F, P) for numpy, the device error buffer for OpenCL)."""
+        ld, lv = self.data[li], self.levels[li]
+        if self.kernels is None:
+            Ze = row_dots_ref(ld.Z, e)
+            ee = np.einsum("fp,fp->f", e, e)
+        else:
+            kern = self.kernels
+            nz = ld.Z.shape[0]
+            out = self._scratch("ze", 4 * F * nz)
+            kern.row_dots(ld.device.Z, e, nz, F, ld.PP, out=out)
+            Ze = kern.read(out, (F, nz))
+            eh = kern.read(e, (F, ld.PP)).astype(np.float64)
+            ee = np.einsum("fp,fp->f", eh, eh)
+        return final_stats_ref(Ze, ee, ld.Q.shape[1], lv.A.shape[1], ld.a0_sq, ld.a0_sum, ld.P)
+
+    def _level_images(self, images, shapes) -> tuple[list, np.ndarray]:
+        """Per face: crop origin and one float32 level image per level."""
+        out, origins = [], np.zeros((len(images), 2))
+        f = self._factor
+        for i, (img, s) in enumerate(zip(images, shapes)):
+            img = np.asarray(img)
+            if img.ndim not in (2, 3):
+                raise ValueError(f"image {i}: expected (H, W) or (H, W, 3), got shape {img.shape}")
+            h, w = img.shape[:2]
+            x0, y0, x1, y1 = _crop_box(s, h, w, self.crop_margin, f)
+            grey = to_grey(img[y0:y1, x0:x1])
+            if grey.shape[0] < 2 or grey.shape[1] < 2:
+                grey = np.pad(grey, ((0, max(0, 2 - grey.shape[0])), (0, max(0, 2 - grey.shape[1]))), mode="edge")
+            origins[i] = (x0, y0)
+            out.append(
+                [
+                    np.ascontiguousarray(level_image(grey, lv.image_scale, lv.blur_sigma), np.float32)
+                    for lv in self.levels
+                ]
+            )
+        return out, origins
+
+    # ------------------------------------------------------------------ backends
+    def _begin_level(self, li: int, imgs: list[np.ndarray]):
+        if self.kernels is None:
+            return imgs
+        kern = self.kernels
+        sizes = [im.size for im in imgs]
+        offsets = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
+        if offsets[-1] + sizes[-1] >= 2**31:
+            raise ValueError("too many pixels in one batch for 32-bit offsets")
+        info = np.zeros((len(imgs), 4), dtype=np.int32)
+        info[:, 0] = offsets
+        info[:, 1] = [im.shape[1] for im in imgs]
+        info[:, 2] = [im.shape[0] for im in imgs]
+        packed = np.concatenate([im.ravel() for im in imgs]).astype(np.float32, copy=False)
+        return kern.upload(packed), kern.upload(info)
+
+    def _scratch(self, name: str, nbytes: int):
+        buf = self._buffers.get(name)
+        if buf is None or buf.size < nbytes:
+            buf = self.kernels.empty(max(nbytes, 2 * (buf.size if buf is not None else 0)))
+            self._buffers[name] = buf
+        return buf
+
+    def _warp_error(self, li: int, state, face_of: np.ndarray, c: np.ndarray):
+        ld = self.data[li]
+        if self.kernels is None:
+            return warp_error_ref(state, face_of, c, ld.x0, ld.J, self.levels[li].A0)
+        kern, dev = self.kernels, ld.device
+        F = len(face_of)
+        pbuf = self._scratch("params", 4 * F * ld.K)
+        fbuf = self._scratch("face_of", 4 * F)
+        err = self._scratch("err", 4 * F * ld.PP)
+        kern.write(pbuf, _f32(c))
+        kern.write(fbuf, _i32(face_of))
+        kern.warp_error(state[0], state[1], fbuf, pbuf, dev.x0, dev.J, dev.A0, ld.P, ld.PP, ld.K, F, err)
+        return err
+
+    def _project(self, li: int, e, F: int) -> np.ndarray:
+        ld = self.data[li]
+        if self.kernels is None:
+            return row_dots_ref(ld.R, e)
+        kern = self.kernels
+        out = self._scratch("dc", 4 * F * ld.K)
+        kern.row_dots(ld.device.R, e, ld.K, F, ld.PP, out=out)
+        return kern.read(out, (F, ld.K)).astype(np.float64)
+
+    # ------------------------------------------------------------------ fitting
+    def fit(self, image: np.ndarray, initial_shape: np.ndarray) -> FitResult:
+        return self.fit_batch([image], [initial_shape])[0]
+
+    def fit_batch(self, images, initial_shapes) -> list[FitResult]:
+        """Fit every ``(image, initial image-space shape)`` pair, all faces of a
+        level in one launch per iteration. Returns one :class:`FitResult` each."""
+        F = len(images)
+        if F != len(initial_shapes):
+            raise ValueError(f"{F} images but {len(initial_shapes)} initial shapes")
+        if F == 0:
+            return []
+        shapes = np.stack([np.asarray(s, dtype=np.float64).reshape(68, 2) for s in initial_shapes])
+        if self.kernels is not None:
+            with self.kernels.lock:
+                return self._fit_batch(images, shapes)
+        return self._fit_batch(images, shapes)
+
+    def _fit_batch(self, images, shapes: np.ndarray) -> list[FitResult]:
+        F = len(images)
+        per_face, origins = self._level_images(images, shapes)
+        n_levels = len(self.levels)
+        iters = np.zeros((F, n_levels), dtype=np.int64)
+        converged = np.zeros(F, dtype=bool)
+        diverged = np.zeros(F, dtype=bool)
+        c = None
+        state = None
+        for li in reversed(range(n_levels)):
+            lv = self.levels[li]
+            state = self._begin_level(li, [pf[li] for pf in per_face])
+            c = self.project(li, to_level(shapes - origins[:, None, :], lv.image_scale))
+            converged[:] = False
+            active = np.nonzero(~diverged)[0]
+            for _ in range(self.max_iters[li]):
+                if active.size == 0:
+                    break
+                ca = c[active]
+                e = self._warp_error(li, state, active, ca)
+                dc = self._project(li, e, len(active))
+                cn = self.compose(li, ca, dc)
+                iters[active, li] += 1
+                bad = ~np.all(np.isfinite(cn), axis=1)
+                move = np.linalg.norm(self.shape_of(li, cn) - self.shape_of(li, ca), axis=-1).max(axis=-1)
+                cn[bad] = ca[bad]
+                c[active] = cn
+                diverged[active[bad]] = True
+                done = (move < self.tol) & ~bad
+                converged[active[done]] = True
+                active = active[~done & ~bad]
+            shapes = from_level(self.shape_of(li, c), lv.image_scale) + origins[:, None, :]
+        # final texture parameters and quality at the fine level
+        e = self._warp_error(0, state, np.arange(F), c)
+        lam, qual = self.final_stats(0, e, F)
+        lv = self.levels[0]
+        results = []
+        for f in range(F):
+            sl = self.shape_of(0, c[f])
+            sp = self.shape_params(0, sl) if np.all(np.isfinite(sl)) else np.full(lv.n_shape, np.nan)
+            r = FitResult(
+                shape=shapes[f],
+                params=c[f].copy(),
+                shape_params=sp,
+                appearance=lam[f],
+                quality=float(qual[f]),
+                iterations=int(iters[f].sum()),
+                level_iterations=tuple(int(v) for v in iters[f][::-1]),
+                converged=bool(converged[f]),
+                diverged=bool(diverged[f]),
+            )
+            with np.errstate(divide="ignore", invalid="ignore"):
+                r.shape_sigmas = np.where(lv.shape_sd > 0, sp / lv.shape_sd, 0.0)
+            results.append(r)
+        return results
+
+
+_kernels_cache: dict[int, CLKernels] = {}
+_fitter_cache: dict[tuple, tuple] = {}
+_cache_lock = threading.Lock()
+
+
+def _shared_kernels(ctx, queue) -> CLKernels:
+    with _cache_lock:
+        k = _kernels_cache.get(ctx.int_ptr)
+        if k is None:
+            k = _kernels_cache[ctx.int_ptr] = CLKernels(ctx, queue)
+        return k
+
+
+def get_fitter(model: Model | FitLevel, backend: str = "auto", device: str | None = None, **options) -> Fitter:
+    """A cached :class:`Fitter` for ``model`` (the precompute runs once per model, backend and options)."""
+    key = (id(model), backend, device, tuple(sorted(options.items())))
+    with _cache_lock:
+        hit = _fitter_cache.get(key)
+        if hit is not None and hit[0]() is model:
+            return hit[1]
+    fitter = Fitter(model, backend=backend, device=device, **options)
+    with _cache_lock:
+        _fitter_cache[key] = (weakref.ref(model), fitter)
+        for k in [k for k, (ref, _) in _fitter_cache.items() if ref() is None]:
+            del _fitter_cache[k]
+    return fitter
+
+
+def fit_batch(model: Model | FitLevel, images, initial_shapes, backend: str = "auto", device=None, **options):
+    """Fit a batch of faces: ``images`` (list of (H, W[, 3]) arrays) from
+    ``initial_shapes`` (image-space (68, 2) each). See :class:`Fitter`."""
+    return get_fitter(model, backend, device, **options).fit_batch(images, initial_shapes)
+
+
+def fit(model: Model | FitLevel, image, initial_shape, backend: str = "auto", device=None, **options) -> FitResult:
+    """Fit one face; see :func:`fit_batch`."""
+    return fit_batch(model, [image], [initial_shape], backend, device, **options)[0]

@@ -1,0 +1,182 @@
+"""OpenCL plumbing: device selection by name, program builds, the PoCL cache.
+
+* :func:`get_context` picks a platform/device by name (``--device`` or the
+  ``PYENGINE_OPENCL`` environment variable; case-insensitive substrings of the
+  platform or device name, ``PLATFORM:DEVICE`` to name both, or indices such
+  as ``0:1``). With no OpenCL platform at all it says so once on stderr and
+  returns ``None``: callers then use their numpy backend. A name that matches
+  nothing raises :class:`~pyengine.errors.OpenCLDeviceError` listing what is
+  available.
+* :func:`build_program` builds a kernel source (``kernels/*.cl`` shipped in
+  the package) once per context and caches it; a build failure raises
+  :class:`~pyengine.errors.KernelBuildError` carrying the compiler log.
+* ``POCL_CACHE_DIR`` defaults to ``$PYENGINE_CACHE/pocl`` or
+  ``~/.cache/pyengine/pocl`` (``$XDG_CACHE_HOME`` respected), so PoCL's
+  compiled kernels survive between runs (~1 s cold build, ~60 ms warm).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import threading
+from importlib import resources
+
+from .errors import KernelBuildError, OpenCLDeviceError
+
+ENV_DEVICE = "PYENGINE_OPENCL"
+
+
+def cache_dir() -> str:
+    """The pyengine cache directory (``$PYENGINE_CACHE`` or the user's cache dir)."""
+    env = os.environ.get("PYENGINE_CACHE")
+    if env:
+        return env
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "pyengine")
+
+
+def _set_pocl_cache() -> None:
+    if "POCL_CACHE_DIR" not in os.environ:
+        d = os.path.join(cache_dir(), "pocl")
+        try:
+            os.makedirs(d, exist_ok=True)
+            os.environ["POCL_CACHE_DIR"] = d
+        except OSError:
+            pass  # PoCL falls back to its own default
+
+
+_lock = threading.RLock()
+_warned = False
+_contexts: dict[str, object] = {}  # spec -> (context, queue) or None
+_programs: dict[tuple, object] = {}
+
+
+def _cl():
+    """Import pyopencl (after setting the PoCL cache); ``None`` if it is not installed."""
+    _set_pocl_cache()
+    try:
+        import pyopencl as cl
+    except ImportError:
+        return None
+    return cl
+
+
+def list_devices() -> list[tuple[str, str]]:
+    """``(platform name, device name)`` of every OpenCL device; empty if there is no platform."""
+    cl = _cl()
+    if cl is None:
+        return []
+    try:
+        plats = cl.get_platforms()
+    except cl.Error:
+        return []
+    out = []
+    for p in plats:
+        try:
+            devs = p.get_devices()
+        except cl.Error:
+            continue
+        out.extend((p.name.strip(), d.name.strip()) for d in devs)
+    return out
+
+
+def _matches(spec: str, pi: int, di: int, pname: str, dname: str) -> bool:
+    s = spec.strip().lower()
+    if ":" in s:
+        ps, ds = (t.strip() for t in s.split(":", 1))
+        pok = (ps == str(pi)) if ps.isdigit() else (ps in pname.lower())
+        dok = (ds == str(di)) if ds.isdigit() else (ds in dname.lower())
+        return (not ps or pok) and (not ds or dok)
+    if s.isdigit():
+        return int(s) == pi
+    return s in pname.lower() or s in dname.lower()
+
+
+def _say_once(msg: str) -> None:
+    global _warned
+    if not _warned:
+        _warned = True
+        print(f"pyengine: {msg}", file=sys.stderr)
+
+
+def get_context(device: str | None = None):
+    """``(context, queue)`` for the device named by ``device`` / ``$PYENGINE_OPENCL``.
+
+    Returns ``None`` when no OpenCL platform exists (after saying so once on
+    stderr). Raises :class:`OpenCLDeviceError` when a name matches no device.
+    Contexts are created once per name and reused.
+    """
+    spec = device if device else os.environ.get(ENV_DEVICE, "")
+    with _lock:
+        if spec in _contexts:
+            return _contexts[spec]
+        cl = _cl()
+        plats = []
+        if cl is not None:
+            try:
+                plats = cl.get_platforms()
+            except cl.Error:
+                plats = []
+        if not plats:
+            why = "pyopencl is not installed" if cl is None else "no OpenCL platform found"
+            asked = f" (asked for {spec!r})" if spec else ""
+            _say_once(f"{why}{asked}; using the numpy backend")
+            _contexts[spec] = None
+            return None
+        found = []
+        for pi, p in enumerate(plats):
+            try:
+                devs = p.get_devices()
+            except cl.Error:
+                devs = []
+            for di, d in enumerate(devs):
+                found.append((pi, di, p, d))
+        chosen = None
+        for pi, di, p, d in found:
+            if not spec or _matches(spec, pi, di, p.name, d.name):
+                chosen = d
+                break
+        if chosen is None:
+            avail = "; ".join(f"{pi}:{di} {p.name.strip()} / {d.name.strip()}" for pi, di, p, d in found) or "none"
+            source = "--device" if device else ENV_DEVICE
+            raise OpenCLDeviceError(f"no OpenCL device matches {spec!r} ({source}); available: {avail}")
+        ctx = cl.Context([chosen])
+        queue = cl.CommandQueue(ctx)
+        _contexts[spec] = (ctx, queue)
+        return ctx, queue
+
+
+def kernel_source(name: str) -> str:
+    """The text of ``kernels/<name>`` shipped inside the package."""
+    return resources.files("pyengine").joinpath("kernels", name).read_text()
+
+
+def build_program(ctx, name: str, source: str | None = None, options: tuple[str, ...] = ()):
+    """Build ``kernels/<name>`` (or ``source``) for ``ctx`` once and cache it.
+
+    A failed build raises :class:`KernelBuildError` with the compiler log.
+    """
+    cl = _cl()
+    src = kernel_source(name) if source is None else source
+    key = (ctx.int_ptr, name, hash(src), tuple(options))
+    with _lock:
+        prg = _programs.get(key)
+        if prg is not None:
+            return prg
+        prg = cl.Program(ctx, src)
+        try:
+            prg.build(options=list(options))
+        except cl.Error as e:
+            logs = []
+            for dev in ctx.devices:
+                try:
+                    log = prg.get_build_info(dev, cl.program_build_info.LOG)
+                except cl.Error:
+                    log = ""
+                if log and log.strip():
+                    logs.append(f"[{dev.name.strip()}]\n{log.strip()}")
+            log_text = "\n".join(logs) or str(e)
+            raise KernelBuildError(f"OpenCL build of {name} failed:\n{log_text}") from None
+        _programs[key] = prg
+        return prg

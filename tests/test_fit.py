@@ -1,0 +1,242 @@
+"""Project-out IC fitting (pyengine.fit): numpy references, precompute maths,
+convergence from perturbed starts, quality score, batching."""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import numpy as np
+import pytest
+
+from pyengine import fit, landmarks, synth, warp
+from pyengine import model as M
+
+# ---------------------------------------------------------------------------
+# a small synthetic subject: a textured face mesh drawn at known landmarks
+
+
+@lru_cache(maxsize=1)
+def _texture() -> np.ndarray:
+    import cv2
+
+    t = landmarks.canonical_template()
+    h, w = t.grid_shape
+    rng = np.random.default_rng(0)
+    base = cv2.GaussianBlur(rng.uniform(0, 255, (h, w, 3)).astype(np.float32), (0, 0), 6)
+    img = np.clip((base - base.mean()) * 3 + 150, 0, 255)
+    for i in range(17, 68):
+        x, y = t.points[i]
+        cv2.circle(img, (int(x), int(y)), 5, (40, 30, 30), -1)
+    return img.astype(np.float64)
+
+
+def faces(n: int, seed: int, size=(240, 320), face=70.0):
+    """``n`` RGB images of one subject under random expressions and poses, with their landmarks."""
+    t = landmarks.canonical_template()
+    tex = _texture()
+    rng = np.random.default_rng(seed)
+    imgs, shapes = [], []
+    for _ in range(n):
+        e = synth.Expression(
+            mouth_open=rng.uniform(0, 0.8), smile=rng.uniform(0, 1), brows=rng.uniform(-1, 1),
+            eyes_closed=rng.uniform(0, 0.5),
+        )  # fmt: skip
+        s = synth.similarity(
+            synth.face_shape(synth.Geometry(), e),
+            face * (1 + rng.uniform(-0.1, 0.1)),
+            rng.uniform(-10, 10),
+            size[1] / 2 + rng.uniform(-20, 20),
+            size[0] / 2 + rng.uniform(-15, 15),
+        )
+        fimg, mask = warp.warp_to_frame(tex, t.points, s, t.triangles, size)
+        bg = 90.0 + rng.normal(0, 3, size + (3,))
+        imgs.append(np.clip(np.where(mask[..., None], fimg, bg), 0, 255).astype(np.uint8))
+        shapes.append(s)
+    return imgs, shapes
+
+
+@lru_cache(maxsize=4)
+def trained(n_levels: int = 2) -> M.Model:
+    imgs, shapes = faces(16, 1)
+    return M.train(imgs, shapes, M.TrainingConfig(n_levels=n_levels), progress=False)
+
+
+@lru_cache(maxsize=1)
+def held_out():
+    return faces(12, 7)
+
+
+def perturb(model: M.Model, truth: np.ndarray, rng, scale=0.05, rot=5.0, shift=0.04) -> np.ndarray:
+    """The model's mean shape aligned to ``truth``, then moved by a random similarity."""
+    init = M.align_to(model.levels[0].s0, truth)
+    c = init.mean(axis=0)
+    size = float(np.ptp(truth, axis=0).max())
+    t = c + rng.uniform(-shift, shift, 2) * size
+    return synth.similarity(init - c, 1 + rng.uniform(-scale, scale), rng.uniform(-rot, rot), t[0], t[1])
+
+
+# ---------------------------------------------------------------------------
+# numpy references
+
+
+def test_gradient_ref_central_inside_one_sided_at_the_border():
+    yy, xx = np.mgrid[0:6, 0:7].astype(np.float64)
+    img = 3.0 * xx - 2.0 * yy + 0.5 * xx**2
+    mask = np.zeros((6, 7), dtype=bool)
+    mask[1:5, 1:6] = True
+    gx, gy = fit.gradient_ref(img, mask)
+    # central differences inside: exact for the quadratic in x
+    assert gx[2, 3] == pytest.approx(3.0 + 1.0 * 3)
+    assert gy[2, 3] == pytest.approx(-2.0)
+    # left border of the mask (x=1): one-sided forward difference
+    assert gx[2, 1] == pytest.approx(img[2, 2] - img[2, 1])
+    assert gx[2, 5] == pytest.approx(img[2, 5] - img[2, 4])
+    assert gy[1, 3] == pytest.approx(img[2, 3] - img[1, 3])
+    # an isolated pixel has no gradient
+    lone = np.zeros((3, 3), dtype=bool)
+    lone[1, 1] = True
+    assert fit.gradient_ref(img[:3, :3], lone)[0][1, 1] == 0.0
+
+
+def test_jacobian_is_the_derivative_of_the_warp():
+    lv = trained().levels[0]
+    ld = fit.precompute(lv)
+    tris = landmarks.canonical_template().triangles
+    raster = warp.Raster(lv.frame_shape, lv.pixel_index, lv.pixel_tri, lv.pixel_bary)
+    c = np.random.default_rng(0).normal(0, 3, ld.K)
+    base = raster.positions(lv.s0 + (lv.basis @ c).reshape(68, 2), tris)
+    # x(c) = x0 + J c reproduces the piecewise-affine warp of the shape s0 + Bc
+    lin = ld.x0.T + np.einsum("kdp,k->pd", ld.J, c)
+    np.testing.assert_allclose(lin, base, atol=1e-9)
+    for k in (0, 3, ld.K - 1):
+        dc = np.zeros(ld.K)
+        dc[k] = 1e-3
+        moved = raster.positions(lv.s0 + (lv.basis @ (c + dc)).reshape(68, 2), tris)
+        np.testing.assert_allclose((moved - base) / 1e-3, ld.J[k].T, atol=1e-6)
+
+
+def test_update_matrix_is_projected_out_gauss_newton():
+    ld = fit.precompute(trained().levels[0])
+    # R SDᵀ = I (R = H⁻¹ SDᵀ) and R annihilates the appearance span, constant and A0 included
+    np.testing.assert_allclose(ld.R @ ld.SD.T, np.eye(ld.K), atol=1e-8)
+    assert np.abs(ld.R @ ld.Q).max() < 1e-9 * np.abs(ld.R).max() * ld.P
+    assert np.abs(ld.R @ np.ones(ld.P)).max() < 1e-8
+    np.testing.assert_allclose(ld.H, ld.SD @ ld.SD.T, rtol=1e-10)
+    np.testing.assert_allclose(ld.Q.T @ ld.Q, np.eye(ld.Q.shape[1]), atol=1e-10)
+
+
+def test_warp_error_ref_matches_warp_sample():
+    lv = trained().levels[0]
+    ld = fit.precompute(lv)
+    rng = np.random.default_rng(1)
+    img = rng.uniform(0, 255, (150, 170))
+    c = fit.Fitter(lv, backend="numpy").project(0, lv.s0 + [20.0, 15.0])[None, :] + rng.normal(0, 1, (1, ld.K))
+    got = fit.warp_error_ref([img], [0], c, ld.x0, ld.J, lv.A0)[0] + lv.A0
+    raster = warp.Raster(lv.frame_shape, lv.pixel_index, lv.pixel_tri, lv.pixel_bary)
+    shape = lv.s0 + (lv.basis @ c[0]).reshape(68, 2)
+    want = warp.sample(img, shape, landmarks.canonical_template().triangles, raster)
+    np.testing.assert_allclose(got, want, atol=1e-8)
+
+
+# ---------------------------------------------------------------------------
+# fitting
+
+
+@pytest.mark.parametrize("composition", ["similarity", "first_order"])
+def test_fit_converges_from_perturbed_starts(composition):
+    model = trained()
+    imgs, truths = held_out()
+    rng = np.random.default_rng(2)
+    inits = [perturb(model, s, rng) for s in truths]
+    f = fit.Fitter(model, backend="numpy", composition=composition)
+    res = f.fit_batch(imgs, inits)
+    for r, s, s_init in zip(res, truths, inits):
+        e0 = landmarks.normalised_error(s_init, s)
+        e1 = landmarks.normalised_error(r.shape, s)
+        assert e1 < 0.5 * e0  # better than the start ...
+        assert e1 < 0.02  # ... and at the subject's noise floor
+        assert r.converged and not r.diverged
+        assert 0.0 <= r.quality < 0.5
+        assert r.appearance.shape == (model.levels[0].A.shape[1],)
+        assert len(r.level_iterations) == 2 and r.iterations == sum(r.level_iterations)
+
+
+def test_fit_from_large_perturbations_with_a_three_level_pyramid():
+    model = trained(3)
+    imgs, truths = held_out()
+    rng = np.random.default_rng(3)
+    inits = [perturb(model, s, rng, 0.10, 10.0, 0.08) for s in truths]
+    res = fit.fit_batch(model, imgs, inits, backend="numpy")
+    errs = [landmarks.normalised_error(r.shape, s) for r, s in zip(res, truths)]
+    assert np.mean(np.array(errs) < 0.05) >= 0.9
+
+
+def test_quality_separates_good_and_bad_fits_and_ignores_gain_and_bias():
+    model = trained()
+    imgs, truths = held_out()
+    f = fit.Fitter(model, backend="numpy", max_iters=0)  # evaluate the start, no iterations
+    good = f.fit(imgs[0], truths[0])
+    bad = f.fit(imgs[0], truths[0] + [12.0, -9.0])
+    assert 0.0 <= good.quality < bad.quality <= 1.0
+    bright = np.clip(imgs[0].astype(np.float64) * 0.8 + 30, 0, 255).astype(np.uint8)
+    assert f.fit(bright, truths[0]).quality == pytest.approx(good.quality, abs=0.02)
+    # λ are the appearance parameters of the warped texture
+    lv = model.levels[0]
+    raster = warp.Raster(lv.frame_shape, lv.pixel_index, lv.pixel_tri, lv.pixel_bary)
+    grey = M.to_grey(imgs[0])  # the fine level looks at the full-size grey image (image_scale 1)
+    tex = warp.sample(grey, good.shape, landmarks.canonical_template().triangles, raster)
+    np.testing.assert_allclose(good.appearance, lv.A.T @ (tex - lv.A0), atol=1e-3)  # float32 level images
+
+
+def test_zero_iterations_return_the_projected_start():
+    model = trained()
+    imgs, truths = held_out()
+    r = fit.Fitter(model, backend="numpy", max_iters=0).fit(imgs[1], truths[1])
+    assert r.iterations == 0 and not r.converged
+    # the start projected onto the model (similarity + shape modes) is close to the truth
+    assert landmarks.normalised_error(r.shape, truths[1]) < 0.02
+
+
+def test_batch_equals_single_fits_and_mixed_image_sizes():
+    model = trained()
+    imgs, truths = held_out()
+    rng = np.random.default_rng(4)
+    inits = [perturb(model, s, rng) for s in truths[:3]]
+    # a different image size in the batch: pad the second image
+    imgs = [imgs[0], np.pad(imgs[1], ((10, 30), (5, 40), (0, 0)), mode="edge"), imgs[2]]
+    inits[1] = inits[1] + [5.0, 10.0]
+    truth1 = truths[1] + [5.0, 10.0]
+    f = fit.Fitter(model, backend="numpy")
+    batch = f.fit_batch(imgs, inits)
+    for i, r in enumerate(batch):
+        single = f.fit(imgs[i], inits[i])
+        np.testing.assert_allclose(r.shape, single.shape, atol=1e-9)
+        assert r.iterations == single.iterations
+    assert landmarks.normalised_error(batch[1].shape, truth1) < 0.02
+
+
+def test_grey_input_and_degenerate_starts():
+    model = trained()
+    imgs, truths = held_out()
+    f = fit.Fitter(model, backend="numpy")
+    grey = M.to_grey(imgs[2])
+    r = f.fit(grey, perturb(model, truths[2], np.random.default_rng(5)))
+    assert landmarks.normalised_error(r.shape, truths[2]) < 0.02
+    nan = f.fit(imgs[2], np.full((68, 2), np.nan))
+    assert nan.diverged and not nan.converged
+    far = f.fit(imgs[2], truths[2] + 5000.0)  # entirely outside the image: no crash, a bad score
+    assert far.quality > 0.5 or far.diverged
+
+
+def test_fit_level_only_and_cached_fitters():
+    model = trained()
+    imgs, truths = held_out()
+    lv = model.levels[0]
+    r = fit.fit(lv, imgs[3], perturb(model, truths[3], np.random.default_rng(6), 0.02, 2, 0.01), backend="numpy")
+    assert r.level_iterations and len(r.level_iterations) == 1
+    assert landmarks.normalised_error(r.shape, truths[3]) < 0.02
+    assert fit.get_fitter(model, "numpy") is fit.get_fitter(model, "numpy")
+    with pytest.raises(ValueError):
+        fit.Fitter(model, backend="cuda")
+    with pytest.raises(ValueError):
+        fit.Fitter(model, backend="numpy", max_iters=(5, 5, 5))

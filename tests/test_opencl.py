@@ -1,0 +1,217 @@
+"""OpenCL kernels against their numpy references, device selection, build errors,
+the numpy fallback without any platform."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pyengine import fit, landmarks, opencl
+from pyengine import model as M
+from pyengine.errors import KernelBuildError, OpenCLDeviceError
+
+from .test_fit import held_out, perturb, trained
+
+HAVE_CL = bool(opencl.list_devices())
+needs_cl = pytest.mark.skipif(not HAVE_CL, reason="no OpenCL platform")
+
+
+@pytest.fixture(scope="module")
+def kern():
+    ctx, queue = opencl.get_context()
+    return fit.CLKernels(ctx, queue)
+
+
+@pytest.fixture(scope="module")
+def both():
+    model = trained()
+    return model, fit.Fitter(model, backend="numpy"), fit.Fitter(model, backend="opencl")
+
+
+# ---------------------------------------------------------------------------
+# kernels vs numpy
+
+
+@needs_cl
+def test_precompute_kernels_match_numpy(both):
+    model, fn, fc = both
+    assert fc.backend == "opencl" and fn.backend == "numpy"
+    for a, b in zip(fn.data, fc.data):
+        np.testing.assert_allclose(b.J, a.J, atol=1e-4 * np.abs(a.J).max())
+        np.testing.assert_allclose(b.SD, a.SD, atol=1e-4 * np.abs(a.SD).max())
+        np.testing.assert_allclose(b.H, a.H, rtol=1e-4, atol=1e-4 * np.abs(a.H).max())
+        np.testing.assert_allclose(b.R, a.R, atol=2e-4 * np.abs(a.R).max())
+
+
+@needs_cl
+def test_sd_images_kernel_on_random_inputs(kern):
+    rng = np.random.default_rng(0)
+    h, w, K = 23, 31, 6
+    mask = rng.uniform(size=(h, w)) < 0.8
+    a0img = np.where(mask, rng.uniform(0, 255, (h, w)), 0.0)
+    pix = np.nonzero(mask.ravel())[0]
+    P = len(pix)
+    PP = fit._pad_to(P)
+    tri_v = rng.integers(0, 68, (P, 3))
+    bary = rng.dirichlet([1, 1, 1], P)
+    basis = rng.normal(size=(136, K))
+    J, SD = kern.sd_images(a0img, mask, pix, tri_v, bary, basis, w, h, P, PP, K)
+    Jh = kern.read(J, (K, 2, PP))
+    SDh = kern.read(SD, (K, PP))
+    Jr, SDr = fit.sd_images_ref(a0img, mask, pix, tri_v, bary, basis)
+    np.testing.assert_allclose(Jh[:, :, :P], Jr, atol=1e-4)
+    np.testing.assert_allclose(SDh[:, :P], SDr, atol=1e-3)
+    assert not Jh[:, :, P:].any() and not SDh[:, P:].any()  # the padding is zero
+
+
+@needs_cl
+def test_warp_error_kernel_matches_numpy_on_0_255_images(kern):
+    lv = trained().levels[0]
+    ld = fit.Fitter(lv, backend="opencl").data[0]
+    import cv2
+
+    rng = np.random.default_rng(1)
+    images = []
+    for i in range(3):  # full-range 0..255 textures with gradients up to ~40 grey levels per pixel
+        n = cv2.GaussianBlur(rng.uniform(0, 255, (130 + 7 * i, 150 + 11 * i)), (0, 0), 1.5)
+        images.append(np.float32(255) * ((n - n.min()) / np.ptp(n)).astype(np.float32))
+    images[2] = M.to_grey(held_out()[0][0]).astype(np.float32)  # a face image
+    images.append(rng.uniform(0, 255, (120, 140)).astype(np.float32))  # and white noise
+    F = 5
+    face_of = np.array([0, 2, 1, 3, 3])
+    c = np.zeros((F, ld.K))
+    base = (lv.s0 + [10.0, 8.0] - lv.s0).ravel() @ lv.basis
+    c[:] = base + rng.normal(0, 2.0, (F, ld.K))
+    c[3, 2] += 200.0  # far off the image: exercises the edge clamp
+    sizes = [im.size for im in images]
+    info = np.zeros((len(images), 4), np.int32)
+    info[:, 0] = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+    info[:, 1] = [im.shape[1] for im in images]
+    info[:, 2] = [im.shape[0] for im in images]
+    packed = kern.upload(np.concatenate([im.ravel() for im in images]))
+    err = kern.empty(4 * F * ld.PP)
+    dev = ld.device
+    pbuf, fbuf, ibuf = kern.upload(fit._f32(c)), kern.upload(fit._i32(face_of)), kern.upload(info)
+    kern.warp_error(packed, ibuf, fbuf, pbuf, dev.x0, dev.J, dev.A0, ld.P, ld.PP, ld.K, F, err)
+    got = kern.read(err, (F, ld.PP))
+    want = fit.warp_error_ref(images, face_of, c, ld.x0, ld.J, lv.A0)
+    # within 1e-3 grey levels on natural-looking images (gradients up to ~100 grey levels per
+    # pixel). White noise (255 per pixel) needs positions exact to 4e-6 px, at the edge of float32
+    # displacement sums of ~10 px: there it stays within 2e-3.
+    natural = face_of != 3
+    assert max(np.abs(np.diff(im, axis=a)).max() for im in images[:3] for a in (0, 1)) > 50
+    assert np.abs(got[natural, : ld.P] - want[natural]).max() < 1e-3
+    assert np.abs(got[~natural, : ld.P] - want[~natural]).max() < 2e-3
+    assert not got[:, ld.P :].any()
+
+
+@needs_cl
+def test_row_dots_kernel_gives_the_update_within_1e4_relative(kern):
+    lv = trained().levels[0]
+    ld = fit.Fitter(lv, backend="opencl").data[0]
+    rng = np.random.default_rng(2)
+    F = 7
+    e = fit._padded(rng.normal(0, 40, (F, ld.P)), ld.PP)
+    R = fit._padded(ld.R, ld.PP)
+    out = kern.read(kern.row_dots(kern.upload(R), kern.upload(e), ld.K, F, ld.PP), (F, ld.K))
+    want = fit.row_dots_ref(R.astype(np.float64), e.astype(np.float64))
+    for f in range(F):
+        assert np.linalg.norm(out[f] - want[f]) <= 1e-4 * np.linalg.norm(want[f])
+    # an odd shape: rows shorter than the work-group, one row pair
+    x = fit._padded(rng.normal(size=(1, 5)), 8)
+    y = fit._padded(rng.normal(size=(1, 5)), 8)
+    got = kern.read(kern.row_dots(kern.upload(x), kern.upload(y), 1, 1, 8), (1, 1))
+    assert got[0, 0] == pytest.approx(float(x[0] @ y[0]), rel=1e-5)
+
+
+@needs_cl
+def test_combine_rows_kernel(kern):
+    rng = np.random.default_rng(3)
+    K, NJ, PP = 5, 4, 128
+    X, Y, C = rng.normal(size=(K, PP)), rng.normal(size=(NJ, PP)), rng.normal(size=(K, NJ))
+    for a in (1.0, 0.0):
+        got = kern.read(kern.combine_rows(kern.upload(fit._f32(X)), kern.upload(fit._f32(Y)), C, a, K, PP), (K, PP))
+        np.testing.assert_allclose(got, fit.combine_rows_ref(X, Y, C, a), atol=1e-5)
+
+
+@needs_cl
+def test_whole_fit_matches_numpy_within_005_px(both):
+    model, fn, fc = both
+    imgs, truths = held_out()
+    rng = np.random.default_rng(4)
+    inits = [perturb(model, s, rng) for s in truths]
+    rn, rc = fn.fit_batch(imgs, inits), fc.fit_batch(imgs, inits)
+    for a, b, s in zip(rn, rc, truths):
+        assert np.abs(a.shape - b.shape).max() < 0.05
+        assert b.quality == pytest.approx(a.quality, abs=1e-3)
+        np.testing.assert_allclose(b.appearance, a.appearance, atol=1e-2 * max(1.0, np.abs(a.appearance).max()))
+        assert landmarks.normalised_error(b.shape, s) < 0.02
+    # one face at a time gives the batch's answer
+    single = fc.fit(imgs[0], inits[0])
+    assert np.abs(single.shape - rc[0].shape).max() < 1e-3
+
+
+# ---------------------------------------------------------------------------
+# devices, builds, fallback
+
+
+@needs_cl
+def test_device_by_name_and_bogus_names(monkeypatch):
+    plat, dev = opencl.list_devices()[0]
+    ctx, _ = opencl.get_context(dev.split()[0])
+    assert ctx.devices[0].name.strip() == dev
+    assert opencl.get_context(f"{plat[:4]}:{dev[:3]}")[0].devices[0].name.strip() == dev
+    assert opencl.get_context("0:0") is not None
+    with pytest.raises(OpenCLDeviceError, match="no OpenCL device matches 'no-such-gpu'.*available: 0:0"):
+        opencl.get_context("no-such-gpu")
+    monkeypatch.setenv(opencl.ENV_DEVICE, "bogus-device")
+    with pytest.raises(OpenCLDeviceError, match="PYENGINE_OPENCL"):
+        fit.Fitter(trained().levels[1], backend="auto")
+    # --device wins over the environment
+    assert fit.Fitter(trained().levels[1], backend="opencl", device=dev).backend == "opencl"
+
+
+@needs_cl
+def test_build_errors_carry_the_compiler_log():
+    ctx, _ = opencl.get_context()
+    bad = "__kernel void k(__global float *x) { x[0] = undeclared_thing + 1.0f; }"
+    with pytest.raises(KernelBuildError) as ei:
+        opencl.build_program(ctx, "broken.cl", source=bad)
+    assert "broken.cl" in str(ei.value) and "undeclared_thing" in str(ei.value)
+    # good programs are built once and cached
+    assert opencl.build_program(ctx, fit.KERNEL_FILE) is opencl.build_program(ctx, fit.KERNEL_FILE)
+
+
+def test_no_platform_falls_back_to_numpy_and_says_so_once(monkeypatch, capsys):
+    class NoPlatforms:
+        class Error(Exception):
+            pass
+
+        @staticmethod
+        def get_platforms():
+            return []
+
+    monkeypatch.setattr(opencl, "_cl", lambda: NoPlatforms)
+    monkeypatch.setattr(opencl, "_contexts", {})
+    monkeypatch.setattr(opencl, "_warned", False)
+    lv = trained().levels[1]
+    assert fit.Fitter(lv, backend="auto").backend == "numpy"
+    assert fit.Fitter(lv, backend="opencl", device="whatever").backend == "numpy"
+    assert opencl.list_devices() == []
+    err = capsys.readouterr().err
+    assert err.count("no OpenCL platform found") == 1 and "numpy backend" in err
+
+
+def test_cache_dirs(monkeypatch, tmp_path):
+    monkeypatch.setenv("PYENGINE_CACHE", str(tmp_path / "c"))
+    assert opencl.cache_dir() == str(tmp_path / "c")
+    monkeypatch.delenv("PYENGINE_CACHE")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "x"))
+    assert opencl.cache_dir() == str(tmp_path / "x" / "pyengine")
+    monkeypatch.setenv("POCL_CACHE_DIR", "placeholder")  # so teardown restores the original state
+    monkeypatch.delenv("POCL_CACHE_DIR")
+    opencl._set_pocl_cache()
+    import os
+
+    assert os.environ["POCL_CACHE_DIR"] == str(tmp_path / "x" / "pyengine" / "pocl")
+    assert os.path.isdir(os.environ["POCL_CACHE_DIR"])
