@@ -663,13 +663,15 @@ def train(
         "train_seconds": round(time.perf_counter() - t_start, 3),
     }
     prog.close()
+    from .detect import calibrate  # Haar box -> shape mapping (detect.py)
+
     return Model(
         name=name,
         levels=levels,
         components=comps,
         mean_shape=mean_aligned,
         settings=settings,
-        detector=None,
+        detector=calibrate(images, shapes_arr),
         training_shapes=aligned,
     )
 
