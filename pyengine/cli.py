@@ -103,6 +103,67 @@ def cmd_inspect(args):
     print(describe(m, as_json=args.json))
 
 
+# --------------------------------------------------------------------- sheet
+def _sheet_args(p):
+    p.add_argument("--source", required=True, help="model file of the person in the video")
+    p.add_argument("--video", required=True, help="video of the source person")
+    p.add_argument(
+        "--avatars",
+        required=True,
+        nargs="+",
+        metavar="SPEC",
+        help="avatar specs, e.g. ogre or face=ogre,mouth=goblin,nose=ogre,eyes=joker "
+        "(names are NAME.npz in --subjects, or model paths; 'source' is the source's own model)",
+    )
+    p.add_argument("-o", "--output", required=True, help="image to write (.png)")
+    p.add_argument("--subjects", default=None, help="directory of subject models (default: the source model's)")
+    p.add_argument(
+        "--landmarks",
+        default=None,
+        help="per-frame landmarks as JSON lines {frame, pts} (default: performance.jsonl beside the video)",
+    )
+    p.add_argument("--frames", type=int, default=5, help="source frames (columns), picked for variety (default 5)")
+    p.add_argument("--color", choices=("none", "pca", "mk"), default="pca", help="colour correction (default pca)")
+    p.add_argument(
+        "--reference",
+        default="skin",
+        help="colour reference: skin (the bare face's, default), a mean+covariance .json, or a sample image",
+    )
+    p.add_argument("--cell-height", type=int, default=200, help="height of each cell in pixels (default 200)")
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+
+
+@command("sheet", "contact sheet: source frames, then each avatar reshaped and cloned (paper Figs. 5-9)", _sheet_args)
+def cmd_sheet(args):
+    import os
+
+    from .colour import load_reference
+    from .errors import UsageError
+    from .model import load_model
+    from .sheet import make_sheet, read_landmarks_jsonl, write_sheet
+
+    source = load_model(args.source)
+    subjects = args.subjects if args.subjects is not None else os.path.dirname(os.path.abspath(args.source))
+    reference = None if args.reference == "skin" else load_reference(args.reference)
+    marks = read_landmarks_jsonl(args.landmarks) if args.landmarks else None
+    if not 16 <= args.cell_height <= 2000:
+        raise UsageError(f"--cell-height must be 16..2000, got {args.cell_height}")
+    img = make_sheet(
+        source,
+        args.video,
+        args.avatars,
+        subject_dir=subjects,
+        landmarks=marks,
+        n_frames=args.frames,
+        colour_method=args.color,
+        reference=reference,
+        cell_height=args.cell_height,
+    )
+    write_sheet(args.output, img)
+    if not args.quiet:
+        print(f"wrote {args.output} ({img.shape[1]}x{img.shape[0]})", file=sys.stderr)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="pyengine",

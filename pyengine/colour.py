@@ -18,7 +18,9 @@ Masks
 On the canonical template grid (``landmarks.canonical_template()``):
 ``W_c`` is the 7×7 Gaussian of the binary mask of all inner components,
 normalised to [0, 1] and kept inside the components' own coverage;
-``W_b = 1 − W_c``. Carried as the component layers' (premultiplied) alpha
+``W_b = 1 − W_c``; the ramp is where a component meets the bare face (not
+at the openings, nor at the silhouette, where the component fades with the
+face instead). Carried as the component layers' (premultiplied) alpha
 over an opaque bare face, source-over compositing *is* Eq. 17. The bare face
 layer's alpha is a feathered silhouette (:func:`silhouette_alpha`).
 """
@@ -71,6 +73,32 @@ def distribution(pixels: np.ndarray, weights: np.ndarray | None = None) -> Colou
     d = x - mu
     cov = (d * w[:, None]).T @ d
     return ColourDistribution(mean=mu, cov=0.5 * (cov + cov.T))
+
+
+def robust_distribution(
+    pixels: np.ndarray, weights: np.ndarray | None = None, cutoff: float = 6.25, iters: int = 4
+) -> ColourDistribution:
+    """The dominant colour mode of ``pixels``: mean and covariance re-estimated
+    (``iters`` times) over the pixels within Mahalanobis distance² ``cutoff``
+    (6.25 ≈ the 90 % quantile of χ²₃) of the previous estimate.
+
+    A component is mostly skin with a few strong features (brows, lashes,
+    nostrils, lip lines); plain statistics let those shift the mean and
+    inflate the spread, so Eq. 16 would tint the component's skin away from
+    the face's. Falls back to the plain estimate when too few pixels remain.
+    """
+    x = np.asarray(pixels, dtype=np.float64).reshape(-1, 3)
+    w = np.ones(len(x)) if weights is None else np.asarray(weights, dtype=np.float64).reshape(-1)
+    d = distribution(x, w)
+    for _ in range(iters):
+        cov = d.cov + np.eye(3) * max(1e-6, 1e-6 * np.trace(d.cov))
+        r = x - d.mean
+        m2 = np.einsum("ni,ij,nj->n", r, np.linalg.inv(cov), r)
+        keep = (m2 <= cutoff) & (w > 0)
+        if keep.sum() < max(10, 0.2 * np.count_nonzero(w > 0)):
+            break
+        d = distribution(x[keep], w[keep])
+    return d
 
 
 def load_reference_json(path) -> ColourDistribution:
@@ -185,6 +213,7 @@ def pca_matrix(
     floor: float = 0.25,
     rel: float = 1e-4,
     degenerate_tol: float = 0.15,
+    max_gain: float | None = 3.0,
 ) -> np.ndarray:
     """Eq. 16: ``T = T_Tj · T_Rj · T_S · T_Ri · T_Ti`` as a (3, 4) colour matrix.
 
@@ -197,7 +226,9 @@ def pca_matrix(
     covariance matches the reference only up to the block's eigenvalue gap);
     each reference eigenvector's sign is then fixed so that
     ``e_k(j) · e_k(i) > 0``; eigenvalues are guarded (``floor`` in 0..255
-    units², ``rel`` of the largest) so a flat component is not blown up.
+    units², ``rel`` of the largest) and the gain along each axis is kept
+    within ``[1/max_gain, max_gain]`` (None: unbounded), so a flat component
+    is not blown up into clipped, saturated colours.
     """
     lam_i, e_i = sorted_eig(src.cov)
     lam_j, e_j = sorted_eig(ref.cov)
@@ -209,7 +240,10 @@ def pca_matrix(
     signs[signs == 0] = 1.0
     e_j = e_j * signs
     li, lj = _guard(lam_i, floor, rel), _guard(lam_j, floor, rel)
-    a = e_j @ np.diag(np.sqrt(lj / li)) @ e_i.T
+    gain = np.sqrt(lj / li)
+    if max_gain is not None:
+        gain = np.clip(gain, 1.0 / max_gain, max_gain)
+    a = e_j @ np.diag(gain) @ e_i.T
     return _affine(a, src.mean, ref.mean)
 
 
@@ -220,15 +254,26 @@ def _sqrtm(cov: np.ndarray, floor: float, rel: float, inverse: bool = False) -> 
     return (e * s) @ e.T
 
 
-def mk_matrix(src: ColourDistribution, ref: ColourDistribution, floor: float = 0.25, rel: float = 1e-4) -> np.ndarray:
+def mk_matrix(
+    src: ColourDistribution,
+    ref: ColourDistribution,
+    floor: float = 0.25,
+    rel: float = 1e-4,
+    max_gain: float | None = 3.0,
+) -> np.ndarray:
     """The Monge–Kantorovich linear map (optimal transport between normals):
     ``T = Σ_i^−½ (Σ_i^½ Σ_j Σ_i^½)^½ Σ_i^−½``, ``x' = μ_j + T (x − μ_i)``.
-    Symmetric positive definite, so it has no axis or sign ambiguity."""
+    Symmetric positive definite, so it has no axis or sign ambiguity; its
+    eigenvalues (gains) are kept within ``[1/max_gain, max_gain]``."""
     si = _sqrtm(src.cov, floor, rel)
     si_inv = _sqrtm(src.cov, floor, rel, inverse=True)
     mid = _sqrtm(si @ ref.cov @ si, 0.0, 0.0)
     a = si_inv @ mid @ si_inv
-    return _affine(0.5 * (a + a.T), src.mean, ref.mean)
+    a = 0.5 * (a + a.T)
+    if max_gain is not None:
+        lam, e = np.linalg.eigh(a)
+        a = (e * np.clip(lam, 1.0 / max_gain, max_gain)) @ e.T
+    return _affine(a, src.mean, ref.mean)
 
 
 def _affine(a: np.ndarray, mu_i: np.ndarray, mu_j: np.ndarray) -> np.ndarray:
@@ -245,14 +290,16 @@ def identity_matrix() -> np.ndarray:
     return m
 
 
-def correction_matrix(src: ColourDistribution, ref: ColourDistribution, method: str = "pca") -> np.ndarray | None:
+def correction_matrix(
+    src: ColourDistribution, ref: ColourDistribution, method: str = "pca", max_gain: float | None = 3.0
+) -> np.ndarray | None:
     """The (3, 4) matrix for ``method`` (``none`` → None, ``pca`` = Eq. 16, ``mk``)."""
     if method == "none":
         return None
     if method == "pca":
-        return pca_matrix(src, ref)
+        return pca_matrix(src, ref, max_gain=max_gain)
     if method == "mk":
-        return mk_matrix(src, ref)
+        return mk_matrix(src, ref, max_gain=max_gain)
     raise ValueError(f"unknown colour method {method!r}; choose one of {', '.join(METHODS)}")
 
 
@@ -328,15 +375,17 @@ def template_masks(ksize: int = 7, feather: float = 6.0, skin_margin: int = 4) -
     inner = np.zeros(t.grid_shape, dtype=bool)
     for m in comps.values():
         inner |= m
-    # The openings belong to the "mask enclosing all facial components": the
-    # blend ramps only where a component meets the bare face, not at the
-    # openings (the missing-texture layer covers those).
-    w_c = np.where(holes, 0.0, blend_weights(inner | holes, ksize)).astype(np.float32)
+    face = coverage(t.triangles)
+    sil = silhouette_alpha(face, feather)
+    # The blend ramps only where a component meets the bare face: the
+    # openings (covered by the missing-texture layer) and the outside of the
+    # face (the brows lie on the silhouette) count as component for the blur,
+    # and there the component fades out with the silhouette, like the face.
+    w_c = blend_weights(inner | holes | ~face, ksize) * sil
+    w_c = np.where(holes | ~inner, 0.0, w_c).astype(np.float32)
     inner &= ~holes
     for c in comps:
         comps[c] = comps[c] & ~holes
-    face = coverage(t.triangles)
-    sil = silhouette_alpha(face, feather)
     k = 2 * skin_margin + 1
     near = cv2.dilate((inner | holes).astype(np.uint8), np.ones((k, k), np.uint8)) > 0
     skin = face & ~near & (sil >= 1.0)

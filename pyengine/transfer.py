@@ -435,7 +435,9 @@ class Avatar:
     """A (possibly hybrid) avatar driven by one source model.
 
     ``models`` maps each of the five components to the subject model it
-    comes from. Everything that does not depend on the frame — Eq. 9's α and
+    comes from. Layers, in drawing order: the forehead band (optional,
+    :func:`forehead_layer`), the bare face, the inner components, the
+    openings. Everything that does not depend on the frame — Eq. 9's α and
     the cross-subject inner products of Eq. 12/15 for every component, the
     neutral hybrid layout, the masks — is computed here once.
     """
@@ -449,6 +451,7 @@ class Avatar:
         reference: colour.ColourDistribution | None = None,
         label: str | None = None,
         blend: bool = True,
+        forehead: bool = True,
     ):
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
@@ -465,6 +468,7 @@ class Avatar:
         self.colour_method = colour_method
         self.reference = reference
         self.blend = blend
+        self.forehead = forehead
         self.label = label or spec_label({c: m.name for c, m in models.items()})
         self.pairs = {c: component_transfer(source.components[c], models[c].components[c]) for c in COMPONENT_NAMES}
         self.layout = hybrid_layout(self.models)
@@ -568,7 +572,7 @@ class Avatar:
         if method == "none":
             return out
         face_img = grid_image(tex["face"], "face")
-        skin = colour.distribution(face_img[g.masks.skin])
+        skin = colour.robust_distribution(face_img[g.masks.skin])
         ref = skin if self.reference is None else self.reference
         if self.reference is not None:
             out["face"] = colour.correction_matrix(skin, ref, method)
@@ -579,7 +583,7 @@ class Avatar:
                 out[c] = out["face"]
                 continue
             w = g.masks.w_c.reshape(-1)[g.rasters[c].pixel_index]
-            out[c] = colour.correction_matrix(colour.distribution(tex[c], weights=w), ref, method)
+            out[c] = colour.correction_matrix(colour.robust_distribution(tex[c], weights=w), ref, method)
         return out
 
     # --------------------------------------------------------------- layers
@@ -603,6 +607,8 @@ class Avatar:
                 )
             )
         layers.append(missing_texture_layer(frame_rgb, ft.image_points, dst, g.hole_triangles))
+        if self.forehead:
+            layers.insert(0, forehead_layer(frame_rgb, ft.image_points, dst))
         return layers
 
     def layers(self, frame_rgb: np.ndarray, image_points: np.ndarray, **kw) -> list[Layer]:
@@ -636,3 +642,53 @@ def missing_texture_layer(
     tex[..., :3] = crop
     tex[..., 3] = 255
     return Layer(texture=tex, src=(pts - lo).astype(np.float32), dst=target_points, triangles=triangles)
+
+
+def forehead_layer(
+    frame_rgb: np.ndarray, source_points: np.ndarray, target_points: np.ndarray, lift: float = 0.06, band: float = 0.1
+) -> Layer:
+    """A band of the source's own forehead skin drawn just above the avatar's
+    brow line, under the bare face, so the source's brows do not show above
+    an avatar whose brows sit lower (the 68-point face ends at the brows).
+
+    Its lower edge lies on the avatar's brows (points 17–26) and samples the
+    source's skin ``lift`` × the outer-eye-corner distance above the source's
+    brows; its upper edge, ``band`` further up, maps onto itself, so the band
+    joins the untouched forehead without an edge.
+    """
+    rgb = np.asarray(frame_rgb)[..., :3]
+    h, w = rgb.shape[:2]
+    src = np.asarray(source_points, dtype=np.float64)
+    dst = np.asarray(target_points, dtype=np.float64)
+    brows = list(range(17, 27))
+    eye_line = src[45] - src[36]
+    d = float(np.linalg.norm(eye_line))
+    e = eye_line / max(d, 1e-9)  # along the brows, towards the image right
+    up = np.array([e[1], -e[0]])  # perpendicular, pointing up the face
+    lo_src = src[brows] + lift * d * up
+    lo_dst = dst[brows]
+    # columns beyond both brow ends, mapped onto themselves, so the band ends without an edge
+    left = min(src[17] @ e, dst[17] @ e) - 0.08 * d
+    right = max(src[26] @ e, dst[26] @ e) + 0.08 * d
+    end_l = dst[17] + (left - dst[17] @ e) * e
+    end_r = dst[26] + (right - dst[26] @ e) * e
+    lo_src = np.vstack([end_l, lo_src, end_r])
+    lo_dst = np.vstack([end_l, lo_dst, end_r])
+    # the upper edge: above both the lifted source brows and the avatar's brows, mapped onto itself
+    reach = np.maximum((lo_src - lo_dst) @ up, 0.0)
+    top = lo_dst + (reach.max() * 0.5 + reach * 0.5 + band * d)[:, None] * up
+    verts_src = np.vstack([lo_src, top])
+    verts_dst = np.vstack([lo_dst, top])
+    n = len(lo_src)
+    tris = []
+    for k in range(n - 1):
+        tris += [(k, k + 1, n + k), (k + 1, n + k + 1, n + k)]
+    lo = np.clip(np.floor(verts_src.min(axis=0)) - 2, 0, [w - 1, h - 1]).astype(int)
+    hi = np.clip(np.ceil(verts_src.max(axis=0)) + 2, 0, [w - 1, h - 1]).astype(int)
+    crop = rgb[lo[1] : hi[1] + 1, lo[0] : hi[0] + 1]
+    tex = np.empty(crop.shape[:2] + (4,), dtype=np.uint8)
+    tex[..., :3] = crop
+    tex[..., 3] = 255
+    return Layer(
+        texture=tex, src=(verts_src - lo).astype(np.float32), dst=verts_dst.astype(np.float32), triangles=tris
+    )

@@ -97,10 +97,26 @@ def test_guarded_eigenvalues_keep_gain_finite():
     flat = colour.distribution(np.tile([[120.0, 60.0, 50.0]], (100, 1)) + np.r_[0, 1e-9, 0])
     ref = ColourDistribution(np.array([200.0, 150, 120]), np.diag([100.0, 64, 36]))
     for method in ("pca", "mk"):
-        m = colour.correction_matrix(flat, ref, method)
+        m = colour.correction_matrix(flat, ref, method, max_gain=None)
         assert np.all(np.isfinite(m))
-        assert np.abs(m[:, :3]).max() <= 20.0 + 1e-6  # sqrt(100 / 0.25)
+        assert np.linalg.svd(m[:, :3], compute_uv=False).max() == pytest.approx(20.0, rel=1e-3)  # sqrt(100 / 0.25)
         np.testing.assert_allclose(colour.apply(m, [[120.0, 60.0, 50.0]])[0], ref.mean, atol=1e-3)
+        m = colour.correction_matrix(flat, ref, method)  # default: gains within [1/3, 3]
+        assert np.linalg.svd(m[:, :3], compute_uv=False).max() <= 3.0 + 1e-5
+        np.testing.assert_allclose(colour.apply(m, [[120.0, 60.0, 50.0]])[0], ref.mean, atol=1e-3)
+
+
+def test_robust_distribution_ignores_a_minority_of_features():
+    """Skin with 15 % dark brow pixels: the robust estimate is the skin's."""
+    rng = np.random.default_rng(6)
+    skin = rng.normal([200, 160, 140], [5, 4, 4], size=(1700, 3))
+    brow = rng.normal([40, 30, 25], [6, 5, 5], size=(300, 3))
+    x = np.vstack([skin, brow])
+    plain = colour.distribution(x)
+    robust = colour.robust_distribution(x)
+    assert np.abs(plain.mean - skin.mean(0)).max() > 15
+    np.testing.assert_allclose(robust.mean, skin.mean(0), atol=1.0)
+    assert np.sqrt(np.diag(robust.cov)).max() < 6.0
 
 
 def test_none_method_and_unknown_method():

@@ -12,6 +12,7 @@ from pyengine.transfer import (
     Avatar,
     component_shape_params,
     component_transfer,
+    grid_image,
     load_avatar_models,
     parse_avatar_spec,
     resolve_subject,
@@ -219,7 +220,7 @@ def test_clone_and_reshape_textures(models, frames):
 
 def test_missing_textures_come_from_the_source_frame(models, frames):
     av = Avatar(models["alice"], dict.fromkeys(("right_eye", "left_eye", "nose", "mouth", "face"), models["joker"]))
-    f, pts = frames[2]
+    f, pts = max(frames, key=lambda fp: np.linalg.norm(fp[1][66] - fp[1][62]))  # the widest-open mouth
     f = f.copy()
     inner = np.round(pts[60:68]).astype(np.int32)
     cv2.fillPoly(f, [inner], (0, 0, 255))
@@ -289,17 +290,19 @@ def test_colour_matrices_go_to_the_foreign_components_only(hybrid, frames):
     f, pts = frames[0]
     ft = hybrid.analyse(f, pts, colour_method="pca")
     assert ft.colour_matrices["face"] is None and ft.colour_matrices["mouth"] is not None  # alice's mouth is foreign
-    layers = {lay.triangles.shape[0]: lay for lay in ft.layers}
-    assert any(lay.color is not None for lay in layers.values())
-    # after Eq. 16 the joker nose's colour distribution is the ogre skin's
+    assert sum(lay.color is not None for lay in ft.layers) == 4  # both eyes, nose, mouth
+    # after Eq. 16 the joker nose's (dominant) colour is the ogre skin's; its spread is the skin's
+    # except where the gain limit holds it back
     g = colour.template_masks()
-    from pyengine.transfer import grid_image
-
-    skin = colour.distribution(grid_image(ft.textures["face"], "face")[g.skin])
+    skin = colour.robust_distribution(grid_image(ft.textures["face"], "face")[g.skin])
     w = g.w_c.reshape(-1)[np.asarray(hybrid.models["nose"].components["nose"].pixel_index)]
-    nose = colour.distribution(colour.apply(ft.colour_matrices["nose"], ft.textures["nose"]), weights=w)
-    np.testing.assert_allclose(nose.mean, skin.mean, atol=1e-2)
-    np.testing.assert_allclose(nose.cov, skin.cov, atol=0.05 * np.abs(skin.cov).max())
+    before = colour.robust_distribution(ft.textures["nose"], weights=w)
+    after = colour.robust_distribution(colour.apply(ft.colour_matrices["nose"], ft.textures["nose"]), weights=w)
+    np.testing.assert_allclose(after.mean, skin.mean, atol=0.05)
+    assert np.linalg.norm(before.mean - skin.mean) > 30  # joker's white nose on the green ogre
+    unclamped = colour.pca_matrix(before, skin, max_gain=None)
+    if np.linalg.svd(unclamped[:, :3], compute_uv=False).max() <= 3.0:
+        np.testing.assert_allclose(after.cov, skin.cov, atol=0.02 * np.abs(skin.cov).max())
 
 
 def test_user_reference_colours_the_face_too(models, frames):
@@ -314,3 +317,41 @@ def test_user_reference_colours_the_face_too(models, frames):
     core = cv2.erode(m.astype(np.uint8), np.ones((15, 15), np.uint8)) > 0
     r, g, _ = out[core].astype(float).mean(axis=0)
     assert r > g + 60  # the green ogre turned red
+
+
+# ------------------------------------------------------------------- sheet
+
+
+@pytest.fixture(scope="module")
+def video(tmp_path_factory):
+    d = tmp_path_factory.mktemp("video")
+    synth.write_performance(d / "performance.mp4", d / "performance.jsonl", "alice", n_frames=8, audio=False)
+    return d / "performance.mp4"
+
+
+def test_sheet_command(subject_dir, video, tmp_path, capsys):
+    from pyengine.cli import main
+
+    out = tmp_path / "sheet.png"
+    rc = main([
+        "sheet", "--source", str(subject_dir / "alice.npz"), "--video", str(video),
+        "--avatars", "ogre", "face=ogre,eyes=joker,mouth=alice", "--frames", "3", "--cell-height", "64",
+        "-o", str(out), "--quiet",
+    ])
+    assert rc == 0
+    img = cv2.imread(str(out))
+    rows = 1 + 2 * 3  # source; per spec: reshape, clone, clone + colour
+    assert img.shape[0] == rows * 64 + (rows - 1) * 4
+    # the avatar rows differ from the source row (something was drawn), the clone differs from the reshape
+    cell = lambda r: img[r * 68 : r * 68 + 64, 214:].astype(float)  # noqa: E731
+    assert np.abs(cell(1) - cell(0)).mean() > 1 and np.abs(cell(2) - cell(1)).mean() > 3
+
+    rc = main(["sheet", "--source", str(subject_dir / "alice.npz"), "--video", str(video),
+               "--avatars", "face=shrek", "-o", str(out)])
+    assert rc == AvatarSpecError.exit_code
+    assert "unknown subject 'shrek'" in capsys.readouterr().err
+    bare = tmp_path / "bare.mp4"
+    bare.write_bytes(video.read_bytes())
+    rc = main(["sheet", "--source", str(subject_dir / "alice.npz"), "--video", str(bare),
+               "--avatars", "ogre", "-o", str(out)])
+    assert rc != 0 and "--landmarks" in capsys.readouterr().err
