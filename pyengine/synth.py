@@ -129,7 +129,9 @@ def _brow(cx: float, g: Geometry, e: Expression, right: bool) -> np.ndarray:
     xs = -g.brow_w + 2 * g.brow_w * t
     arch = g.brow_arch * np.sin(np.pi * (0.15 + 0.8 * t))
     up = 0.11 * e.brows
-    inner_up = 0.04 * e.brows  # the inner ends move more in a frown
+    # the inner ends move more in a frown; raising moves the brow as a whole
+    # (a larger inner lift flips the template's thin 19-23-24 triangle)
+    inner_up = 0.04 * min(e.brows, 0.0)
     ys = g.brow_y - arch - up - inner_up * (t if right else 1 - t)
     pts = np.stack([cx + xs, ys], axis=1)
     return pts
@@ -295,7 +297,7 @@ class Appearance:
     mottling: float = 0.05
     eye_shadow: tuple[float, float, float] | None = None
     eye_shadow_amount: float = 0.0
-    brow_thick: float = 0.06
+    brow_thick: float = 0.09
     iris_size: float = 0.46  # iris radius over eye half-width
     teeth: tuple[float, float, float] = (0.93, 0.9, 0.82)
     fangs: bool = False
@@ -326,7 +328,7 @@ SUBJECTS: dict[str, Subject] = {
             Appearance(
                 skin=(0.86, 0.68, 0.58), lip=(0.72, 0.32, 0.36), brow=(0.24, 0.15, 0.1), hair=(0.38, 0.22, 0.12),
                 iris=(0.3, 0.45, 0.22), shirt=(0.2, 0.35, 0.6), hair_style="long", freckles=0.6, blush=0.35,
-                brow_thick=0.05, stubble=0.0, wrinkles=0.1, tex_seed=11,
+                brow_thick=0.075, stubble=0.0, wrinkles=0.1, tex_seed=11,
             ),
         ),
         Subject(
@@ -339,7 +341,7 @@ SUBJECTS: dict[str, Subject] = {
             Appearance(
                 skin=(0.66, 0.47, 0.35), lip=(0.55, 0.3, 0.27), brow=(0.12, 0.08, 0.06), hair=(0.12, 0.09, 0.07),
                 iris=(0.3, 0.18, 0.1), shirt=(0.55, 0.56, 0.52), hair_style="short", blush=0.12,
-                stubble=0.7, brow_thick=0.07, wrinkles=0.3, tex_seed=23,
+                stubble=0.7, brow_thick=0.11, wrinkles=0.3, tex_seed=23,
             ),
         ),
         Subject(
@@ -352,7 +354,7 @@ SUBJECTS: dict[str, Subject] = {
             Appearance(
                 skin=(0.48, 0.6, 0.28), lip=(0.4, 0.38, 0.2), brow=(0.14, 0.16, 0.06), hair=(0.2, 0.22, 0.1),
                 iris=(0.55, 0.4, 0.1), shirt=(0.45, 0.32, 0.18), hair_style="bald", ears="round", blush=0.15,
-                blush_color=(0.6, 0.45, 0.25), warts=1.0, brow_thick=0.08, wrinkles=0.45, pores=0.028,
+                blush_color=(0.6, 0.45, 0.25), warts=1.0, brow_thick=0.12, wrinkles=0.45, pores=0.028,
                 mottling=0.09, teeth=(0.86, 0.82, 0.6), shine=0.3, tex_seed=37,
             ),
             kind="avatar",
@@ -366,9 +368,9 @@ SUBJECTS: dict[str, Subject] = {
             ),
             Appearance(
                 skin=(0.62, 0.6, 0.34), lip=(0.36, 0.22, 0.2), brow=(0.16, 0.12, 0.06), hair=(0.1, 0.1, 0.1),
-                iris=(0.85, 0.55, 0.05), shirt=(0.32, 0.14, 0.12), hair_style="spiky", ears="long", blush=0.2,
+                iris=(0.7, 0.42, 0.04), shirt=(0.32, 0.14, 0.12), hair_style="spiky", ears="long", blush=0.2,
                 blush_color=(0.7, 0.4, 0.3), warts=0.5, wrinkles=0.7, pores=0.026, mottling=0.08,
-                teeth=(0.85, 0.8, 0.55), fangs=True, brow_thick=0.055, iris_size=0.5, shine=0.28, tex_seed=41,
+                teeth=(0.85, 0.8, 0.55), fangs=True, brow_thick=0.08, iris_size=0.5, shine=0.28, tex_seed=41,
             ),
             kind="avatar",
         ),
@@ -381,7 +383,7 @@ SUBJECTS: dict[str, Subject] = {
             Appearance(
                 skin=(0.9, 0.89, 0.86), lip=(0.75, 0.08, 0.1), brow=(0.1, 0.1, 0.1), hair=(0.18, 0.5, 0.2),
                 iris=(0.25, 0.35, 0.2), shirt=(0.42, 0.18, 0.52), hair_style="slick", blush=0.1,
-                eye_shadow=(0.1, 0.1, 0.14), eye_shadow_amount=0.7, brow_thick=0.045, pores=0.014,
+                eye_shadow=(0.1, 0.1, 0.14), eye_shadow_amount=0.8, brow_thick=0.08, pores=0.014,
                 mottling=0.03, iris_size=0.5, shine=0.25, tex_seed=53,
             ),
             kind="avatar",
@@ -394,9 +396,9 @@ SUBJECTS: dict[str, Subject] = {
                 lower_lip=0.085,
             ),
             Appearance(
-                skin=(0.93, 0.8, 0.72), lip=(0.8, 0.42, 0.48), brow=(0.55, 0.45, 0.25), hair=(0.88, 0.78, 0.5),
+                skin=(0.93, 0.8, 0.72), lip=(0.8, 0.42, 0.48), brow=(0.24, 0.16, 0.08), hair=(0.88, 0.78, 0.5),
                 iris=(0.2, 0.45, 0.75), shirt=(0.2, 0.5, 0.3), hair_style="parted", ears="pointy", blush=0.3,
-                freckles=0.15, eye_shadow=(0.55, 0.4, 0.6), eye_shadow_amount=0.35, brow_thick=0.04,
+                freckles=0.15, eye_shadow=(0.42, 0.3, 0.48), eye_shadow_amount=0.45, brow_thick=0.08,
                 iris_size=0.55, wrinkles=0.0, pores=0.014, shine=0.2, tex_seed=67, lash=(0.12, 0.09, 0.06),
             ),
             kind="avatar",
@@ -455,6 +457,11 @@ def _lerp(img, color, alpha):
 
 def _gauss(x, y, cx, cy, sx, sy):
     return np.exp(-0.5 * (((x - cx) / sx) ** 2 + ((y - cy) / sy) ** 2)).astype(np.float32)
+
+
+def _pair(x, y, cx, cy, sx, sy):
+    """A symmetric pair of Gaussian bumps at (±cx, cy), smooth across x = 0."""
+    return _gauss(x, y, cx, cy, sx, sy) + _gauss(x, y, -cx, cy, sx, sy)
 
 
 def _smoothstep(e0, e1, x):
@@ -521,6 +528,7 @@ _CANVAS_V = (-2.5, 3.6)
 @dataclass(frozen=True)
 class _Assets:
     grid_albedo: np.ndarray  # (Ht, Wt, 3) template-grid albedo
+    grid_alpha: np.ndarray  # (Ht, Wt) coverage (feathered outline)
     grid_smile: np.ndarray  # (Ht, Wt) darkening with a smile (folds, cheeks)
     grid_frown: np.ndarray  # (Ht, Wt) darkening with a frown
     grid_normals: np.ndarray  # (Ht, Wt, 3)
@@ -593,14 +601,13 @@ def _sample_field(field: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray
 def _face_height(u, v):
     """Macro relief of the canonical face (neutral face units)."""
     z = np.sqrt(np.clip(1.0 - (u / 1.08) ** 2 - ((v + 0.18) / 1.55) ** 2, 0.0, 1.0)) ** 0.8 * 0.9
-    au = np.abs(u)
-    z -= 0.1 * _gauss(au, v, 0.42, -0.36, 0.2, 0.13)  # eye sockets
-    z += 0.05 * _gauss(au, v, 0.4, -0.6, 0.35, 0.07)  # brow ridge
+    z -= 0.1 * _pair(u, v, 0.42, -0.36, 0.2, 0.13)  # eye sockets
+    z += 0.05 * _pair(u, v, 0.4, -0.6, 0.35, 0.07)  # brow ridge
     ridge = _smoothstep(-0.42, 0.2, v) * (1.0 - _smoothstep(0.18, 0.3, v))
     z += 0.2 * ridge * np.exp(-0.5 * (u / (0.06 + 0.05 * _smoothstep(-0.4, 0.2, v))) ** 2)
     z += 0.1 * _gauss(u, v, 0.0, 0.15, 0.09, 0.08)  # nose tip
-    z += 0.05 * _gauss(au, v, 0.14, 0.21, 0.06, 0.06)  # alae
-    z += 0.06 * _gauss(au, v, 0.52, 0.02, 0.2, 0.17)  # cheekbones
+    z += 0.05 * _pair(u, v, 0.14, 0.21, 0.06, 0.06)  # alae
+    z += 0.06 * _pair(u, v, 0.52, 0.02, 0.2, 0.17)  # cheekbones
     z += 0.04 * _gauss(u, v, 0.0, 0.62, 0.33, 0.09)  # lips
     z -= 0.02 * _gauss(u, v, 0.0, 0.8, 0.2, 0.05)  # under the lip
     z += 0.05 * _gauss(u, v, 0.0, 1.0, 0.22, 0.12)  # chin
@@ -637,12 +644,16 @@ def _assets(s: Subject) -> _Assets:
     shine = np.full((ht, wt), ap.shine, np.float32)
     shp = (ht, wt)
     up = k  # grid px per face unit
+    # fades overlays out towards the mesh outline (the texture must meet the canvas there)
+    hull = cv2.convexHull(T.astype(np.float32)).reshape(-1, 2)
+    inside = (_poly_mask(shp, hull) > 0.5).astype(np.uint8)
+    edge = _smoothstep(0.0, 0.1 * up, cv2.distanceTransform(inside, cv2.DIST_L2, 5)).astype(np.float32)
 
     # darker, warmer periphery; rosy cheeks and nose tip
     alb *= (1.0 - 0.10 * _smoothstep(0.55, 1.05, np.hypot(U / 1.0, (V - 0.3) / 1.1)))[..., None]
     for sx in (-1, 1):
         cx = 0.55 * T[36 if sx < 0 else 45] + 0.45 * T[48 if sx < 0 else 54] + np.array([sx * 0.05 * up, 0.0])
-        alb = _lerp(alb, ap.blush_color, ap.blush * _gauss(X, Y, cx[0], cx[1], 0.17 * up, 0.13 * up))
+        alb = _lerp(alb, ap.blush_color, ap.blush * edge * _gauss(X, Y, cx[0], cx[1], 0.17 * up, 0.13 * up))
     alb = _lerp(alb, ap.blush_color, 0.5 * ap.blush * _gauss(X, Y, T[30, 0], T[30, 1], 0.07 * up, 0.06 * up))
 
     # stubble: dense fine dark dots around the mouth, chin and jaw
@@ -738,10 +749,12 @@ def _assets(s: Subject) -> _Assets:
         crease[1:3, 1] -= 0.055 * up
         crease[[0, 3], 1] -= 0.01 * up
         lid_region = _poly_mask(shp, np.concatenate([upper_lid, crease[::-1]]), blur=2.0)
+        # periorbital darkening (also what a Haar cascade keys on: eyes darker than cheeks)
+        alb *= (1 - 0.13 * _gauss(X, Y, c[0], c[1] - 0.02 * up, 1.35 * ew, 0.1 * up))[..., None]
         alb *= (1 - 0.08 * lid_region)[..., None]
         if ap.eye_shadow is not None:
             region = _gauss(X, Y, c[0], c[1] - 0.05 * up, ew * 1.25, eh * 1.9 + 0.04 * up)
-            alb = _lerp(alb, ap.eye_shadow, ap.eye_shadow_amount * region)
+            alb = _lerp(alb, ap.eye_shadow, ap.eye_shadow_amount * region * edge)
         alb *= (1 - 0.3 * _line_mask(shp, crease, 2, 1.3))[..., None]
         lash = upper_lid.copy()
         lash[:, 1] -= 1.2
@@ -762,7 +775,7 @@ def _assets(s: Subject) -> _Assets:
         thick = ap.brow_thick * up * (1.0 - 0.55 * dense**1.5)
         band = np.concatenate([np.stack([bx, by + 0.1 * thick], 1), np.stack([bx, by + thick], 1)[::-1]])
         base_m = _poly_mask(shp, band, blur=1.5)
-        alb = _lerp(alb, ap.brow, 0.45 * base_m)
+        alb = _lerp(alb, ap.brow, 0.6 * base_m)
         strokes = np.zeros(shp, np.uint8)
         n = int(260 * ap.brow_thick / 0.06)
         tt = rng.uniform(0, 1, n)
@@ -782,6 +795,16 @@ def _assets(s: Subject) -> _Assets:
         height += 0.004 * base_m
 
     grid_normals = _normals(height, up)
+    # coverage: feathered along the mesh outline except the brows' top edges (the
+    # brow hair sits right below its landmarks and must stay opaque)
+    hull_idx = cv2.convexHull(T.astype(np.float32), returnPoints=False).ravel()
+    soft = np.zeros(shp, np.uint8)
+    for a, b in zip(hull_idx, np.roll(hull_idx, -1)):
+        if (17 <= a <= 21 and 17 <= b <= 21) or (22 <= a <= 26 and 22 <= b <= 26):
+            continue
+        cv2.line(soft, tuple(_fix(T[a])[0, 0]), tuple(_fix(T[b])[0, 0]), 255, 1, cv2.LINE_8, 4)
+    dist = cv2.distanceTransform((soft == 0).astype(np.uint8), cv2.DIST_L2, 5)
+    grid_alpha = _smoothstep(0.0, 0.05 * up, dist) * _poly_mask(shp, hull)
 
     # ---------------------------------------------------------------- canvas (face units)
     hc = int((_CANVAS_V[1] - _CANVAS_V[0]) * _CANVAS_PX)
@@ -819,14 +842,17 @@ def _assets(s: Subject) -> _Assets:
 
     # shoulders and shirt
     au = np.abs(cu)
-    shoulder = chin + 0.42 + 0.5 * (np.clip(au - 0.45, 0, None) / 2.2) ** 1.3
-    collar = chin + 0.55 + 0.25 * (cu / (0.62 * g.width)) ** 2
+    # shoulder line: from the neck down to the deltoids, then the arms
+    shoulder = chin + 0.34 + 0.3 * _smoothstep(0.45, 1.7, au) + 0.9 * _smoothstep(1.55, 2.35, au) ** 2
+    collar = chin + 0.5 + 0.25 * (cu / (0.62 * g.width)) ** 2
     shirt_a = _smoothstep(0, 3 / cp, cv_ - shoulder) * _smoothstep(0, 3 / cp, cv_ - np.minimum(collar, shoulder + 0.6))
-    shirt_a *= _smoothstep(0, 3 / cp, 2.9 - au)
+    shirt_a *= _smoothstep(0, 3 / cp, 2.3 + 0.12 * np.clip(cv_ - chin - 1.0, 0, None) - au)
     fabric = _fbm(cshape, rng, ((40, 1.0), (8, 0.3), (2, 0.15)))
     folds = np.sin(cu * 9 + 2 * _fbm(cshape, rng, ((60, 1.0),))) * _smoothstep(0.2, 1.2, cv_ - shoulder)
     shirt = np.asarray(ap.shirt, np.float32) * (1 + 0.06 * fabric + 0.08 * folds)[..., None]
-    shirt_h = np.sqrt(np.clip(1 - (cu / 3.0) ** 2, 0, 1)) * 0.6 + 0.25 * _smoothstep(0, 0.5, cv_ - shoulder)
+    # a darker collar band
+    shirt *= (1 - 0.25 * (1 - _smoothstep(0.0, 0.06, cv_ - collar)) * (au < 0.8 * g.width))[..., None]
+    shirt_h = np.sqrt(np.clip(1 - (cu / 2.4) ** 2, 0, 1)) * 0.8 + 0.2 * _smoothstep(0, 0.4, cv_ - shoulder)
 
     # hair behind the head
     hair = np.asarray(ap.hair, np.float32)
@@ -860,7 +886,7 @@ def _assets(s: Subject) -> _Assets:
         put(hair_col, cv2.GaussianBlur(back.astype(np.float32), (0, 0), 1.5), None, 0.5)
 
     # neck (drawn first so the collar sits over it)
-    nw = 0.52 * g.width
+    nw = 0.56 * g.width
     neck_a = _smoothstep(0, 2.5 / cp, nw - au) * _smoothstep(0, 0.05, cv_ - (g.jaw_top_y + 0.3))
     neck_a *= _smoothstep(0, 0.1, 3.0 - cv_)
     jaw_here = _jaw_v(np.clip(cu, -g.width, g.width), g)
@@ -897,7 +923,7 @@ def _assets(s: Subject) -> _Assets:
     head_m = _poly_mask(cshape, to_c(_head_outline(g)), blur=0.8)
     hu, hv = cu / g.width, cv_
     z = _face_height(hu, hv)
-    z += 0.04 * _gauss(np.abs(hu), hv, 0.45, head_top + 0.45, 0.3, 0.3)  # frontal bossing
+    z += 0.04 * _pair(hu, hv, 0.45, head_top + 0.45, 0.3, 0.3)  # frontal bossing
     z += skin_field[..., 3]
     head_col = skin_field[..., :3] * (1.0 - 0.1 * _smoothstep(0.55, 1.05, np.hypot(hu, (hv - 0.3) / 1.1)))[..., None]
     put(head_col, head_m, _normals(z, cp), ap.shine)
@@ -921,10 +947,10 @@ def _assets(s: Subject) -> _Assets:
         )
         f_a = np.maximum(f_a, lock.astype(np.float32))
     elif ap.hair_style == "parted":
-        fringe = -1.0 - 0.3 * np.exp(-0.5 * (cu / 0.12) ** 2) + 0.04 * np.sin(cu * 16) + 3.5 * side
+        fringe = -1.0 - 0.12 * np.exp(-0.5 * (cu / 0.22) ** 2) + 0.02 * np.sin(cu * 11) + 3.5 * side
         f_a = (in_cap & (cv_ < fringe)).astype(np.float32)
     elif ap.hair_style == "short":
-        fringe = -1.12 + 0.04 * np.sin(cu * 22) + 0.02 * cu + 4.0 * side
+        fringe = -1.12 + 0.02 * np.sin(cu * 13) + 0.02 * cu + 4.0 * side
         f_a = (in_cap & (cv_ < fringe) & (cv_ < -0.3)).astype(np.float32)
     elif ap.hair_style == "spiky":
         fringe = -1.2 + 0.14 * np.abs(np.sin(cu * 9)) + 2.0 * side
@@ -943,6 +969,7 @@ def _assets(s: Subject) -> _Assets:
     skin_tris = _skin_triangles()
     return _Assets(
         grid_albedo=np.clip(alb, 0, 1).astype(np.float32),
+        grid_alpha=grid_alpha.astype(np.float32),
         grid_smile=grid_smile.astype(np.float32),
         grid_frown=grid_frown.astype(np.float32),
         grid_normals=grid_normals,
@@ -1087,11 +1114,11 @@ def _draw_mouth(img, P, ap: Appearance, bright: float, s_px: float):
     col *= (1 - 0.7 * depth * np.clip(opening / (0.15 * u), 0, 1))[..., None]
     sn = np.clip(S / max(a, 1e-6), -1, 1)
     # tongue
-    tongue_c = bot - 0.28 * opening
-    tg = (((S / (0.62 * a)) ** 2 + ((Tt - tongue_c) / np.maximum(0.34 * opening, 0.5)) ** 2) < 1) & (Tt > mid)
+    tongue_c = bot - 0.2 * opening
+    tg = (((S / (0.5 * a)) ** 2 + ((Tt - tongue_c) / np.maximum(0.28 * opening, 0.5)) ** 2) < 1) & (Tt > mid)
     groove = 1 - 0.25 * np.exp(-0.5 * (S / (0.05 * a + 0.5)) ** 2)
     tshade = (0.8 + 0.2 * (1 - np.abs(sn))) * groove * (0.6 + 0.4 * _smoothstep(tongue_c - 0.3 * opening, tongue_c, Tt))
-    tcol = np.array([0.72, 0.3, 0.32], np.float32) * tshade[..., None]
+    tcol = np.array([0.62, 0.24, 0.27], np.float32) * tshade[..., None]
     col = _lerp(col, tcol, cv2.GaussianBlur(tg.astype(np.float32), (0, 0), 0.8) * np.clip(opening / (0.08 * u), 0, 1))
     # teeth: upper row under the upper lip, lower row above the lower lip
     widths = np.array([0.06, 0.05, 0.045, 0.045, 0.04, 0.04, 0.04]) * u
@@ -1178,9 +1205,11 @@ def _noise_bank(size: tuple[int, int]) -> np.ndarray:
 
 
 def _shaded_grid(A: _Assets, expr: Expression, light: Light, angle: float):
-    diff, spec = _shade(A.grid_normals, light, angle, A.grid_shine)
+    # lit in the face frame like the canvas (the light turns with the head), so the two match at the seam
+    diff, spec = _shade(A.grid_normals, light, 0.0, A.grid_shine)
     dark = 1.0 - expr.smile * A.grid_smile - max(-expr.brows, 0.0) * A.grid_frown
-    return (A.grid_albedo * (dark * diff)[..., None] + spec[..., None]) * np.asarray(light.color, np.float32)
+    rgb = (A.grid_albedo * (dark * diff)[..., None] + spec[..., None]) * np.asarray(light.color, np.float32)
+    return np.concatenate([rgb, A.grid_alpha[..., None]], axis=-1)
 
 
 def render(
@@ -1228,16 +1257,9 @@ def render(
     r = rasterize(pts, A.skin_tris, size)
     if r.n_pixels:
         vals = bilinear(tex, r.positions(t.points, A.skin_tris)).astype(np.float32)
-        hull = cv2.convexHull(pts.astype(np.float32)).reshape(-1, 2)
-        box = _patch(size, hull, pad=6)
-        x0, y0, x1, y1 = box
-        fm = _poly_mask((y1 - y0, x1 - x0), hull - [x0, y0])
-        fm = np.clip(2 * cv2.GaussianBlur(fm, (0, 0), 0.012 * s_px + 0.3) - 1, 0, 1)
-        feather = np.zeros(size, np.float32)
-        feather[y0:y1, x0:x1] = fm
         flat = img.reshape(-1, 3)
-        a = feather.reshape(-1)[r.pixel_index][:, None]
-        flat[r.pixel_index] = flat[r.pixel_index] * (1 - a) + vals * a
+        a = vals[:, 3:4]
+        flat[r.pixel_index] = flat[r.pixel_index] * (1 - a) + vals[:, :3] * a
 
     # the holes: eyeballs and the inner mouth
     bright = light.ambient + light.diffuse * max(light.unit()[2], 0.0) * 0.9
@@ -1348,7 +1370,7 @@ def performance_script(n_frames: int = 150, seed: int = 0, fps: float = 30.0) ->
     rng = np.random.default_rng([seed, 7])
     n = int(n_frames)
     t = np.arange(n) / fps
-    act_len = 0.75
+    act_len = 0.6
     keys = ("mouth_open", "smile", "brows", "eyes_closed", "pucker", "talk")
     order = list(range(len(_ACTS)))
     seq = []
