@@ -93,7 +93,7 @@ def robust_distribution(
     for _ in range(iters):
         cov = d.cov + np.eye(3) * max(1e-6, 1e-6 * np.trace(d.cov))
         r = x - d.mean
-        m2 = np.einsum("ni,ij,nj->n", r, np.linalg.inv(cov), r)
+        m2 = ((r @ np.linalg.inv(cov)) * r).sum(axis=1)
         keep = (m2 <= cutoff) & (w > 0)
         if keep.sum() < max(10, 0.2 * np.count_nonzero(w > 0)):
             break

@@ -4,8 +4,9 @@ The first row shows source frames picked for their variety of expression;
 then, per avatar spec, one row per way of drawing it: *reshape* (the
 source's own texture on the avatar's shapes), *clone* without colour
 correction and *clone* with it (Eq. 16; plus *reshape* with it when a user
-colour reference is given, since with the default skin reference reshaping
-has nothing to correct). Each cell is the same crop around the source's
+colour reference is given. With the default skin reference, reshaping and
+a single-subject avatar have nothing to correct, so those rows are left
+out rather than repeated). Each cell is the same crop around the source's
 face, so the rows line up.
 """
 
@@ -36,7 +37,8 @@ class SheetError(PyengineError):
 
 def read_landmarks_jsonl(path) -> dict[int, np.ndarray]:
     """``{frame: (68, 2)}`` from JSON lines ``{"frame": i, "pts": [[x, y], ...]}``
-    (the ``performance.jsonl`` the demo data writes, 0-based pixels)."""
+    (0-based pixels: the ``performance.jsonl`` ground truth the demo data
+    writes, or ``pyengine track`` output, whose untracked frames are skipped)."""
     out: dict[int, np.ndarray] = {}
     try:
         f = open(path, encoding="utf-8")
@@ -48,9 +50,11 @@ def read_landmarks_jsonl(path) -> dict[int, np.ndarray]:
                 continue
             try:
                 rec = json.loads(line)
+                if rec.get("pts") is None:  # ``pyengine track`` writes null on a frame it lost
+                    continue
                 pts = np.asarray(rec["pts"], dtype=np.float64)
                 idx = int(rec["frame"])
-            except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
+            except (json.JSONDecodeError, KeyError, TypeError, ValueError, AttributeError) as e:
                 raise SheetError(f"line {n}: not a landmarks record ({e})", path) from None
             if pts.shape != (68, 2) or not np.all(np.isfinite(pts)):
                 raise SheetError(f"line {n}: expected 68 finite [x, y] points", path)
@@ -209,7 +213,10 @@ def make_sheet(
 
     rows: list[tuple[str, list[np.ndarray]]] = [("source", [frames[i] for i in idx])]
     for av in avatars:
+        single = len({id(m) for m in av.models.values()}) == 1
         for mode, method in variants:
+            if single and method != "none" and reference is None:
+                continue  # one subject and the skin reference: nothing to correct, the row would repeat
             cells = [render_avatar(av, frames[i], pts[i], mode=mode, colour_method=method) for i in idx]
             what = mode if method == "none" else f"{mode} + colour ({method})"
             rows.append((f"{av.label}\n{what}", cells))

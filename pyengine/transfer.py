@@ -572,7 +572,7 @@ class Avatar:
         if method == "none":
             return out
         face_img = grid_image(tex["face"], "face")
-        skin = colour.robust_distribution(face_img[g.masks.skin])
+        skin = colour.robust_distribution(face_img[g.masks.skin][::3])  # every 3rd skin pixel is plenty
         ref = skin if self.reference is None else self.reference
         if self.reference is not None:
             out["face"] = colour.correction_matrix(skin, ref, method)
