@@ -164,6 +164,124 @@ def cmd_sheet(args):
         print(f"wrote {args.output} ({img.shape[1]}x{img.shape[0]})", file=sys.stderr)
 
 
+# ----------------------------------------------------------------------- fit
+def _backend_args(p):
+    p.add_argument(
+        "--backend", choices=["auto", "opencl", "numpy"], default="auto",
+        help="fitting backend (default auto: OpenCL when a platform exists, else numpy)",
+    )  # fmt: skip
+    p.add_argument("--device", default=None, help="OpenCL platform/device by name (default: $PYENGINE_OPENCL)")
+
+
+def _fit_args(p):
+    p.add_argument("model", help="model file")
+    p.add_argument("images", nargs="+", metavar="IMAGE", help="images to fit (png/jpg/ppm)")
+    p.add_argument("--init", nargs="+", metavar="PTS", help="starting shapes (.pts/.ljson), one per image")
+    p.add_argument("-o", "--outdir", required=True, help="directory for the fitted OUTDIR/<image stem>.pts")
+    p.add_argument("--json", action="store_true", help="print one JSON object per image")
+    p.add_argument("--max-iters", type=int, default=30, help="iterations per pyramid level (default 30)")
+    _backend_args(p)
+
+
+@command("fit", "fit a model to images (from detection or --init shapes), write .pts", _fit_args)
+def cmd_fit(args):
+    import json
+    import os
+    import time
+
+    from .detect import detect, initial_shape
+    from .errors import NoFaceError, UsageError
+    from .fit import Fitter
+    from .landmarks import read_landmarks, write_pts
+    from .model import load_model, read_image
+
+    if args.init and len(args.init) != len(args.images):
+        raise UsageError(f"--init gives {len(args.init)} shapes for {len(args.images)} images (one per image)")
+    stems = [os.path.splitext(os.path.basename(p))[0] for p in args.images]
+    dup = sorted({s for s in stems if stems.count(s) > 1})
+    if dup:
+        raise UsageError(f"two images share the stem {dup[0]!r}: their .pts would overwrite each other")
+    model = load_model(args.model)
+    inits = [read_landmarks(p) for p in args.init] if args.init else None
+    os.makedirs(args.outdir, exist_ok=True)
+    fitter = Fitter(model, backend=args.backend, device=args.device, max_iters=args.max_iters)
+    missed = []
+    for i, (path, stem) in enumerate(zip(args.images, stems)):
+        image = read_image(path)
+        t0 = time.perf_counter()
+        if inits is not None:
+            start = inits[i]
+        else:
+            boxes = detect(image)
+            if len(boxes) == 0:
+                missed.append(path)
+                if args.json:
+                    print(json.dumps({"image": path, "error": "no face detected"}), flush=True)
+                continue
+            start = initial_shape(model, boxes[0])
+        t1 = time.perf_counter()
+        r = fitter.fit(image, start)
+        ms = 1000 * (time.perf_counter() - t1)
+        write_pts(os.path.join(args.outdir, stem + ".pts"), r.shape)
+        if args.json:
+            rec = {
+                "image": path, "ms": round(ms, 3), "iterations": r.iterations, "quality": round(r.quality, 5),
+                "converged": r.converged, "detect_ms": None if inits is not None else round(1000 * (t1 - t0), 3),
+                "backend": fitter.backend,
+            }  # fmt: skip
+            print(json.dumps(rec), flush=True)
+    if missed:
+        raise NoFaceError(f"no face detected in {len(missed)} of {len(args.images)} images (first: {missed[0]})")
+
+
+# --------------------------------------------------------------------- track
+def _track_args(p):
+    p.add_argument("model", help="model file")
+    p.add_argument("video", help="video file (or - for stdin)")
+    p.add_argument("-o", "--output", required=True, help="landmarks to write, one JSON line per frame (.jsonl)")
+    p.add_argument("--smooth", type=float, default=0.0, help="temporal smoothing of the shape, 0..0.95 (default 0)")
+    p.add_argument("--max-quality", type=float, default=None, help="fits with a larger residual fail (default 0.6)")
+    p.add_argument("--max-frames", type=int, default=None, help="stop after this many frames")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    _backend_args(p)
+
+
+@command("track", "track the face through a video, write landmarks per frame as JSON lines", _track_args)
+def cmd_track(args):
+    from .errors import UsageError
+    from .model import load_model
+    from .track import DEFAULT_MAX_QUALITY, track_video
+
+    if not 0.0 <= args.smooth <= 0.95:
+        raise UsageError(f"--smooth must be in [0, 0.95], got {args.smooth}")
+    model = load_model(args.model)
+    mq = DEFAULT_MAX_QUALITY if args.max_quality is None else args.max_quality
+    summary = track_video(
+        model, args.video, args.output, backend=args.backend, device=args.device, smoothing=args.smooth,
+        max_quality=mq, quiet=args.quiet, max_frames=args.max_frames,
+    )  # fmt: skip
+    if not args.quiet:
+        print(
+            f"wrote {args.output}: {summary['tracked']}/{summary['frames']} frames tracked, "
+            f"{summary['fps']} fps ({summary['backend']})",
+            file=sys.stderr,
+        )
+
+
+# --------------------------------------------------------------------- bench
+def _bench_args(p):
+    from .bench import configure_parser
+
+    configure_parser(p)
+
+
+@command("bench", "benchmarks (bench fit: AAM fitting speed, accuracy, robustness, tracking)", _bench_args)
+def cmd_bench(args):
+    from .bench import run
+
+    return run(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="pyengine",

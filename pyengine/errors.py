@@ -126,3 +126,9 @@ class KernelBuildError(PyengineError):
     """An OpenCL kernel failed to build; the message carries the compiler log."""
 
     exit_code = 18
+
+
+class NoFaceError(PyengineError):
+    """The face detector found no face where one was needed (``pyengine fit`` without ``--init``)."""
+
+    exit_code = 19

@@ -1,0 +1,259 @@
+"""Face tracking with a person-specific AAM (paper §3.2, DESIGN §4).
+
+The first frame (and any frame after a lost one) starts from the Haar
+cascade's detection mapped to a starting shape (:mod:`pyengine.detect`);
+every later frame starts from the previous frame's fit. A fit **fails** when
+
+* the parameters diverged, or the shape left the image,
+* its quality score (the normalised residual, :mod:`pyengine.fit`) is above
+  ``max_quality``,
+* a similarity-free shape parameter lies beyond ``±max_sigma`` standard
+  deviations of the training set, or
+* a triangle of the mesh folded over.
+
+On a failure the tracker detects the face again and refits; if that fails
+too, the frame is skipped (``tracked: false``) and the next frame starts
+from a detection. Optional smoothing (``smoothing`` in [0, 1)) is an
+exponential moving average of the fine-level shape parameters in image
+coordinates; the tracker itself continues from the unsmoothed fit, so the
+smoothing adds no drift.
+
+:func:`track_video` is the ``pyengine track`` command's loop: PyAV decodes
+the video, one JSON line per frame is written::
+
+    {"frame": i, "tracked": true, "pts": [[x, y], ...], "quality": q}
+
+(0-based pixel coordinates; ``pts`` and ``quality`` are ``null`` on a frame
+where no face was tracked).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import detect
+from .fit import FitResult, get_fitter
+from .landmarks import folded_triangles
+
+DEFAULT_MAX_QUALITY = 0.6
+DEFAULT_MAX_SIGMA = 3.0
+
+
+@dataclass
+class TrackResult:
+    """The outcome of one frame."""
+
+    tracked: bool
+    shape: np.ndarray | None  # (68, 2) image pixels (smoothed when smoothing is on)
+    quality: float | None
+    source: str  # "track" (from the previous frame), "detect" (after a (re)detection), "none"
+    reason: str = ""  # why the last attempt failed (empty when tracked)
+    fit: FitResult | None = None
+
+
+class Tracker:
+    """Frame-to-frame AAM tracking of one face."""
+
+    def __init__(
+        self,
+        model,
+        backend: str = "auto",
+        device: str | None = None,
+        max_quality: float = DEFAULT_MAX_QUALITY,
+        max_sigma: float = DEFAULT_MAX_SIGMA,
+        smoothing: float = 0.0,
+        **fit_options,
+    ):
+        if not 0.0 <= smoothing < 1.0:
+            raise ValueError(f"smoothing must be in [0, 1), got {smoothing!r}")
+        self.model = model
+        self.fitter = get_fitter(model, backend, device, **fit_options)
+        self.max_quality = float(max_quality)
+        self.max_sigma = float(max_sigma)
+        self.smoothing = float(smoothing)
+        self.reset()
+
+    @property
+    def backend(self) -> str:
+        return self.fitter.backend
+
+    def reset(self) -> None:
+        self.previous: np.ndarray | None = None
+        self._smooth_c: np.ndarray | None = None
+        self.frames = 0
+        self.detections = 0
+
+    def failure(self, r: FitResult, image_shape) -> str:
+        """Why ``r`` is a failed fit ("" when it is good)."""
+        if r.diverged or not np.all(np.isfinite(r.shape)):
+            return "diverged"
+        h, w = image_shape[:2]
+        c = r.shape.mean(axis=0)
+        if not (0 <= c[0] < w and 0 <= c[1] < h):
+            return "left the image"
+        if r.quality > self.max_quality:
+            return f"quality {r.quality:.3f} > {self.max_quality:g}"
+        if r.shape_sigmas is not None and r.shape_sigmas.size and np.abs(r.shape_sigmas).max() > self.max_sigma:
+            k = int(np.argmax(np.abs(r.shape_sigmas)))
+            return f"shape mode {k} at {r.shape_sigmas[k]:+.1f} sd"
+        if folded_triangles(r.shape).any():
+            return "folded mesh"
+        return ""
+
+    def _detect_start(self, image) -> np.ndarray | None:
+        self.detections += 1
+        boxes = detect.detect(image)
+        if len(boxes) == 0:
+            return None
+        return detect.initial_shape(self.model, boxes[0])
+
+    def _smooth(self, shape: np.ndarray, source: str) -> np.ndarray:
+        if self.smoothing <= 0.0:
+            return shape
+        from .model import from_level, to_level
+
+        scale = self.fitter.levels[0].image_scale
+        c = self.fitter.project(0, to_level(shape, scale))  # fine-level parameters, whole-image coordinates
+        if self._smooth_c is None or source != "track":
+            self._smooth_c = c
+        else:
+            self._smooth_c = self.smoothing * self._smooth_c + (1.0 - self.smoothing) * c
+        return from_level(self.fitter.shape_of(0, self._smooth_c), scale)
+
+    def step(self, image: np.ndarray) -> TrackResult:
+        """Track the face in the next frame ``image`` (RGB or grey)."""
+        self.frames += 1
+        reason = "no face detected"
+        last: FitResult | None = None
+        attempts = [("track", self.previous)] if self.previous is not None else []
+        attempts.append(("detect", None))
+        for source, start in attempts:
+            if start is None:
+                start = self._detect_start(image)
+                if start is None:
+                    break
+            r = self.fitter.fit(image, start)
+            last = r
+            why = self.failure(r, np.shape(image))
+            if not why:
+                self.previous = r.shape
+                return TrackResult(True, self._smooth(r.shape, source), r.quality, source, "", r)
+            reason = why
+        self.previous = None
+        self._smooth_c = None
+        q = None if last is None or not np.isfinite(last.quality) else float(last.quality)
+        return TrackResult(False, None, q, "none", reason, last)
+
+
+# --------------------------------------------------------------------------
+# the `pyengine track` loop
+
+
+class Progress:
+    """``frames, fps, ETA`` on stderr, redrawn at most ~10 times a second."""
+
+    def __init__(self, total: int, enabled: bool = True, label: str = "track"):
+        self.total = int(total or 0)
+        self.enabled = enabled
+        self.label = label
+        self.t0 = time.perf_counter()
+        self._last = 0.0
+        self.n = 0
+
+    def update(self, n: int = 1, note: str = "") -> None:
+        self.n += n
+        now = time.perf_counter()
+        if self.enabled and (now - self._last > 0.1 or self.n == self.total):
+            self._last = now
+            el = now - self.t0
+            fps = self.n / el if el > 0 else 0.0
+            if self.total:
+                eta = (self.total - self.n) / fps if fps > 0 else 0.0
+                pct = 100.0 * self.n / self.total
+                msg = f"{self.label}: {self.n}/{self.total} frames ({pct:3.0f}%) {fps:5.1f} fps ETA {eta:4.0f}s {note}"
+            else:
+                msg = f"{self.label}: {self.n} frames {fps:5.1f} fps {note}"
+            sys.stderr.write("\r" + msg.ljust(78))
+            sys.stderr.flush()
+
+    def close(self) -> None:
+        if self.enabled:
+            sys.stderr.write("\n")
+            sys.stderr.flush()
+
+
+def track_frames(tracker: Tracker, frames):
+    """Yield ``(i, TrackResult)`` for an iterable of RGB frames."""
+    for i, img in enumerate(frames):
+        yield i, tracker.step(img)
+
+
+def record(i: int, r: TrackResult) -> dict:
+    """The JSON line of frame ``i``."""
+    return {
+        "frame": i,
+        "tracked": bool(r.tracked),
+        "pts": None if r.shape is None else np.round(r.shape, 3).tolist(),
+        "quality": None if r.quality is None else round(float(r.quality), 5),
+    }
+
+
+def track_video(
+    model,
+    video,
+    output,
+    backend: str = "auto",
+    device: str | None = None,
+    smoothing: float = 0.0,
+    max_quality: float = DEFAULT_MAX_QUALITY,
+    quiet: bool = False,
+    max_frames: int | None = None,
+) -> dict:
+    """Track every frame of ``video`` and write ``output`` as JSON lines (to a
+    temporary name renamed on success). Returns a summary dict."""
+    from .io import Reader, frame_to_rgb
+
+    tracker = Tracker(model, backend=backend, device=device, smoothing=smoothing, max_quality=max_quality)
+    reader = Reader(video)
+    output = os.fspath(output)
+    tmp = os.path.join(os.path.dirname(output) or ".", f".{os.path.basename(output)}.partial")
+    total = reader.info.frames if max_frames is None else min(reader.info.frames or max_frames, max_frames)
+    prog = Progress(total, enabled=not quiet)
+    n = tracked = 0
+    t0 = time.perf_counter()
+    ok = False
+    try:
+        with open(tmp, "w", encoding="utf-8") as f:
+            for kind, item in reader.items():
+                if kind != "video":
+                    continue
+                if max_frames is not None and n >= max_frames:
+                    break
+                r = tracker.step(frame_to_rgb(item))
+                f.write(json.dumps(record(n, r)) + "\n")
+                n += 1
+                tracked += int(r.tracked)
+                prog.update(1, f"tracked {tracked}/{n}")
+        ok = True
+    finally:
+        reader.close()
+        prog.close()
+        if ok:
+            os.replace(tmp, output)
+        elif os.path.exists(tmp):
+            os.remove(tmp)
+    el = time.perf_counter() - t0
+    return {
+        "frames": n,
+        "tracked": tracked,
+        "detections": tracker.detections,
+        "seconds": round(el, 3),
+        "fps": round(n / el, 2) if el > 0 else None,
+        "backend": tracker.backend,
+    }

@@ -1,0 +1,216 @@
+"""Tracking (detect -> fit -> track -> failure -> re-detect -> skip), smoothing,
+and the fit / track / bench commands."""
+
+from __future__ import annotations
+
+import json
+from fractions import Fraction
+from functools import lru_cache
+
+import numpy as np
+import pytest
+
+from pyengine import detect, landmarks, synth, track
+from pyengine import model as M
+from pyengine.cli import main
+
+SIZE = (240, 320)
+
+
+@lru_cache(maxsize=1)
+def subject_model() -> M.Model:
+    ts = synth.training_set("alice", 16, 0, size=SIZE)
+    return M.train([a for a, _ in ts], [b for _, b in ts], progress=False)
+
+
+@lru_cache(maxsize=1)
+def clip(n: int = 8):
+    return list(synth.performance("alice", n, 0, size=SIZE))
+
+
+@pytest.fixture(scope="module")
+def model_file(tmp_path_factory):
+    p = tmp_path_factory.mktemp("model") / "alice.npz"
+    M.save_model(subject_model(), p)
+    return p
+
+
+def test_training_calibrates_the_detector():
+    m = subject_model()
+    cal = m.detector
+    assert cal is not None and cal["n_detected"] >= 12 and cal["n_images"] == 16
+    assert 0.2 < cal["radius"] < 0.45 and abs(cal["dx"]) < 0.1
+    # the calibrated start from a detection is within the fitter's basin on a new image
+    img, truth = synth.render("alice", synth.Expression(smile=0.5), synth.Pose(angle=4, tx=10), size=SIZE, seed=5)
+    boxes = detect.detect(img)
+    assert len(boxes) >= 1
+    start = detect.initial_shape(m, boxes[0])
+    assert landmarks.normalised_error(start, truth) < 0.12
+    assert detect.match_box(boxes, truth) == 0
+    assert len(detect.detect(np.full(SIZE + (3,), 128, np.uint8))) == 0
+
+
+def test_tracker_follows_a_performance():
+    tr = track.Tracker(subject_model(), backend="numpy")
+    frames = clip()
+    out = [tr.step(img) for img, _ in frames]
+    assert all(r.tracked for r in out)
+    assert out[0].source == "detect" and all(r.source == "track" for r in out[1:])
+    assert tr.detections == 1
+    errs = [landmarks.normalised_error(r.shape, gt) for r, (_, gt) in zip(out, frames)]
+    assert max(errs) < 0.03
+    assert all(0 <= r.quality < track.DEFAULT_MAX_QUALITY for r in out)
+
+
+def test_lost_face_is_skipped_then_redetected():
+    tr = track.Tracker(subject_model(), backend="numpy")
+    frames = clip()
+    assert tr.step(frames[0][0]).tracked
+    blank = np.full(SIZE + (3,), 90, np.uint8)
+    r = tr.step(blank)  # the tracked fit fails, re-detection finds nothing: skip
+    assert not r.tracked and r.shape is None and r.source == "none" and r.reason
+    assert tr.previous is None
+    r = tr.step(frames[1][0])
+    assert r.tracked and r.source == "detect"
+    assert landmarks.normalised_error(r.shape, frames[1][1]) < 0.03
+
+
+def test_failure_tests():
+    m = subject_model()
+    img, gt = clip()[2]
+    # a residual threshold nothing passes: every attempt fails, the frame is skipped
+    r = track.Tracker(m, backend="numpy", max_quality=0.0).step(img)
+    assert not r.tracked and r.reason.startswith("quality") and r.quality is not None
+    # the ±3σ shape test and folded meshes
+    tr = track.Tracker(m, backend="numpy")
+    good = tr.fitter.fit(img, gt)
+    assert tr.failure(good, img.shape) == ""
+    wild = tr.fitter.fit(img, gt)
+    wild.shape_sigmas = np.array([0.5, -4.0] + [0.0] * (len(good.shape_sigmas) - 2))
+    assert "shape mode 1" in tr.failure(wild, img.shape)
+    folded = tr.fitter.fit(img, gt)
+    folded.shape = good.shape.copy()
+    folded.shape[[48, 54]] = folded.shape[[54, 48]]  # swap the mouth corners: the mesh folds
+    assert tr.failure(folded, img.shape) == "folded mesh"
+    away = tr.fitter.fit(img, gt)
+    away.shape = good.shape + 1000.0
+    assert tr.failure(away, img.shape) == "left the image"
+
+
+def test_smoothing_blends_parameters_without_drift():
+    m = subject_model()
+    frames = clip()
+    raw = track.Tracker(m, backend="numpy")
+    smooth = track.Tracker(m, backend="numpy", smoothing=0.6)
+    prev_s = None
+    for img, _ in frames[:4]:
+        a, b = raw.step(img), smooth.step(img)
+        assert a.tracked and b.tracked
+        if prev_s is None:
+            np.testing.assert_allclose(b.shape, a.shape, atol=1e-9)  # the first frame is not smoothed
+        else:
+            want = 0.6 * prev_s + 0.4 * a.shape  # linear model: the shape is the blend of shapes
+            np.testing.assert_allclose(b.shape, want, atol=0.5)
+            assert np.abs(b.shape - a.shape).max() > 1e-3
+        prev_s = b.shape
+        np.testing.assert_allclose(smooth.previous, raw.previous, atol=1e-6)  # tracking uses the raw fit
+    with pytest.raises(ValueError):
+        track.Tracker(m, backend="numpy", smoothing=1.0)
+
+
+# ---------------------------------------------------------------------------
+# commands
+
+
+def _write_mp4(path, frames, fps=10):
+    import av
+
+    with av.open(str(path), "w") as c:
+        s = c.add_stream("libx264", rate=fps)
+        s.width, s.height, s.pix_fmt = SIZE[1], SIZE[0], "yuv420p"
+        s.codec_context.time_base = Fraction(1, fps)
+        s.options = {"crf": "16"}
+        for i, img in enumerate(frames):
+            f = av.VideoFrame.from_ndarray(img, format="rgb24")
+            f.pts = i
+            f.time_base = Fraction(1, fps)
+            for p in s.encode(f):
+                c.mux(p)
+        for p in s.encode(None):
+            c.mux(p)
+
+
+def test_cli_track_writes_one_json_line_per_frame(tmp_path, model_file, capsys):
+    frames = clip()
+    video = tmp_path / "clip.mp4"
+    _write_mp4(video, [f for f, _ in frames])
+    out = tmp_path / "marks.jsonl"
+    assert main(["track", str(model_file), str(video), "-o", str(out), "--backend", "numpy"]) == 0
+    lines = [json.loads(s) for s in out.read_text().splitlines()]
+    assert [d["frame"] for d in lines] == list(range(len(frames)))
+    for d, (_, gt) in zip(lines, frames):
+        assert set(d) == {"frame", "tracked", "pts", "quality"}
+        assert d["tracked"] is True and 0 <= d["quality"] < 1
+        assert landmarks.normalised_error(np.asarray(d["pts"]), gt) < 0.03
+    err = capsys.readouterr().err
+    assert "track:" in err and f"{len(frames)}/{len(frames)} frames tracked" in err  # progress + summary
+    # --quiet, --max-frames and smoothing; no temp file left behind
+    out2 = tmp_path / "m2.jsonl"
+    args = ["track", str(model_file), str(video), "-o", str(out2), "--quiet", "--max-frames", "3", "--smooth", "0.5"]
+    assert main(args + ["--backend", "numpy"]) == 0
+    assert len(out2.read_text().splitlines()) == 3 and capsys.readouterr().err == ""
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["clip.mp4", "m2.jsonl", "marks.jsonl"]
+    # errors: not a video, bad smoothing
+    bad = tmp_path / "bad.mp4"
+    bad.write_bytes(b"not a video at all")
+    assert main(["track", str(model_file), str(bad), "-o", str(tmp_path / "x.jsonl"), "--quiet"]) != 0
+    assert main(["track", str(model_file), str(video), "-o", str(tmp_path / "x.jsonl"), "--smooth", "2"]) == 2
+    assert not (tmp_path / "x.jsonl").exists()
+
+
+def test_cli_fit_writes_pts_and_json(tmp_path, model_file, capsys):
+    import cv2
+
+    frames = clip()
+    paths = []
+    for i in (0, 5):
+        p = tmp_path / f"img{i}.png"
+        cv2.imwrite(str(p), cv2.cvtColor(frames[i][0], cv2.COLOR_RGB2BGR))
+        paths.append(str(p))
+    out = tmp_path / "out"
+    assert main(["fit", str(model_file), *paths, "-o", str(out), "--json", "--backend", "numpy"]) == 0
+    recs = [json.loads(s) for s in capsys.readouterr().out.splitlines()]
+    assert [r["image"] for r in recs] == paths
+    for r, i in zip(recs, (0, 5)):
+        assert {"image", "ms", "iterations", "quality", "converged"} <= set(r)
+        assert r["ms"] > 0 and r["iterations"] >= 1 and r["converged"] is True
+        got = landmarks.read_pts(out / f"img{i}.pts")
+        assert landmarks.normalised_error(got, frames[i][1]) < 0.03
+    # from given starting shapes (projected onto the model), without --json
+    init = tmp_path / "start.pts"
+    landmarks.write_pts(init, frames[5][1] + [4.0, -3.0])
+    out2 = tmp_path / "out2"
+    assert main(["fit", str(model_file), paths[1], "--init", str(init), "-o", str(out2), "--backend", "numpy"]) == 0
+    assert capsys.readouterr().out == ""
+    assert landmarks.normalised_error(landmarks.read_pts(out2 / "img5.pts"), frames[5][1]) < 0.03
+    # user errors: --init count, an image without a face
+    assert main(["fit", str(model_file), *paths, "--init", str(init), "-o", str(out2)]) == 2
+    blank = tmp_path / "blank.png"
+    cv2.imwrite(str(blank), np.full(SIZE + (3,), 90, np.uint8))
+    rc = main(["fit", str(model_file), str(blank), "-o", str(out2), "--json", "--backend", "numpy"])
+    io = capsys.readouterr()
+    assert rc == 19 and "no face detected" in io.err and json.loads(io.out)["error"] == "no face detected"
+    assert not (out2 / "blank.pts").exists()
+
+
+def test_cli_bench_fit_json(capsys):
+    args = ["bench", "fit", "--subjects", "alice", "--fits", "3", "--frames", "3", "--batch", "2"]
+    assert main(args + ["--backends", "numpy", "--json", "--quiet"]) == 0
+    d = json.loads(capsys.readouterr().out)
+    r = d["results"]["numpy"]
+    for s in ("small", "large"):
+        assert r[s]["fits"] == 3
+        assert {"median", "p90"} <= set(r[s]["ms"]) and r[s]["ms"]["median"] > 0
+        assert set(r[s]["error"]) >= {"mean", "median", "below_0.05"}
+    assert r["tracking"]["frames"] == 3 and 0 <= r["tracking"]["tracked_fraction"] <= 1
+    assert main(["bench"]) == 2 and "name a benchmark" in capsys.readouterr().err
