@@ -8,6 +8,7 @@ as one line on stderr with the error's exit code, never a traceback.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 from . import __version__
@@ -264,6 +265,62 @@ def cmd_track(args):
         print(
             f"wrote {args.output}: {summary['tracked']}/{summary['frames']} frames tracked, "
             f"{summary['fps']} fps ({summary['backend']})",
+            file=sys.stderr,
+        )
+
+
+# ------------------------------------------------------------------ transfer
+def _transfer_args(p):
+    p.add_argument("input", help="input video: a file, a URL, or - for stdin (mpegts / matroska / fragmented mp4)")
+    p.add_argument("-o", "--output", required=True, help="output video file, or - for stdout (see --format)")
+    p.add_argument("--source", required=True, help="the source person's model file")
+    p.add_argument("--avatar", required=True, help="avatar spec: ogre, or face=ogre,mouth=goblin,nose=ogre,eyes=joker")
+    p.add_argument("--subjects", default=None, help="directory of subject models NAME.npz (default: the source's)")
+    p.add_argument("--mode", choices=["clone", "reshape"], default="clone", help="clone (avatar textures, default) "
+                   "or reshape (the source's own texture on the avatar's shape)")  # fmt: skip
+    p.add_argument("--color", choices=["pca", "mk", "none"], default="pca", help="colour correction (default pca)")
+    p.add_argument("--color-reference", default=None, help="reference colour distribution: JSON mean+cov or an image")
+    p.add_argument("--codec", default="libx264", help="video encoder (default libx264)")
+    p.add_argument("--crf", type=int, default=None, help="encoder quality (libx264: 0-51)")
+    p.add_argument("--preset", default=None, help="encoder preset (libx264: ultrafast ... veryslow)")
+    p.add_argument("--format", default=None, help="output container for -o -: mpegts (default), matroska or mp4")
+    p.add_argument("--input-format", default=None, help="force the input container format (e.g. for a pipe)")
+    p.add_argument("--compositor", default="native", help="native (default), a native backend name, or reference")
+    p.add_argument("--smooth", type=float, default=0.3, help="temporal smoothing of the tracked shape (default 0.3)")
+    p.add_argument("--max-pixels", type=int, default=None, help="largest frame accepted (default 3840*2160)")
+    p.add_argument("--keep-partial", action="store_true", help="on error keep a valid file up to the last frame")
+    p.add_argument("--stats", default=None, metavar="FILE.json", help="write per-stage timings and tracking counts")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    _backend_args(p)
+
+
+@command("transfer", "put an avatar on the person in a video (same timing, same audio)", _transfer_args)
+def cmd_transfer(args):
+    from . import compose
+    from .errors import UsageError
+    from .pipeline import Engine, run
+
+    if args.compositor not in compose.backends():
+        raise UsageError(f"unknown --compositor {args.compositor!r} (choose from {', '.join(compose.backends())})")
+    if not 0.0 <= args.smooth <= 0.95:
+        raise UsageError(f"--smooth must be in [0, 0.95], got {args.smooth}")
+    if args.output != "-" and args.input != "-" and os.path.abspath(args.output) == os.path.abspath(args.input):
+        raise UsageError("the output would overwrite the input")
+    engine = Engine(
+        args.source, args.avatar, subject_dir=args.subjects, mode=args.mode, color=args.color,
+        reference=args.color_reference, compositor=args.compositor, backend=args.backend, device=args.device,
+        smoothing=args.smooth,
+    )  # fmt: skip
+    stats = run(
+        args.input, args.output, engine, input_format=args.input_format, output_format=args.format,
+        codec=args.codec, crf=args.crf, preset=args.preset, keep_partial=args.keep_partial,
+        max_pixels=args.max_pixels, progress=(not args.quiet) and sys.stderr.isatty(), stats_path=args.stats,
+    )  # fmt: skip
+    if not args.quiet:
+        d = stats.as_dict()
+        print(
+            f"wrote {args.output}: {d['frames_out']} frames, {d.get('frames_tracked', 0)} tracked, "
+            f"{d['fps']} fps",
             file=sys.stderr,
         )
 

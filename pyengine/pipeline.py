@@ -26,6 +26,8 @@ import threading
 import time
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from .errors import PyengineError
 from .io import Reader, Writer, frame_to_rgb, rgb_to_frame
 
@@ -326,3 +328,126 @@ def run(
     if stats.frames_out != stats.frames_in:
         raise PyengineError(f"internal error: {stats.frames_in} frames in but {stats.frames_out} out", dst)
     return stats
+
+
+# --------------------------------------------------------------------------
+# The engine: source model + avatar -> avatar replacement, frame by frame
+
+
+class Engine:
+    """Puts an avatar's face on the person in each frame.
+
+    ``source``: the source person's model (a :class:`~pyengine.model.Model`
+    or a path). ``avatar``: an avatar spec (``"ogre"``,
+    ``"face=ogre,mouth=goblin,eyes=joker"``) or a built
+    :class:`~pyengine.transfer.Avatar`; spec names resolve to ``NAME.npz`` in
+    ``subject_dir`` (default: the source model's directory).
+
+    Use :meth:`process` on single frames (RGB or RGBA arrays, returned in
+    the same layout), :meth:`process_frames` on a stream of
+    ``av.VideoFrame`` (timestamps kept), or pass the engine to :func:`run`.
+    Frames are expected in order: the tracker carries each fit into the next
+    frame.
+    """
+
+    def __init__(
+        self,
+        source,
+        avatar,
+        *,
+        subject_dir=None,
+        mode: str = "clone",
+        color: str = "pca",
+        reference=None,
+        compositor: str = "native",
+        backend: str = "auto",
+        device: str | None = None,
+        smoothing: float = 0.3,
+        compositor_threads: int = 1,
+    ):
+        from pathlib import Path
+
+        from . import compose
+        from .colour import load_reference
+        from .model import Model, load_model
+        from .track import Tracker
+        from .transfer import Avatar
+
+        if not isinstance(source, Model):
+            if subject_dir is None:
+                subject_dir = Path(source).resolve().parent
+            source = load_model(source)
+        self.source = source
+        if isinstance(avatar, Avatar):
+            self.avatar = avatar
+        else:
+            ref = load_reference(reference) if isinstance(reference, (str, os.PathLike)) else reference
+            self.avatar = Avatar.from_spec(
+                avatar, source, subject_dir=subject_dir, mode=mode, colour_method=color, reference=ref
+            )
+        if compositor not in compose.backends():
+            raise ValueError(f"unknown compositor {compositor!r} (choose from {', '.join(compose.backends())})")
+        self.compositor = compositor
+        self.compositor_threads = compositor_threads
+        self._compose = compose.composite
+        self.tracker = Tracker(source, backend=backend, device=device, smoothing=smoothing)
+        self.frames = 0
+        self.tracked = 0
+        self.redetected = 0
+        self.failures: dict[str, int] = {}
+
+    # ---- the two pipeline steps
+    def analyse(self, rgb, index=None):
+        """Track the face and transfer it: the layers to draw, or ``None``
+        when no face is tracked in this frame."""
+        r = self.tracker.step(rgb)
+        self.frames += 1
+        if not r.tracked:
+            self.failures[r.reason] = self.failures.get(r.reason, 0) + 1
+            return None
+        self.tracked += 1
+        if r.source == "detect":
+            self.redetected += 1
+        return self.avatar.layers(rgb, r.shape)
+
+    def render(self, rgb, layers):
+        """Composite ``layers`` into a copy of ``rgb`` (RGB or RGBA uint8)."""
+        h, w = rgb.shape[:2]
+        if rgb.shape[2] == 4:
+            out = np.ascontiguousarray(rgb).copy()
+        else:
+            out = np.empty((h, w, 4), dtype=np.uint8)
+            out[..., :3] = rgb
+            out[..., 3] = 255
+        self._compose(out, layers, backend=self.compositor, threads=self.compositor_threads)
+        return out if rgb.shape[2] == 4 else out[..., :3]
+
+    # ---- embedding API
+    def process(self, frame: np.ndarray) -> np.ndarray:
+        """One frame in (``(H, W, 3)`` RGB or ``(H, W, 4)`` RGBA uint8), the
+        same frame with the avatar out; unchanged where no face is tracked."""
+        a = np.asarray(frame)
+        if a.dtype != np.uint8 or a.ndim != 3 or a.shape[2] not in (3, 4):
+            raise ValueError(f"expected an (H, W, 3|4) uint8 frame, got {a.dtype} {a.shape}")
+        layers = self.analyse(a[..., :3])
+        return a.copy() if layers is None else self.render(a, layers)
+
+    def process_frames(self, frames):
+        """Generator: ``av.VideoFrame`` in, ``av.VideoFrame`` out (same pts)."""
+        for f in frames:
+            yield rgb_to_frame(self.process(frame_to_rgb(f)), f)
+
+    def tracked_count(self) -> int:
+        return self.tracked
+
+    def stats(self) -> dict:
+        return {
+            "frames_tracked": self.tracked,
+            "frames_skipped": self.frames - self.tracked,
+            "frames_redetected": self.redetected,
+            "detections": self.tracker.detections,
+            "skip_reasons": dict(self.failures),
+            "fit_backend": self.tracker.backend,
+            "compositor": self.compositor,
+            "avatar": self.avatar.label,
+        }
