@@ -113,6 +113,49 @@ def test_parity_face_scene(backend):
         assert diff[far].max() <= 1
 
 
+@pytest.fixture(scope="module")
+def demo_avatar_frames():
+    """A hybrid avatar of two synthetic demo subjects and the layers
+    (pyengine.transfer) of two frames of a performance."""
+    from pyengine import synth
+    from pyengine.model import TrainingConfig, train
+    from pyengine.transfer import Avatar
+
+    cfg = TrainingConfig(n_levels=1, target_pixels=2000)
+    ms = {}
+    for name in ("alice", "ogre"):
+        data = synth.training_set(name, n=8, seed=0)
+        ms[name] = train([d[0] for d in data], [d[1] for d in data], cfg, name_hint=name, progress=False)
+    av = Avatar(ms["alice"], {"face": ms["ogre"], "right_eye": ms["alice"], "left_eye": ms["ogre"],
+                              "nose": ms["ogre"], "mouth": ms["alice"]})
+    out = []
+    for rgb, pts in list(synth.performance("alice", n_frames=12, seed=1))[::6]:
+        frame = np.empty(rgb.shape[:2] + (4,), np.uint8)
+        frame[..., :3] = rgb
+        frame[..., 3] = 255
+        out.append((frame, av.layers(rgb, pts)))
+    return out
+
+
+@pytest.mark.parametrize("backend", CPU_BACKENDS)
+def test_parity_demo_avatars(backend, demo_avatar_frames):
+    for frame, layers in demo_avatar_frames:
+        assert any(ly.color is not None for ly in layers) and len(layers) >= 6
+        diff, far = parity(frame, layers, backend)
+        assert diff.mean() <= 1.0
+        if backend == "fused":
+            assert diff[far].max() <= 4
+            assert diff.max() <= 1 and (diff > 0).mean() < 1e-3
+        else:
+            # tiny-skia bakes each colour matrix into the texture, clamping per
+            # texel rather than per sample (see test_parity_random_meshes):
+            # within the contract's bound without colour, near it with colour
+            assert diff[far].max() <= 16
+            plain = [Layer(ly.texture, ly.src, ly.dst, ly.triangles) for ly in layers]
+            diff, far = parity(frame, plain, backend)
+            assert diff.mean() <= 1.0 and diff[far].max() <= 4
+
+
 @pytest.mark.parametrize("snap", [False, True])
 @pytest.mark.parametrize("backend", CPU_BACKENDS)
 def test_shared_edges_no_seam_no_double_blend(backend, snap):
@@ -303,3 +346,56 @@ def test_bench_compose_reports_every_backend():
     assert d["mean_abs_diff_vs_reference"] <= 1.0
     assert res["face_triangles"] >= 100 and res["layers"] >= 3
     assert "ms/face" in compose.format_bench(res)
+
+
+# -------------------------------------------------------------------- wgpu
+def wgpu_or_skip():
+    if "wgpu" not in _native.backends():
+        pytest.skip("pyengine._native was built without the cargo feature `wgpu` (as the default wheel is)")
+    try:
+        info = _native.wgpu_adapter()
+    except RuntimeError as e:
+        pytest.skip(f"no Vulkan adapter for the wgpu backend (install Mesa lavapipe: mesa-vulkan-drivers): {e}")
+    print(f"wgpu adapter: {info}")
+
+
+def test_wgpu_adapter_reports_why_when_missing():
+    if "wgpu" in _native.backends():
+        try:
+            assert _native.wgpu_adapter()
+        except RuntimeError as e:
+            assert "adapter" in str(e) or "Vulkan" in str(e)
+    else:
+        with pytest.raises(RuntimeError, match="no wgpu backend"):
+            _native.wgpu_adapter()
+
+
+@pytest.mark.parametrize("seed", range(2))
+def test_wgpu_parity_with_tolerance(seed):
+    wgpu_or_skip()
+    rng = np.random.default_rng(seed)
+    shape = (90, 120)
+    frame = random_frame(rng, shape)
+    layers = [
+        random_layer(rng, shape, (40, 50), opaque=True),
+        random_layer(rng, shape, (30, 30), color=True),
+        random_layer(rng, shape, (25, 60), n=12),
+    ]
+    diff, far = parity(frame, layers, "wgpu")
+    print(f"wgpu vs reference: mean {diff.mean():.4f}, max away from edges {diff[far].max()}")
+    assert diff.mean() <= 1.0
+    assert diff[far].max() <= 4
+
+
+def test_wgpu_face_scene_and_seams():
+    wgpu_or_skip()
+    frame, layers = compose.bench_scene(seed=3)
+    diff, far = parity(frame, layers, "wgpu")
+    assert diff.mean() <= 1.0 and diff[far].max() <= 4
+    rng = np.random.default_rng(5)
+    pts = rng.uniform(5, 75, size=(60, 2))
+    tex = np.zeros((4, 4, 4), np.uint8)
+    tex[..., 0] = 1
+    out = np.zeros((80, 80, 4), np.uint8)
+    compose.composite(out, [Layer(tex, pts * 0.04, pts, Delaunay(pts).simplices)], "wgpu")
+    assert out[..., 0].max() == 1, "no pixel drawn twice"

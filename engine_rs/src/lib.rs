@@ -9,6 +9,9 @@ pub mod pixels;
 pub mod raster;
 pub mod skia;
 
+#[cfg(feature = "wgpu")]
+pub mod gpu;
+
 pub use compose::{composite, Backend, ComposeError, Frame, Layer};
 
 #[cfg(feature = "python")]

@@ -241,6 +241,24 @@ fn backends() -> Vec<&'static str> {
     Backend::all().into_iter().map(|b| b.name()).collect()
 }
 
+/// The GPU adapter the `wgpu` backend renders on; `RuntimeError` saying why
+/// when there is none (no Vulkan driver, or a build without that feature).
+#[pyfunction]
+fn wgpu_adapter(py: Python<'_>) -> PyResult<String> {
+    #[cfg(feature = "wgpu")]
+    {
+        py.detach(crate::gpu::adapter_info)
+            .map_err(pyo3::exceptions::PyRuntimeError::new_err)
+    }
+    #[cfg(not(feature = "wgpu"))]
+    {
+        let _ = py;
+        Err(pyo3::exceptions::PyRuntimeError::new_err(
+            "this build of pyengine._native has no wgpu backend (cargo feature `wgpu`)",
+        ))
+    }
+}
+
 #[pymodule]
 fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", crate::VERSION)?;
@@ -248,5 +266,6 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(premultiply, m)?)?;
     m.add_function(wrap_pyfunction!(composite, m)?)?;
     m.add_function(wrap_pyfunction!(backends, m)?)?;
+    m.add_function(wrap_pyfunction!(wgpu_adapter, m)?)?;
     Ok(())
 }

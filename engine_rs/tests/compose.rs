@@ -638,3 +638,56 @@ fn simd_kernel_matches_portable_bit_for_bit() {
         assert!(a == b, "kernels differ (color {color:?})");
     }
 }
+
+/// wgpu against the fused rasteriser, where a Vulkan driver (e.g. Mesa
+/// lavapipe) is present; otherwise says why and checks nothing else.
+#[cfg(feature = "wgpu")]
+#[test]
+fn wgpu_matches_fused_within_tolerance() {
+    if let Err(why) = engine_rs::gpu::adapter_info() {
+        eprintln!("SKIPPED wgpu_matches_fused_within_tolerance: {why}");
+        return;
+    }
+    eprintln!("wgpu adapter: {}", engine_rs::gpu::adapter_info().unwrap());
+    let mut rng = Rng(33);
+    let (tw, th) = (64, 48);
+    let tex: Vec<u8> = (0..tw * th)
+        .flat_map(|i| {
+            let (x, y) = ((i % tw) as f32, (i / tw) as f32);
+            let a = (128.0 + 120.0 * (x * 0.2).sin()) as u8;
+            let c = |v: f32| (v * a as f32 / 255.0) as u8;
+            [c(x * 4.0), c(y * 5.0), c((x + y) * 2.0), a]
+        })
+        .collect();
+    let m = grid_mesh(6, 5, [10.2, 8.7, 100.0, 80.0], 4.0, (tw, th), &mut rng);
+    let color = Some([0.9, 0.1, 0.0, 0.02, 0.0, 1.0, 0.0, 0.0, 0.05, 0.0, 0.9, 0.0]);
+    let layers = [
+        layer(&tex, tw, th, &m, None),
+        layer(&tex, tw, th, &m, color),
+    ];
+    let a = render(128, 100, [30, 60, 90, 255], &layers, Backend::Fused, 1);
+    let b = render(128, 100, [30, 60, 90, 255], &layers, Backend::Wgpu, 1);
+    let diffs: Vec<i32> = a
+        .iter()
+        .zip(&b)
+        .map(|(x, y)| (*x as i32 - *y as i32).abs())
+        .collect();
+    let mean = diffs.iter().sum::<i32>() as f64 / diffs.len() as f64;
+    assert!(mean <= 1.0, "mean abs diff {mean}");
+    // the mesh interior is drawn (not left as background)
+    assert!(b[(50 * 128 + 60) * 4..(50 * 128 + 60) * 4 + 3] != [30, 60, 90]);
+    let max = diffs.iter().max().unwrap();
+    eprintln!("wgpu vs fused: mean {mean:.4}, max {max}");
+    // counting texture: every pixel of a fully covered frame exactly once
+    let cm = grid_mesh(4, 4, [-30.0, -20.0, 90.0, 70.0], 2.0, (2, 2), &mut rng);
+    let ct = counting_texture(2, 2, 1);
+    let out = render(
+        20,
+        15,
+        [0; 4],
+        &[layer(&ct, 2, 2, &cm, None)],
+        Backend::Wgpu,
+        1,
+    );
+    assert!(out.chunks(4).all(|p| p[0] == 1), "wgpu: every pixel once");
+}
