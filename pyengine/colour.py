@@ -330,7 +330,8 @@ class Masks:
     silhouette: np.ndarray  # (h, w) feathered alpha of the bare face layer
     components: dict[str, np.ndarray]  # bool coverage of each inner component
     holes: np.ndarray  # bool coverage of the missing-texture polygons
-    skin: np.ndarray  # bool: bare-face pixels away from the components (the default colour reference)
+    skin: np.ndarray  # bool: bare-face pixels away from the components
+    skin_rings: dict[str, np.ndarray]  # component -> bool: the bare-face skin around it (the default reference)
 
 
 def blend_weights(component_mask: np.ndarray, ksize: int = 7, inset: int | None = None) -> np.ndarray:
@@ -365,7 +366,7 @@ def silhouette_alpha(face_mask: np.ndarray, feather: float = 6.0) -> np.ndarray:
 
 
 @lru_cache(maxsize=4)
-def template_masks(ksize: int = 7, feather: float = 6.0, skin_margin: int = 4) -> Masks:
+def template_masks(ksize: int = 7, feather: float = 6.0, skin_margin: int = 4, ring: int = 14) -> Masks:
     """The masks of the canonical template (computed once)."""
     t = canonical_template()
     comps = {c: coverage(t.component_triangles[c]) for c in INNER_COMPONENTS}
@@ -392,4 +393,9 @@ def template_masks(ksize: int = 7, feather: float = 6.0, skin_margin: int = 4) -
     w_b = (1.0 - w_c).astype(np.float32)
     for m in (w_c, w_b, sil, holes, skin, *comps.values()):
         m.setflags(write=False)
-    return Masks(w_c=w_c, w_b=w_b, silhouette=sil, components=comps, holes=holes, skin=skin)
+    rings = {}
+    disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * ring + 1, 2 * ring + 1))
+    for c, m in comps.items():
+        rings[c] = skin & (cv2.dilate(m.astype(np.uint8), disc) > 0)
+        rings[c].setflags(write=False)
+    return Masks(w_c=w_c, w_b=w_b, silhouette=sil, components=comps, holes=holes, skin=skin, skin_rings=rings)

@@ -452,6 +452,7 @@ class Avatar:
         label: str | None = None,
         blend: bool = True,
         forehead: bool = True,
+        skin: str = "global",
     ):
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
@@ -469,6 +470,9 @@ class Avatar:
         self.reference = reference
         self.blend = blend
         self.forehead = forehead
+        if skin not in ("local", "global"):
+            raise ValueError(f"skin must be 'local' or 'global', got {skin!r}")
+        self.skin = skin
         self.label = label or spec_label({c: m.name for c, m in models.items()})
         self.pairs = {c: component_transfer(source.components[c], models[c].components[c]) for c in COMPONENT_NAMES}
         self.layout = hybrid_layout(self.models)
@@ -563,25 +567,31 @@ class Avatar:
 
     def _colour_matrices(self, tex: dict, mode: str, method: str) -> dict[str, np.ndarray | None]:
         """Eq. 16 per layer. Reference: the bare-face skin (default) or the
-        user's distribution. With the skin reference only components from
-        another subject than the bare face need correcting; with a user
-        reference the face is mapped to it too, and components from the face's
-        subject share the face's matrix."""
+        user's distribution. The bare-face skin is, with ``skin="global"``
+        (default, the paper's choice), all the bare-face skin; with
+        ``skin="local"`` the skin in a band around each component, so a
+        component takes the tone of the face where it sits. With the skin reference only
+        components from another subject than the bare face need correcting;
+        with a user reference the face is mapped to it too, and components
+        from the face's subject share the face's matrix."""
         g = _grid()
         out: dict[str, np.ndarray | None] = {c: None for c in COMPONENT_NAMES}
         if method == "none":
             return out
         face_img = grid_image(tex["face"], "face")
         skin = colour.robust_distribution(face_img[g.masks.skin][::3])  # every 3rd skin pixel is plenty
-        ref = skin if self.reference is None else self.reference
         if self.reference is not None:
-            out["face"] = colour.correction_matrix(skin, ref, method)
+            out["face"] = colour.correction_matrix(skin, self.reference, method)
         face_subject = self.models["face"]
         for c in INNER_COMPONENTS:
             same = mode == "reshape" or self.models[c] is face_subject
             if same:
                 out[c] = out["face"]
                 continue
+            ref = self.reference
+            if ref is None:
+                ring = g.masks.skin_rings[c]
+                ref = colour.robust_distribution(face_img[ring]) if self.skin == "local" and ring.sum() >= 50 else skin
             w = g.masks.w_c.reshape(-1)[g.rasters[c].pixel_index]
             out[c] = colour.correction_matrix(colour.robust_distribution(tex[c], weights=w), ref, method)
         return out

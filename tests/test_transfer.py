@@ -355,3 +355,20 @@ def test_sheet_command(subject_dir, video, tmp_path, capsys):
     rc = main(["sheet", "--source", str(subject_dir / "alice.npz"), "--video", str(bare),
                "--avatars", "ogre", "-o", str(out)])
     assert rc != 0 and "--landmarks" in capsys.readouterr().err
+
+
+def test_local_skin_reference(models, frames):
+    parts = {"face": models["ogre"], "right_eye": models["ogre"], "left_eye": models["ogre"],
+             "nose": models["joker"], "mouth": models["ogre"]}
+    f, pts = frames[0]
+    local = Avatar(models["alice"], parts, skin="local").analyse(f, pts)
+    glob = Avatar(models["alice"], parts).analyse(f, pts)
+    g = colour.template_masks()
+    assert g.skin_rings["nose"].sum() > 500 and not np.any(g.skin_rings["nose"] & ~g.skin)
+    ring = colour.robust_distribution(grid_image(local.textures["face"], "face")[g.skin_rings["nose"]])
+    w = g.w_c.reshape(-1)[np.asarray(parts["nose"].components["nose"].pixel_index)]
+    after = colour.robust_distribution(colour.apply(local.colour_matrices["nose"], local.textures["nose"]), weights=w)
+    np.testing.assert_allclose(after.mean, ring.mean, atol=0.5)
+    assert not np.allclose(local.colour_matrices["nose"], glob.colour_matrices["nose"])
+    with pytest.raises(ValueError, match="local"):
+        Avatar(models["alice"], parts, skin="nearby")
