@@ -193,13 +193,13 @@ def bench_compose(
     ref = frame0.copy()
     composite_reference(ref, layers)
 
-    def runner(name):
+    def runner(name, n_threads=threads):
         work = frame0.copy()
         if name == REFERENCE:
             return lambda: composite_reference(work, layers)
         tuples = native_layers(layers)
         mod = _native()
-        return lambda: mod.composite(work, tuples, name, threads)
+        return lambda: mod.composite(work, tuples, name, n_threads)
 
     out: dict = {
         "frame": [int(frame_shape[0]), int(frame_shape[1])],
@@ -220,6 +220,8 @@ def bench_compose(
             "mean_abs_diff_vs_reference": round(float(diff.mean()), 4),
             "max_abs_diff_vs_reference": int(diff.max()),
         }
+        if name != "wgpu" and out["threads"] > 1:  # the GPU backend has no CPU threads
+            out["backends"][name]["ms_per_face_1_thread"] = round(_time_ms(runner(name, 1), repeats, 0.5), 4)
     out["backends"][REFERENCE] = {"ms_per_face": round(_time_ms(runner(REFERENCE), reference_repeats, 0.0), 3)}
     ref_ms = out["backends"][REFERENCE]["ms_per_face"]
     if names:
@@ -253,6 +255,8 @@ def format_bench(result: dict) -> str:
             extra += f"  {r['speedup_vs_reference']:.1f}x the reference (default)"
         if "max_abs_diff_vs_reference" in r:
             extra += f"  |diff| mean {r['mean_abs_diff_vs_reference']:.3f} max {r['max_abs_diff_vs_reference']}"
+        if "ms_per_face_1_thread" in r:
+            extra = f" ({r['ms_per_face_1_thread']:.3f} on 1 thread)" + extra
         lines.append(f"  {name:10s} {r['ms_per_face']:9.3f} ms/face{extra}")
     return "\n".join(lines)
 
