@@ -121,7 +121,8 @@ def _sheet_args(p):
     p.add_argument(
         "--landmarks",
         default=None,
-        help="per-frame landmarks as JSON lines {frame, pts} (default: performance.jsonl beside the video)",
+        help="per-frame landmarks as JSON lines {frame, pts}, e.g. from pyengine track "
+        "(default: performance.jsonl beside the video, else track the video)",
     )
     p.add_argument("--frames", type=int, default=5, help="source frames (columns), picked for variety (default 5)")
     p.add_argument("--color", choices=("none", "pca", "mk"), default="pca", help="colour correction (default pca)")

@@ -93,6 +93,31 @@ def pick_frames(landmarks: dict[int, np.ndarray], n: int, reference: np.ndarray)
     return sorted(keys[i] for i in chosen)
 
 
+def track_landmarks(source: Model, video) -> dict[int, np.ndarray]:
+    """Track the source's face through the video (:mod:`pyengine.track`):
+    ``{frame: (68, 2)}`` for the frames where it was tracked."""
+    from .io import Reader, frame_to_rgb
+    from .track import Tracker
+
+    tracker = Tracker(source)
+    out: dict[int, np.ndarray] = {}
+    r = Reader(video)
+    try:
+        i = 0
+        for kind, item in r.items():
+            if kind != "video":
+                continue
+            res = tracker.step(frame_to_rgb(item))
+            if res.tracked:
+                out[i] = np.asarray(res.shape, dtype=np.float64)
+            i += 1
+    finally:
+        r.close()
+    if not out:
+        raise SheetError("the source's face was not found in any frame (give --landmarks FILE.jsonl)", video)
+    return out
+
+
 def read_video_frames(video, indices: list[int]) -> dict[int, np.ndarray]:
     """Decode ``video`` and keep the RGB frames at ``indices`` (decode order)."""
     from .io import Reader, frame_to_rgb
@@ -191,11 +216,7 @@ def make_sheet(
     """The sheet as an RGB image (see the module docstring)."""
     if landmarks is None:
         path = default_landmarks_path(video)
-        if path is None:
-            raise SheetError(
-                "no landmarks for the video: give --landmarks FILE.jsonl (one {\"frame\", \"pts\"} per line)", video
-            )
-        landmarks = read_landmarks_jsonl(path)
+        landmarks = read_landmarks_jsonl(path) if path is not None else track_landmarks(source, video)
     if n_frames < 1:
         raise SheetError(f"--frames must be at least 1, got {n_frames}")
     idx = pick_frames(landmarks, n_frames, source.mean_shape)

@@ -1,5 +1,7 @@
 """Transfer (Eq. 9–15), hybrid composition, colour and seams on synthetic subjects."""
 
+import json
+
 import cv2
 import numpy as np
 import pytest
@@ -331,6 +333,7 @@ def video(tmp_path_factory):
 
 def test_sheet_command(subject_dir, video, tmp_path, capsys):
     from pyengine.cli import main
+    from pyengine.sheet import read_landmarks_jsonl
 
     out = tmp_path / "sheet.png"
     rc = main([
@@ -350,11 +353,20 @@ def test_sheet_command(subject_dir, video, tmp_path, capsys):
                "--avatars", "face=shrek", "-o", str(out)])
     assert rc == AvatarSpecError.exit_code
     assert "unknown subject 'shrek'" in capsys.readouterr().err
+    # landmarks as `pyengine track` writes them (null on lost frames) are read, the lost frames skipped
+    marks = tmp_path / "track.jsonl"
+    lines = (video.parent / "performance.jsonl").read_text().splitlines()
+    recs = [json.loads(ln) for ln in lines]
+    for r in recs[::2]:
+        r["pts"], r["tracked"] = None, False
+    marks.write_text("".join(json.dumps(r) + "\n" for r in recs))
     bare = tmp_path / "bare.mp4"
     bare.write_bytes(video.read_bytes())
-    rc = main(["sheet", "--source", str(subject_dir / "alice.npz"), "--video", str(bare),
-               "--avatars", "ogre", "-o", str(out)])
-    assert rc != 0 and "--landmarks" in capsys.readouterr().err
+    rc = main(["sheet", "--source", str(subject_dir / "alice.npz"), "--video", str(bare), "--landmarks", str(marks),
+               "--avatars", "ogre", "--frames", "8", "--cell-height", "32", "-o", str(out), "--quiet"])
+    assert rc == 0 and len(read_landmarks_jsonl(marks)) == 4
+    white = np.all(cv2.imread(str(out))[:, 210:] == 255, axis=(0, 2))
+    assert np.count_nonzero(np.diff(white.astype(int)) == -1) == 4  # the 4 frames left make 4 columns
 
 
 def test_local_skin_reference(models, frames):
