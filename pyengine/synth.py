@@ -1424,7 +1424,8 @@ def performance(
 def _performance_frames(subject, n_frames, seed, size):
     subject = get_subject(subject)
     light = Light(direction=(-0.3, -0.5, 0.8))
-    bg = _background(seed, (int(size[0]), int(size[1])))
+    bg_seed = 500 + seed * 1000 + zlib.crc32(subject.name.encode()) % 1000  # a room of its own per subject
+    bg = _background(bg_seed, (int(size[0]), int(size[1])))
     for i, (e, p) in enumerate(performance_script(n_frames, seed)):
         rgb, pts = render(subject, e, p, size=size, seed=seed * 100_000 + i, light=light, background=bg)
         yield (e, p), rgb, pts
@@ -1493,31 +1494,55 @@ def write_performance(
                 os.remove(p)
 
 
-def write_demo_data(outdir, n_images: int = 16, n_frames: int = 150, seed: int = 0, quiet: bool = False) -> dict:
+def _write_subject(name: str, d: str, n_images: int, n_frames: int, seed: int) -> str:
+    os.makedirs(d, exist_ok=True)
+    for i, (rgb, pts) in enumerate(training_set(name, n=n_images, seed=seed)):
+        stem = os.path.join(d, f"{i:03d}")
+        if not cv2.imwrite(stem + ".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)):
+            raise OSError(f"cannot write {stem}.png")
+        write_pts(stem + ".pts", pts)
+    if n_frames > 0:
+        mp4, jsonl = os.path.join(d, "performance.mp4"), os.path.join(d, "performance.jsonl")
+        write_performance(mp4, jsonl, name, n_frames, seed=seed)
+    return f"{n_images} images, {n_frames} frames"
+
+
+def _init_worker():
+    cv2.setNumThreads(1)
+
+
+def write_demo_data(
+    outdir, n_images: int = 16, n_frames: int = 150, seed: int = 0, quiet: bool = False, workers: int | None = None
+) -> dict:
     """Write every subject to ``outdir/<name>/``: ``NNN.png`` + ``NNN.pts``
     training images and ``performance.mp4`` + ``performance.jsonl``.
-    Returns ``{name: directory}``."""
+
+    Subjects are rendered by ``workers`` processes (default: up to 2, one per
+    core, when there is enough work to pay for starting them). Returns
+    ``{name: directory}``."""
     t0 = time.perf_counter()
-    out = {}
+    outdir = os.fspath(outdir)
     os.makedirs(outdir, exist_ok=True)
-    for name, subject in SUBJECTS.items():
-        d = os.path.join(os.fspath(outdir), name)
-        os.makedirs(d, exist_ok=True)
-        for i, (rgb, pts) in enumerate(training_set(subject, n=n_images, seed=seed)):
-            stem = os.path.join(d, f"{i:03d}")
-            if not cv2.imwrite(stem + ".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)):
-                raise OSError(f"cannot write {stem}.png")
-            write_pts(stem + ".pts", pts)
-        if n_frames > 0:
-            write_performance(
-                os.path.join(d, "performance.mp4"), os.path.join(d, "performance.jsonl"), subject, n_frames, seed=seed
-            )
-        out[name] = d
+    out = {name: os.path.join(outdir, name) for name in SUBJECTS}
+
+    def say(name, what):
         if not quiet:
-            print(
-                f"demo-data: {name}: {n_images} images, {n_frames} frames ({time.perf_counter() - t0:.1f} s)",
-                file=sys.stderr,
-            )
+            print(f"demo-data: {name}: {what} ({time.perf_counter() - t0:.1f} s)", file=sys.stderr)
+
+    if workers is None:
+        workers = min(2, os.cpu_count() or 1) if n_images + n_frames >= 40 else 1
+    if workers <= 1:
+        for name, d in out.items():
+            say(name, _write_subject(name, d, n_images, n_frames, seed))
+        return out
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker) as ex:
+        futures = {ex.submit(_write_subject, name, d, n_images, n_frames, seed): name for name, d in out.items()}
+        for fut in as_completed(futures):
+            say(futures[fut], fut.result())
     return out
 
 
