@@ -4,6 +4,7 @@
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 bash ci/setup.sh
+bash ci/apt.sh
 source ci/env.sh
 mkdir -p "$POCL_CACHE_DIR" "$PYENGINE_CACHE"
 
@@ -14,6 +15,8 @@ cargo clippy --workspace --all-targets -- -D warnings
 cargo clippy --workspace --all-targets --features engine_rs/python -- -D warnings
 echo "== cargo test"
 cargo test --workspace
+echo "== cargo test --features wgpu (GPU backend on Mesa lavapipe; skipped with the reason when no adapter)"
+cargo test --workspace --features engine_rs/wgpu --test compose wgpu -- --nocapture
 echo "== ruff"
 ruff check pyengine tests ci
 echo "== pytest"
