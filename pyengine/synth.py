@@ -1335,7 +1335,7 @@ def training_set(subject: Subject | str, n: int = 16, seed: int = 0, size=(480, 
         if i == 0:
             pose = Pose(angle=float(rng.uniform(-3, 3)))
         light = random_light(rng)
-        out.append(render(subject, e, pose, size=size, seed=seed * 1000 + i, light=light))
+        out.append(render(subject, e, pose, size=size, seed=int(rng.integers(1 << 30)), light=light))
     return out
 
 
