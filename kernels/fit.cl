@@ -2,7 +2,8 @@
 //
 // Every kernel here has a numpy reference with identical maths next to its
 // Python wrapper in pyengine/fit.py (sd_images_ref, row_dots_ref,
-// combine_rows_ref, warp_error_ref); tests/test_opencl.py holds them together.
+// row_sqnorms_ref, combine_rows_ref, warp_error_ref); tests/test_opencl.py
+// holds them together.
 //
 // Layout conventions (all float32, all row-major):
 //   P     reference pixels, padded to PP (a multiple of 64); padding is zero.
@@ -80,7 +81,7 @@ __kernel void combine_rows(__global const float *X, __global const float *Y, __g
 // out[n * M + m] = sum_p X[m, p] * Y[n, p] over rows of length 8 * n8 (zero-padded).
 // One work-group per (n, m) (get_group_id(1)), each work-item sums a contiguous
 // run of float8 chunks, then a tree reduction in local memory (local size a power of 2).
-// Per iteration this is dc = R e: X = R (M = K rows), Y = e (N = faces).
+// Per iteration this is [dc; Q^T e] = [R; Q^T] e: X = [R; Q^T] (M = K + q rows), Y = e (N = faces).
 __kernel void row_dots(__global const float *X, __global const float *Y, const int M, const int n8,
                        __global float *out, __local float *scratch) {
     const int lid = get_local_id(0);
@@ -103,6 +104,32 @@ __kernel void row_dots(__global const float *X, __global const float *Y, const i
         barrier(CLK_LOCAL_MEM_FENCE);
     }
     if (lid == 0) out[g] = scratch[0];
+}
+
+// out[n] = sum_p Y[n, p]^2 (one work-group per row n = get_group_id(1)), the
+// squared norm of each face's error image.
+__kernel void row_sqnorms(__global const float *Y, const int n8, __global float *out, __local float *scratch) {
+    const int lid = get_local_id(0);
+    const int L = get_local_size(0);
+    const int n = get_group_id(1);
+    __global const float *y = Y + (size_t)n * (size_t)n8 * 8;
+    const int chunk = (n8 + L - 1) / L;
+    const int j0 = lid * chunk;
+    const int j1 = min(j0 + chunk, n8);
+    float8 acc = (float8)(0.0f);
+    for (int j = j0; j < j1; ++j) {
+        const float8 v = vload8(j, y);
+        acc += v * v;
+    }
+    float4 a4 = acc.lo + acc.hi;
+    float2 a2 = a4.lo + a4.hi;
+    scratch[lid] = a2.x + a2.y;
+    barrier(CLK_LOCAL_MEM_FENCE);
+    for (int off = L / 2; off > 0; off >>= 1) {
+        if (lid < off) scratch[lid] += scratch[lid + off];
+        barrier(CLK_LOCAL_MEM_FENCE);
+    }
+    if (lid == 0) out[n] = scratch[0];
 }
 
 // ------------------------------------------------------------------ iteration

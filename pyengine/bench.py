@@ -87,6 +87,7 @@ def _fit_args(p):
     p.add_argument("--composition", default="similarity", choices=["similarity", "first_order"])
     p.add_argument("--frames", type=int, default=150, help="performance frames to track per subject (0: skip)")
     p.add_argument("--demo", default=None, help="a pyengine demo-data directory to take the videos from")
+    p.add_argument("--size", default="480x640", help="render size HxW (default 480x640, the demo videos' size)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true", help="print the results as JSON")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
@@ -112,6 +113,18 @@ def _perturb(start, truth, rng, scale, rot, shift):
     size = float(np.ptp(truth, axis=0).max())
     t = c + rng.uniform(-shift, shift, 2) * size
     return similarity(init - c, 1 + rng.uniform(-scale, scale), rng.uniform(-rot, rot), t[0], t[1])
+
+
+def _size(args) -> tuple[int, int]:
+    from .errors import UsageError
+
+    try:
+        h, w = (int(v) for v in str(args.size).lower().split("x"))
+    except ValueError:
+        raise UsageError(f"--size must be HxW, e.g. 480x640, got {args.size!r}") from None
+    if not (32 <= h <= 4096 and 32 <= w <= 4096):
+        raise UsageError(f"--size out of range: {args.size!r}")
+    return h, w
 
 
 def _training_config(args):
@@ -158,7 +171,7 @@ def _performance(args, name: str, n: int):
         finally:
             r.close()
         return frames, truths[: len(frames)]
-    out = list(synth.performance(name, n, args.seed))
+    out = list(synth.performance(name, n, args.seed, size=_size(args)))
     return [a for a, _ in out], [b for _, b in out]
 
 
@@ -196,9 +209,10 @@ def bench_fit(args) -> dict:
     t_start = time.perf_counter()
     for name in names:
         t0 = time.perf_counter()
-        ts = synth.training_set(name, 16, args.seed)
+        ts = synth.training_set(name, 16, args.seed, size=_size(args))
         model = train([a for a, _ in ts], [b for _, b in ts], cfg, name_hint=name, progress=False)
-        test = synth.training_set(name, args.fits, args.seed + 1000)  # held out: other expressions, poses, lights
+        # held out: other expressions, poses, lights
+        test = synth.training_set(name, args.fits, args.seed + 1000, size=_size(args))
         imgs, truths = [a for a, _ in test], [b for _, b in test]
         lv = model.levels[0]
         subjects_out[name] = {
@@ -289,6 +303,7 @@ def bench_fit(args) -> dict:
             "batch": args.batch,
             "sets": {k: {"scale": v[0], "rotation_deg": v[1], "shift": v[2]} for k, v in SETS.items()},
             "seed": args.seed,
+            "size": list(_size(args)),
         },
         "results": results,
         "seconds": round(time.perf_counter() - t_start, 1),

@@ -15,7 +15,15 @@ Per iteration, for every face of a batch in one launch:
 * ``warp_error``: the position of every reference pixel under the face's
   parameters, ``x(c) = x0 + J c`` (level coordinates), a bilinear sample of
   the level image and ``e = I(W(x; c)) − A0``;
-* ``row_dots``: ``Δc = R e``.
+* ``row_dots``: ``Δc = R e`` (and ``Qᵀe``); ``row_sqnorms``: ``‖e‖²``.
+
+The reduction also gives ``Qᵀe`` (``R`` and ``Qᵀ`` share one buffer) and a
+second kernel ``‖e‖²``, hence the residual of every iterate: a face keeps its
+best iterate and stops when the residual has not improved for ``patience``
+iterations ("stalled"; project-out IC otherwise creeps uphill when the
+face's appearance is far from A0). At the coarsest level a similarity-only
+stage (``R4 = H₄₄⁻¹SD₁..₄``) runs before the full one: it widens the basin
+(measured with ``pyengine bench fit``).
 
 The update is composed on the host: ``"first_order"`` is ``c ← c − Δc``
 (menpofit's first-order composition); ``"similarity"`` (the default) first
@@ -25,7 +33,8 @@ the basis, which is the inverse-compositional update to first order when
 the face is not at the reference frame's scale and rotation (it is, here:
 the fine level samples the image at full resolution while the reference
 frame has ~10k pixels). The fit stops when the largest landmark move is
-below ``tol`` level pixels or after ``max_iters`` iterations per level.
+below ``tol`` level pixels, when it stalls, or after ``max_iters`` iterations
+per level.
 
 Coarse to fine: each level looks at :func:`pyengine.model.level_image` of a
 crop around the face (crop origin and size aligned to the pyramid factors,
@@ -132,25 +141,29 @@ def row_dots_ref(X, Y) -> np.ndarray:
     return np.asarray(Y, dtype=np.float64) @ np.asarray(X, dtype=np.float64).T
 
 
-def final_stats_ref(Ze: np.ndarray, ee: np.ndarray, nq: int, m: int, a0_sq: float, a0_sum: float, P: int):
-    """Texture parameters ``λ`` (F, m) and quality (F,) from ``Ze = row_dots(Z, e)``
-    (``Z`` rows ``[Qᵀ; Aᵀ; A0; 1]``) and ``ee = ‖e‖²``, ``e = I(W) − A0``.
+def row_sqnorms_ref(Y) -> np.ndarray:
+    """``out[n] = Σ_p Y[n, p]²`` (kernel ``row_sqnorms``)."""
+    Y = np.asarray(Y, dtype=np.float64)
+    return np.einsum("np,np->n", Y, Y)
 
-    ``‖r‖² = ‖e‖² − ‖Qᵀe‖²`` (``A0 ∈ span Q``, so ``r`` is also ``I(W)``'s
-    residual); the normaliser is ``‖I(W) − mean I(W)‖``.
+
+def quality_ref(qe: np.ndarray, ee: np.ndarray, ld: LevelData) -> np.ndarray:
+    """The quality score (F,) from ``qe = Qᵀe`` (F, q) and ``ee = ‖e‖²``, ``e = I(W) − A0``.
+
+    ``r = e − QQᵀe`` is the part of the warped texture outside
+    ``span{1, A0, A}`` (``A0 ∈ span Q``, so it is ``I(W)``'s residual too):
+    ``‖r‖² = ‖e‖² − ‖Qᵀe‖²``. The normaliser ``‖I(W) − mean I(W)‖`` comes
+    from ``1ᵀe = (Qᵀ1)·(Qᵀe)`` and ``A0ᵀe = (QᵀA0)·(Qᵀe)`` (both in the span).
     """
-    Ze = np.asarray(Ze, dtype=np.float64)
+    qe = np.asarray(qe, dtype=np.float64)
     ee = np.asarray(ee, dtype=np.float64)
-    qe = Ze[:, :nq]
-    lam = Ze[:, nq : nq + m]
-    e_a0 = Ze[:, nq + m]
-    e_sum = Ze[:, nq + m + 1]
     r2 = np.maximum(ee - (qe * qe).sum(axis=1), 0.0)
-    iw2 = ee + 2.0 * e_a0 + a0_sq
-    den2 = iw2 - (e_sum + a0_sum) ** 2 / P
+    e_sum = qe @ ld.q_one
+    e_a0 = qe @ ld.q_a0
+    den2 = ee + 2.0 * e_a0 + ld.a0_sq - (e_sum + ld.a0_sum) ** 2 / ld.P
     with np.errstate(divide="ignore", invalid="ignore"):
         q = np.where(den2 > 1e-9, np.sqrt(r2 / np.maximum(den2, 1e-300)), 1.0)
-    return lam, np.minimum(q, 1.0)
+    return np.minimum(q, 1.0)
 
 
 def warp_error_ref(images, face_of, params, x0, J, A0) -> np.ndarray:
@@ -225,6 +238,7 @@ class CLKernels:
         self.k_combine = cl.Kernel(self.program, "combine_rows")
         self.k_dots = cl.Kernel(self.program, "row_dots")
         self.k_warp = cl.Kernel(self.program, "warp_error")
+        self.k_sq = cl.Kernel(self.program, "row_sqnorms")
         self._keep: list = []
         self.lock = threading.Lock()
 
@@ -298,6 +312,14 @@ class CLKernels:
         )
         return out
 
+    def row_sqnorms(self, Y, N: int, PP: int, out=None):
+        """Device ``out`` (N,) with ``out[n] = Σ_p Y[n, p]²``; see :func:`row_sqnorms_ref`."""
+        if out is None:
+            out = self.empty(4 * N)
+        L = LOCAL_DOTS
+        self._run(self.k_sq, (L, N), (L, 1), Y, np.int32(PP // 8), out, self.cl.LocalMemory(4 * L))
+        return out
+
     def warp_error(self, images, info, face_of, params, x0, J, A0, P: int, PP: int, K: int, F: int, err):
         """``err`` (F, PP) = warped level images − A0; see :func:`warp_error_ref`."""
         i32 = np.int32
@@ -325,13 +347,22 @@ class LevelData:
     R: np.ndarray  # (K, P) update matrix
     Q: np.ndarray  # (P, q) orthonormal basis of span{1, A0, A}
     sim: np.ndarray  # (4, 4): raw similarity coefficients (scale-1, rotation, tx, ty) = sim @ c[:4]
-    Z: np.ndarray  # (q + m + 2, P) rows [Qᵀ; Aᵀ; A0; 1] for the final statistics
+    R4: np.ndarray | None = None  # (4, P) update matrix of the similarity alone (the similarity-first stage)
     device: object = None  # _CLLevel when the OpenCL backend is used
 
     def __post_init__(self):
         a0 = np.asarray(self.level.A0, dtype=np.float64)
         self.a0_sq = float(np.sum(a0 * a0))
         self.a0_sum = float(np.sum(a0))
+        self.q_one = self.Q.sum(axis=0)  # Qᵀ1
+        self.q_a0 = self.Q.T @ a0  # QᵀA0
+        self.q_A = self.Q.T @ np.asarray(self.level.A, dtype=np.float64)  # QᵀA: λ = (QᵀA)ᵀ(Qᵀe)
+        self.RQ = np.ascontiguousarray(np.concatenate([self.R, self.Q.T]))  # (K + q, P): one reduction per iteration
+        self.RQ4 = np.ascontiguousarray(np.concatenate([self.R4, self.Q.T]))
+
+    @property
+    def nq(self) -> int:
+        return self.Q.shape[1]
 
 
 def _frame_inputs(level: FitLevel):
@@ -388,18 +419,16 @@ def precompute(level: FitLevel, kernels: CLKernels | None = None) -> LevelData:
     x0 = np.stack([pix % w, pix // w]).astype(np.float64)
     Q = appearance_span(level)
     G = similarity_coefficients(level)
-    Z = np.ascontiguousarray(
-        np.concatenate([Q.T, np.asarray(level.A, dtype=np.float64).T, level.A0[None, :], np.ones((1, P))])
-    )
     if kernels is None:
         J, SD = sd_images_ref(a0img, mask, pix, tri_v, level.pixel_bary, basis)
         QtSD = row_dots_ref(Q.T, SD)  # (K, q): [k, j] = Q_j . SD_k
         SD = combine_rows_ref(SD, Q.T, -QtSD, 1.0)
         H = row_dots_ref(SD, SD)
         R = combine_rows_ref(None, SD, _inv_hessian(H), 0.0)
-        return LevelData(level, P, PP, K, x0, J, SD, H, R, Q, G, Z)
-    dev = _CLLevel(kernels, level, a0img, mask, pix, tri_v, basis, x0, Q, Z)
-    return LevelData(level, P, PP, K, x0, dev.J_host, dev.SD_host, dev.H, dev.R_host, Q, G, Z, device=dev)
+        R4 = combine_rows_ref(None, SD[:4], _inv_hessian(H[:4, :4]), 0.0)
+        return LevelData(level, P, PP, K, x0, J, SD, H, R, Q, G, R4)
+    dev = _CLLevel(kernels, level, a0img, mask, pix, tri_v, basis, x0, Q)
+    return LevelData(level, P, PP, K, x0, dev.J_host, dev.SD_host, dev.H, dev.R_host, Q, G, dev.R4_host, device=dev)
 
 
 def _padded(a: np.ndarray, PP: int) -> np.ndarray:
@@ -413,7 +442,7 @@ def _padded(a: np.ndarray, PP: int) -> np.ndarray:
 class _CLLevel:
     """Device buffers of one level, built by the precompute kernels."""
 
-    def __init__(self, kern: CLKernels, level, a0img, mask, pix, tri_v, basis, x0, Q, Z):
+    def __init__(self, kern: CLKernels, level, a0img, mask, pix, tri_v, basis, x0, Q):
         P, K = level.n_pixels, basis.shape[1]
         PP = _pad_to(P)
         h, w = level.frame_shape
@@ -427,14 +456,22 @@ class _CLLevel:
             H = kern.read(kern.row_dots(SDpo, SDpo, K, K, PP), (K, K)).astype(np.float64)
             self.H = H
             R = kern.combine_rows(SDpo, SDpo, _inv_hessian(H), 0.0, K, PP)
+            R4 = kern.combine_rows(SDpo, SDpo, _inv_hessian(H[:4, :4]), 0.0, 4, PP)  # rows 0..3 of SD only
             self.x0 = kern.upload(_padded(x0, PP))
             self.A0 = kern.upload(_padded(level.A0, PP))
-            self.Z = kern.upload(_padded(Z, PP))
             self.J, self.R, self.SD = J, R, SDpo
             self.J_host = kern.read(J, (K, 2, PP))[:, :, :P].astype(np.float64)
             self.SD_host = kern.read(SDpo, (K, PP))[:, :P].astype(np.float64)
             self.R_host = kern.read(R, (K, PP))[:, :P].astype(np.float64)
-            self._keep = (Qrows,)
+            # [R; Qᵀ] in one buffer: the per-iteration reduction gives Δc and Qᵀe together
+            self.RQ = kern.empty(4 * (K + q) * PP)
+            kern.cl.enqueue_copy(kern.queue, self.RQ, R, byte_count=4 * K * PP)
+            kern.cl.enqueue_copy(kern.queue, self.RQ, Qrows, byte_count=4 * q * PP, dst_offset=4 * K * PP)
+            self.RQ4 = kern.empty(4 * (4 + q) * PP)
+            kern.cl.enqueue_copy(kern.queue, self.RQ4, R4, byte_count=4 * 4 * PP)
+            kern.cl.enqueue_copy(kern.queue, self.RQ4, Qrows, byte_count=4 * q * PP, dst_offset=4 * 4 * PP)
+            self.R4_host = kern.read(R4, (4, PP))[:, :P].astype(np.float64)
+            self._keep = (Qrows, R4)
 
 
 # ============================================================================
@@ -452,9 +489,10 @@ class FitResult:
     quality: float  # normalised residual, 0 (perfect) .. 1; lower is better
     iterations: int  # total over levels
     level_iterations: tuple[int, ...] = field(default=())  # per level, coarse first
-    converged: bool = False  # the fine level met the tolerance
+    converged: bool = False  # the fine level stopped at the tolerance or at a residual minimum
     diverged: bool = False  # parameters became non-finite
     shape_sigmas: np.ndarray | None = None  # shape_params / shape_sd (the ±3σ test)
+    stop: str = ""  # why the fine level stopped: tolerance, stalled, max_iters, diverged
 
 
 def _crop_box(shape: np.ndarray, img_h: int, img_w: int, margin: float, f: int) -> tuple[int, int, int, int]:
@@ -494,6 +532,8 @@ class Fitter:
         tol: float = 0.05,
         composition: str = "similarity",
         crop_margin: float = 0.4,
+        patience: int = 3,
+        similarity_first: bool = True,
     ):
         if isinstance(model, FitLevel):
             self.levels = [model]
@@ -524,6 +564,8 @@ class Fitter:
         self.tol = float(tol)
         self.composition = composition
         self.crop_margin = float(crop_margin)
+        self.patience = int(patience)
+        self.similarity_first = bool(similarity_first)
         scales = [lv.image_scale for lv in self.levels]
         self._factor = max(1, int(round(1.0 / min(scales))))
         self._buffers: dict = {}
@@ -567,19 +609,9 @@ class Fitter:
     def final_stats(self, li: int, e, F: int) -> tuple[np.ndarray, np.ndarray]:
         """``(λ (F, m), quality (F,))`` of warped texture errors ``e = I(W) − A0``
         (host (F, P) for numpy, the device error buffer for OpenCL)."""
-        ld, lv = self.data[li], self.levels[li]
-        if self.kernels is None:
-            Ze = row_dots_ref(ld.Z, e)
-            ee = np.einsum("fp,fp->f", e, e)
-        else:
-            kern = self.kernels
-            nz = ld.Z.shape[0]
-            out = self._scratch("ze", 4 * F * nz)
-            kern.row_dots(ld.device.Z, e, nz, F, ld.PP, out=out)
-            Ze = kern.read(out, (F, nz))
-            eh = kern.read(e, (F, ld.PP)).astype(np.float64)
-            ee = np.einsum("fp,fp->f", eh, eh)
-        return final_stats_ref(Ze, ee, ld.Q.shape[1], lv.A.shape[1], ld.a0_sq, ld.a0_sum, ld.P)
+        ld = self.data[li]
+        _, qe, ee = self._reduce(li, e, F)
+        return qe @ ld.q_A, quality_ref(qe, ee, ld)
 
     def _level_images(self, images, shapes) -> tuple[list, np.ndarray]:
         """Per face: crop origin and one float32 level image per level."""
@@ -640,14 +672,26 @@ class Fitter:
         kern.warp_error(state[0], state[1], fbuf, pbuf, dev.x0, dev.J, dev.A0, ld.P, ld.PP, ld.K, F, err)
         return err
 
-    def _project(self, li: int, e, F: int) -> np.ndarray:
+    def _reduce(self, li: int, e, F: int, sim_only: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(Δc = R e (F, K), Qᵀe (F, q), ‖e‖² (F,))`` in one reduction (plus the norms).
+        ``sim_only``: the similarity-alone update (``R4``), zero for the shape modes."""
         ld = self.data[li]
+        k = 4 if sim_only else ld.K
         if self.kernels is None:
-            return row_dots_ref(ld.R, e)
-        kern = self.kernels
-        out = self._scratch("dc", 4 * F * ld.K)
-        kern.row_dots(ld.device.R, e, ld.K, F, ld.PP, out=out)
-        return kern.read(out, (F, ld.K)).astype(np.float64)
+            out = row_dots_ref(ld.RQ4 if sim_only else ld.RQ, e)
+            ee = row_sqnorms_ref(e)
+        else:
+            kern = self.kernels
+            rows = k + ld.nq
+            obuf = self._scratch("dots", 4 * F * rows)
+            nbuf = self._scratch("norms", 4 * F)
+            kern.row_dots(ld.device.RQ4 if sim_only else ld.device.RQ, e, rows, F, ld.PP, out=obuf)
+            kern.row_sqnorms(e, F, ld.PP, out=nbuf)
+            ee = kern.read(nbuf, (F,)).astype(np.float64)
+            out = kern.read(obuf, (F, rows)).astype(np.float64)
+        dc = np.zeros((F, ld.K))
+        dc[:, :k] = out[:, :k]
+        return dc, out[:, k:], ee
 
     # ------------------------------------------------------------------ fitting
     def fit(self, image: np.ndarray, initial_shape: np.ndarray) -> FitResult:
@@ -667,37 +711,65 @@ class Fitter:
                 return self._fit_batch(images, shapes)
         return self._fit_batch(images, shapes)
 
+    def _iterate(self, li, state, c, diverged, iters, sim_only: bool, max_iters: int):
+        """Iterate level ``li`` on the faces not yet diverged; updates ``c``,
+        ``diverged`` and ``iters`` in place, returns ``(converged, stop)``."""
+        F = len(c)
+        ld = self.data[li]
+        best_c = c.copy()
+        best_q = np.full(F, np.inf)
+        worse = np.zeros(F, dtype=np.int64)
+        converged = np.zeros(F, dtype=bool)
+        stop = np.where(diverged, "diverged", "max_iters").astype(object)
+        active = np.nonzero(~diverged)[0]
+        for _ in range(max_iters):
+            if active.size == 0:
+                break
+            ca = c[active]
+            e = self._warp_error(li, state, active, ca)
+            dc, qe, ee = self._reduce(li, e, len(active), sim_only)
+            # safeguard: the residual of the evaluated parameters; keep the best and stop a face
+            # whose residual has not improved for `patience` iterations (project-out IC can
+            # creep uphill when the face's appearance is far from A0)
+            q = quality_ref(qe, ee, ld)
+            better = q < best_q[active]
+            best_q[active[better]] = q[better]
+            best_c[active[better]] = ca[better]
+            worse[active] = np.where(better, 0, worse[active] + 1)
+            stalled = worse[active] >= self.patience
+            cn = self.compose(li, ca, dc)
+            iters[active, li] += 1
+            bad = ~np.all(np.isfinite(cn), axis=1)
+            move = np.linalg.norm(self.shape_of(li, cn) - self.shape_of(li, ca), axis=-1).max(axis=-1)
+            cn[bad | stalled] = ca[bad | stalled]
+            c[active] = cn
+            diverged[active[bad]] = True
+            stop[active[bad]] = "diverged"
+            done = (move < self.tol) & ~bad & ~stalled
+            stuck = stalled & ~bad
+            converged[active[done | stuck]] = True
+            stop[active[done]] = "tolerance"
+            stop[active[stuck]] = "stalled"
+            active = active[~done & ~bad & ~stalled]
+        # faces that stalled or ran out of iterations end at their best evaluated parameters
+        back = ((stop == "stalled") | (stop == "max_iters")) & np.isfinite(best_q)
+        c[back] = best_c[back]
+        return converged, stop
+
     def _fit_batch(self, images, shapes: np.ndarray) -> list[FitResult]:
         F = len(images)
         per_face, origins = self._level_images(images, shapes)
         n_levels = len(self.levels)
         iters = np.zeros((F, n_levels), dtype=np.int64)
-        converged = np.zeros(F, dtype=bool)
         diverged = np.zeros(F, dtype=bool)
-        c = None
-        state = None
+        c = state = converged = stop = None
         for li in reversed(range(n_levels)):
             lv = self.levels[li]
             state = self._begin_level(li, [pf[li] for pf in per_face])
             c = self.project(li, to_level(shapes - origins[:, None, :], lv.image_scale))
-            converged[:] = False
-            active = np.nonzero(~diverged)[0]
-            for _ in range(self.max_iters[li]):
-                if active.size == 0:
-                    break
-                ca = c[active]
-                e = self._warp_error(li, state, active, ca)
-                dc = self._project(li, e, len(active))
-                cn = self.compose(li, ca, dc)
-                iters[active, li] += 1
-                bad = ~np.all(np.isfinite(cn), axis=1)
-                move = np.linalg.norm(self.shape_of(li, cn) - self.shape_of(li, ca), axis=-1).max(axis=-1)
-                cn[bad] = ca[bad]
-                c[active] = cn
-                diverged[active[bad]] = True
-                done = (move < self.tol) & ~bad
-                converged[active[done]] = True
-                active = active[~done & ~bad]
+            if self.similarity_first and li == n_levels - 1 and n_levels > 1:
+                self._iterate(li, state, c, diverged, iters, True, self.max_iters[li])
+            converged, stop = self._iterate(li, state, c, diverged, iters, False, self.max_iters[li])
             shapes = from_level(self.shape_of(li, c), lv.image_scale) + origins[:, None, :]
         # final texture parameters and quality at the fine level
         e = self._warp_error(0, state, np.arange(F), c)
@@ -717,6 +789,7 @@ class Fitter:
                 level_iterations=tuple(int(v) for v in iters[f][::-1]),
                 converged=bool(converged[f]),
                 diverged=bool(diverged[f]),
+                stop=str(stop[f]),
             )
             with np.errstate(divide="ignore", invalid="ignore"):
                 r.shape_sigmas = np.where(lv.shape_sd > 0, sp / lv.shape_sd, 0.0)

@@ -188,6 +188,25 @@ def test_quality_separates_good_and_bad_fits_and_ignores_gain_and_bias():
     np.testing.assert_allclose(good.appearance, lv.A.T @ (tex - lv.A0), atol=1e-3)  # float32 level images
 
 
+def test_residual_safeguard_and_similarity_first_stage():
+    model = trained()
+    imgs, truths = held_out()
+    ld = fit.precompute(model.levels[1])
+    np.testing.assert_allclose(ld.R4 @ ld.SD[:4].T, np.eye(4), atol=1e-8)  # the similarity-alone update
+    # from the truth, many iterations do not creep away: the best iterate is kept
+    f = fit.Fitter(model, backend="numpy", max_iters=60, tol=1e-9)
+    for img, s in zip(imgs[:4], truths[:4]):
+        r = f.fit(img, s)
+        assert r.stop in ("stalled", "tolerance") and r.converged and r.iterations < 40  # of up to 180
+        assert landmarks.normalised_error(r.shape, s) < 0.02
+    # the stage can be switched off; both converge from a small perturbation
+    rng = np.random.default_rng(8)
+    init = perturb(model, truths[4], rng)
+    for sf in (True, False):
+        r = fit.Fitter(model, backend="numpy", similarity_first=sf).fit(imgs[4], init)
+        assert landmarks.normalised_error(r.shape, truths[4]) < 0.02
+
+
 def test_zero_iterations_return_the_projected_start():
     model = trained()
     imgs, truths = held_out()

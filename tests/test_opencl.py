@@ -125,6 +125,20 @@ def test_row_dots_kernel_gives_the_update_within_1e4_relative(kern):
 
 
 @needs_cl
+def test_row_sqnorms_kernel_and_the_similarity_update(kern, both):
+    rng = np.random.default_rng(5)
+    e = fit._padded(rng.normal(0, 30, (3, 1000)), 1024)
+    got = kern.read(kern.row_sqnorms(kern.upload(e), 3, 1024), (3,))
+    np.testing.assert_allclose(got, fit.row_sqnorms_ref(e), rtol=1e-5)
+    _, fn, fc = both
+    for a, b in zip(fn.data, fc.data):
+        np.testing.assert_allclose(b.R4, a.R4, atol=2e-4 * np.abs(a.R4).max())
+        rq4 = kern.read(b.device.RQ4, (4 + b.nq, b.PP))
+        np.testing.assert_allclose(rq4[:4, : b.P], b.R4, atol=1e-7)
+        np.testing.assert_allclose(rq4[4:, : b.P], b.Q.T, atol=1e-6)
+
+
+@needs_cl
 def test_combine_rows_kernel(kern):
     rng = np.random.default_rng(3)
     K, NJ, PP = 5, 4, 128

@@ -204,7 +204,7 @@ def test_cli_fit_writes_pts_and_json(tmp_path, model_file, capsys):
 
 
 def test_cli_bench_fit_json(capsys):
-    args = ["bench", "fit", "--subjects", "alice", "--fits", "3", "--frames", "3", "--batch", "2"]
+    args = ["bench", "fit", "--subjects", "alice", "--fits", "3", "--frames", "3", "--batch", "2", "--size", "240x320"]
     assert main(args + ["--backends", "numpy", "--json", "--quiet"]) == 0
     d = json.loads(capsys.readouterr().out)
     r = d["results"]["numpy"]
@@ -213,4 +213,5 @@ def test_cli_bench_fit_json(capsys):
         assert {"median", "p90"} <= set(r[s]["ms"]) and r[s]["ms"]["median"] > 0
         assert set(r[s]["error"]) >= {"mean", "median", "below_0.05"}
     assert r["tracking"]["frames"] == 3 and 0 <= r["tracking"]["tracked_fraction"] <= 1
+    assert d["config"]["size"] == [240, 320]
     assert main(["bench"]) == 2 and "name a benchmark" in capsys.readouterr().err
