@@ -515,6 +515,14 @@ def _crop_box(shape: np.ndarray, img_h: int, img_w: int, margin: float, f: int) 
     return x0, y0, x1, y1
 
 
+def _at_least_2x2(img: np.ndarray) -> np.ndarray:
+    """float32, C-contiguous, edge-padded to 2x2 at least (the bilinear cell needs two pixels)."""
+    h, w = img.shape
+    if h < 2 or w < 2:
+        img = np.pad(img, ((0, max(0, 2 - h)), (0, max(0, 2 - w))), mode="edge")
+    return np.ascontiguousarray(img, dtype=np.float32)
+
+
 class Fitter:
     """Coarse-to-fine project-out IC fitting of one model (or one level).
 
@@ -624,15 +632,8 @@ class Fitter:
             h, w = img.shape[:2]
             x0, y0, x1, y1 = _crop_box(s, h, w, self.crop_margin, f)
             grey = to_grey(img[y0:y1, x0:x1])
-            if grey.shape[0] < 2 or grey.shape[1] < 2:
-                grey = np.pad(grey, ((0, max(0, 2 - grey.shape[0])), (0, max(0, 2 - grey.shape[1]))), mode="edge")
             origins[i] = (x0, y0)
-            out.append(
-                [
-                    np.ascontiguousarray(level_image(grey, lv.image_scale, lv.blur_sigma), np.float32)
-                    for lv in self.levels
-                ]
-            )
+            out.append([_at_least_2x2(level_image(grey, lv.image_scale, lv.blur_sigma)) for lv in self.levels])
         return out, origins
 
     # ------------------------------------------------------------------ backends
@@ -767,6 +768,10 @@ class Fitter:
             lv = self.levels[li]
             state = self._begin_level(li, [pf[li] for pf in per_face])
             c = self.project(li, to_level(shapes - origins[:, None, :], lv.image_scale))
+            bad = ~np.all(np.isfinite(c), axis=1)
+            if bad.any():  # a non-finite start: nothing to fit (the kernels take finite parameters only)
+                diverged |= bad
+                c[bad] = 0.0
             if self.similarity_first and li == n_levels - 1 and n_levels > 1:
                 self._iterate(li, state, c, diverged, iters, True, self.max_iters[li])
             converged, stop = self._iterate(li, state, c, diverged, iters, False, self.max_iters[li])

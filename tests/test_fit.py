@@ -245,6 +245,8 @@ def test_grey_input_and_degenerate_starts():
     assert nan.diverged and not nan.converged
     far = f.fit(imgs[2], truths[2] + 5000.0)  # entirely outside the image: no crash, a bad score
     assert far.quality > 0.5 or far.diverged
+    tiny = f.fit(imgs[2][:3, :5], truths[2])  # an image smaller than the pyramid's cells
+    assert tiny.iterations >= 0 and tiny.shape.shape == (68, 2)
 
 
 def test_fit_level_only_and_cached_fitters():

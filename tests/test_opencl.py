@@ -163,6 +163,10 @@ def test_whole_fit_matches_numpy_within_005_px(both):
     # one face at a time gives the batch's answer
     single = fc.fit(imgs[0], inits[0])
     assert np.abs(single.shape - rc[0].shape).max() < 1e-3
+    # degenerate inputs stay inside the buffers: a tiny image, a start far outside, NaN
+    for img, start in ((imgs[1][:3, :5], truths[1]), (imgs[1], truths[1] + 4000.0), (imgs[1], truths[1] * np.nan)):
+        a, b = fn.fit(img, start), fc.fit(img, start)
+        assert b.diverged == a.diverged and np.isfinite(b.quality)
 
 
 # ---------------------------------------------------------------------------
