@@ -288,7 +288,7 @@ def _transfer_args(p):
     p.add_argument("--input-format", default=None, help="force the input container format (e.g. for a pipe)")
     p.add_argument("--compositor", default="native", help="native (default), a native backend name, or reference")
     p.add_argument("--smooth", type=float, default=0.3, help="temporal smoothing of the tracked shape (default 0.3)")
-    p.add_argument("--max-pixels", type=int, default=None, help="largest frame accepted (default 3840*2160)")
+    p.add_argument("--max-pixels", type=int, default=None, help="largest frame accepted, in pixels (default 1920*1080)")
     p.add_argument("--keep-partial", action="store_true", help="on error keep a valid file up to the last frame")
     p.add_argument("--stats", default=None, metavar="FILE.json", help="write per-stage timings and tracking counts")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -371,6 +371,19 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     except BrokenPipeError:
         return 141
+    except MemoryError:
+        print(f"pyengine {args.command}: error: out of memory", file=sys.stderr)
+        return 71
+    except Exception as e:  # noqa: BLE001 - the last line of defence: one line, never a traceback
+        if os.environ.get("PYENGINE_DEBUG"):
+            raise
+        name = type(e).__module__.split(".")[0]
+        kind = "media error" if name == "av" else f"internal error ({type(e).__name__})"
+        print(
+            f"pyengine {args.command}: {kind}: {e} (set PYENGINE_DEBUG=1 for a traceback)",
+            file=sys.stderr,
+        )
+        return 10 if name == "av" else 70
 
 
 if __name__ == "__main__":

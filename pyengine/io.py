@@ -34,8 +34,11 @@ from .errors import (
     VideoError,
 )
 
-#: Largest frame the engine takes by default (pixels): 4K UHD.
-DEFAULT_MAX_PIXELS = 3840 * 2160
+#: Largest frame the engine takes by default (pixels): 1080p. Larger frames
+#: (4K) are refused with a clear message unless ``--max-pixels`` allows them:
+#: a face fitted at 1080p is already far above the models' resolution, and
+#: 4K frames cost 4x the codec and compositing time for nothing.
+DEFAULT_MAX_PIXELS = 1920 * 1080
 
 #: Container formats for ``-o -`` (stdout) and their PyAV names.
 STREAM_FORMATS = {"mpegts": "mpegts", "matroska": "matroska", "mkv": "matroska", "mp4": "mp4"}
@@ -227,11 +230,21 @@ class Writer:
             opts["preset"] = preset
         self.video.options = opts
         self.stream_map = {}
+        self.adts: set[int] = set()  # ADTS AAC streams whose config is still unknown
+        self.strip: set[int] = set()  # AAC streams whose ADTS headers must go (not into mpegts)
         for s in copy_streams:
             try:
                 self.stream_map[s.index] = self.container.add_stream_from_template(s)
             except (av.error.FFmpegError, ValueError) as e:
                 print(f"pyengine: warning: cannot copy {s.type} stream {s.index} into {fmt}: {e}", file=sys.stderr)
+                continue
+            if s.codec_context.name == "aac" and fmt != "mpegts":
+                self.strip.add(s.index)
+                if not s.codec_context.extradata:
+                    self.adts.add(s.index)
+        # packets held back until every ADTS stream's config is known (the
+        # container header needs it)
+        self._held: list | None = [] if self.adts else None
         if rotation:
             self.video.set_display_rotation(rotation)
         self.frames_written = 0
@@ -241,17 +254,38 @@ class Writer:
         """Encode one frame; its ``pts``/``time_base`` must be set."""
         try:
             for p in self.video.encode(frame):
-                self.container.mux(p)
+                self._mux(p)
         except av.error.FFmpegError as e:
             raise VideoError(f"encoding failed at frame {self.frames_written}: {e}", self.label) from None
         self.frames_written += 1
 
+    def _mux(self, packet) -> None:
+        if self._held is None:
+            self.container.mux(packet)
+            return
+        self._held.append(packet)
+        if not self.adts or len(self._held) > 1000:
+            held, self._held = self._held, None
+            for p in held:
+                self.container.mux(p)
+
     def write_packet(self, packet: av.Packet) -> None:
-        out = self.stream_map.get(packet.stream.index)
+        idx = packet.stream.index
+        out = self.stream_map.get(idx)
         if out is None:
             return
-        packet.stream = out
-        self.container.mux(packet)
+        if self._held is not None and idx in self.adts:
+            # ADTS AAC into mp4/matroska: the config (AudioSpecificConfig) from
+            # the first frame header goes into the stream's extradata, as
+            # ffmpeg's aac_adtstoasc does
+            asc = _adts_config(bytes(packet))
+            if asc is not None:
+                out.codec_context.extradata = asc
+                self.adts.discard(idx)
+        try:
+            self._mux(_strip_adts(packet, out) if idx in self.strip else _restream(packet, out))
+        except av.error.FFmpegError as e:
+            raise VideoError(f"remuxing {packet.stream.type} failed: {e}", self.label) from None
 
     def _abort(self):
         try:
@@ -272,7 +306,11 @@ class Writer:
             return
         try:
             for p in self.video.encode():
-                self.container.mux(p)
+                self._mux(p)
+            if self._held is not None:
+                held, self._held = self._held, None
+                for p in held:
+                    self.container.mux(p)
             self.container.close()
         except av.error.FFmpegError as e:
             self._abort()
@@ -282,6 +320,32 @@ class Writer:
                 os.unlink(self.tmp)
                 return
             os.replace(self.tmp, self.dst)
+
+
+def _adts_config(data: bytes) -> bytes | None:
+    """The 2-byte AudioSpecificConfig of an ADTS frame header (None if not ADTS)."""
+    if len(data) < 7 or data[0] != 0xFF or (data[1] & 0xF0) != 0xF0:
+        return None
+    profile = (data[2] >> 6) & 3
+    freq = (data[2] >> 2) & 15
+    chans = ((data[2] & 1) << 2) | (data[3] >> 6)
+    return bytes([((profile + 1) << 3) | (freq >> 1), ((freq & 1) << 7) | (chans << 3)])
+
+
+def _restream(packet: av.Packet, out) -> av.Packet:
+    packet.stream = out
+    return packet
+
+
+def _strip_adts(packet: av.Packet, out) -> av.Packet:
+    """An AAC packet without its ADTS header (raw AAC passes unchanged)."""
+    data = bytes(packet)
+    if len(data) < 7 or data[0] != 0xFF or (data[1] & 0xF0) != 0xF0:
+        return _restream(packet, out)
+    q = av.Packet(data[7 if data[1] & 1 else 9 :])
+    q.pts, q.dts, q.time_base, q.duration = packet.pts, packet.dts, packet.time_base, packet.duration
+    q.stream = out
+    return q
 
 
 def frame_to_rgb(frame: av.VideoFrame) -> np.ndarray:
