@@ -106,9 +106,10 @@ __kernel void row_dots(__global const float *X, __global const float *Y, const i
     if (lid == 0) out[g] = scratch[0];
 }
 
-// out[n] = sum_p Y[n, p]^2 (one work-group per row n = get_group_id(1)), the
-// squared norm of each face's error image.
-__kernel void row_sqnorms(__global const float *Y, const int n8, __global float *out, __local float *scratch) {
+// out[offset + n] = sum_p Y[n, p]^2 (one work-group per row n = get_group_id(1)),
+// the squared norm of each face's error image.
+__kernel void row_sqnorms(__global const float *Y, const int n8, __global float *out, const int offset,
+                          __local float *scratch) {
     const int lid = get_local_id(0);
     const int L = get_local_size(0);
     const int n = get_group_id(1);
@@ -129,7 +130,7 @@ __kernel void row_sqnorms(__global const float *Y, const int n8, __global float 
         if (lid < off) scratch[lid] += scratch[lid + off];
         barrier(CLK_LOCAL_MEM_FENCE);
     }
-    if (lid == 0) out[n] = scratch[0];
+    if (lid == 0) out[offset + n] = scratch[0];
 }
 
 // ------------------------------------------------------------------ iteration

@@ -312,12 +312,14 @@ class CLKernels:
         )
         return out
 
-    def row_sqnorms(self, Y, N: int, PP: int, out=None):
-        """Device ``out`` (N,) with ``out[n] = Σ_p Y[n, p]²``; see :func:`row_sqnorms_ref`."""
+    def row_sqnorms(self, Y, N: int, PP: int, out=None, offset: int = 0):
+        """Device ``out[offset + n] = Σ_p Y[n, p]²`` (N values); see :func:`row_sqnorms_ref`."""
         if out is None:
-            out = self.empty(4 * N)
+            out = self.empty(4 * (N + offset))
         L = LOCAL_DOTS
-        self._run(self.k_sq, (L, N), (L, 1), Y, np.int32(PP // 8), out, self.cl.LocalMemory(4 * L))
+        self._run(
+            self.k_sq, (L, N), (L, 1), Y, np.int32(PP // 8), out, np.int32(offset), self.cl.LocalMemory(4 * L)
+        )
         return out
 
     def warp_error(self, images, info, face_of, params, x0, J, A0, P: int, PP: int, K: int, F: int, err):
@@ -359,6 +361,11 @@ class LevelData:
         self.q_A = self.Q.T @ np.asarray(self.level.A, dtype=np.float64)  # QᵀA: λ = (QᵀA)ᵀ(Qᵀe)
         self.RQ = np.ascontiguousarray(np.concatenate([self.R, self.Q.T]))  # (K + q, P): one reduction per iteration
         self.RQ4 = np.ascontiguousarray(np.concatenate([self.R4, self.Q.T]))
+        B = np.asarray(self.level.basis, dtype=np.float64)
+        omega_b = np.empty_like(B)  # Ω B: (x, y) -> (−y, x) for every landmark
+        omega_b[0::2] = -B[1::2]
+        omega_b[1::2] = B[0::2]
+        self.rot = B.T @ omega_b  # (K, K)
 
     @property
     def nq(self) -> int:
@@ -577,6 +584,7 @@ class Fitter:
         scales = [lv.image_scale for lv in self.levels]
         self._factor = max(1, int(round(1.0 / min(scales))))
         self._buffers: dict = {}
+        self._face_of = None  # the active-face list last written to the device
 
     # ------------------------------------------------------------------ helpers
     def project(self, li: int, shape_level: np.ndarray) -> np.ndarray:
@@ -594,16 +602,13 @@ class Fitter:
         """The inverse-compositional update of parameters ``c`` (F, K) by ``Δc``."""
         if self.composition == "first_order":
             return c - dc
-        lv, ld = self.levels[li], self.data[li]
-        s = self.shape_of(li, c)  # (F, 68, 2)
-        d = (dc @ lv.basis.T).reshape(-1, 68, 2)
-        raw = c[:, :4] @ ld.sim.T  # (F, 4): a, b, tx, ty
+        # s_new = s − M (BΔc) per landmark with M = [[a, −b], [b, a]] the current pose's linear
+        # part; projected back, c_new = c − a Δc − b (BᵀΩB) Δc (BᵀB = I, Ω rotates every point by 90°)
+        ld = self.data[li]
+        raw = c[:, :4] @ ld.sim.T  # (F, 4): a − 1, b, tx, ty
         a = 1.0 + raw[:, 0:1]
         b = raw[:, 1:2]
-        dx = a * d[:, :, 0] - b * d[:, :, 1]
-        dy = b * d[:, :, 0] + a * d[:, :, 1]
-        s_new = s - np.stack([dx, dy], axis=-1)
-        return self.project(li, s_new)
+        return c - a * dc - b * (dc @ ld.rot.T)
 
     def shape_params(self, li: int, shape_level: np.ndarray) -> np.ndarray:
         """Similarity-free shape parameters: the shape aligned to ``s0`` by the
@@ -657,6 +662,8 @@ class Fitter:
         if buf is None or buf.size < nbytes:
             buf = self.kernels.empty(max(nbytes, 2 * (buf.size if buf is not None else 0)))
             self._buffers[name] = buf
+            if name == "face_of":
+                self._face_of = None
         return buf
 
     def _warp_error(self, li: int, state, face_of: np.ndarray, c: np.ndarray):
@@ -669,7 +676,10 @@ class Fitter:
         fbuf = self._scratch("face_of", 4 * F)
         err = self._scratch("err", 4 * F * ld.PP)
         kern.write(pbuf, _f32(c))
-        kern.write(fbuf, _i32(face_of))
+        fo = _i32(face_of)
+        if self._face_of is None or not np.array_equal(self._face_of, fo):  # unchanged while no face stops
+            kern.write(fbuf, fo)
+            self._face_of = fo
         kern.warp_error(state[0], state[1], fbuf, pbuf, dev.x0, dev.J, dev.A0, ld.P, ld.PP, ld.K, F, err)
         return err
 
@@ -684,12 +694,11 @@ class Fitter:
         else:
             kern = self.kernels
             rows = k + ld.nq
-            obuf = self._scratch("dots", 4 * F * rows)
-            nbuf = self._scratch("norms", 4 * F)
+            obuf = self._scratch("dots", 4 * F * (rows + 1))
             kern.row_dots(ld.device.RQ4 if sim_only else ld.device.RQ, e, rows, F, ld.PP, out=obuf)
-            kern.row_sqnorms(e, F, ld.PP, out=nbuf)
-            ee = kern.read(nbuf, (F,)).astype(np.float64)
-            out = kern.read(obuf, (F, rows)).astype(np.float64)
+            kern.row_sqnorms(e, F, ld.PP, out=obuf, offset=F * rows)  # one read for both
+            both = kern.read(obuf, (F * (rows + 1),)).astype(np.float64)
+            out, ee = both[: F * rows].reshape(F, rows), both[F * rows :]
         dc = np.zeros((F, ld.K))
         dc[:, :k] = out[:, :k]
         return dc, out[:, k:], ee

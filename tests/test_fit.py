@@ -188,6 +188,26 @@ def test_quality_separates_good_and_bad_fits_and_ignores_gain_and_bias():
     np.testing.assert_allclose(good.appearance, lv.A.T @ (tex - lv.A0), atol=1e-3)  # float32 level images
 
 
+def test_similarity_composition_maps_the_update_through_the_pose():
+    lv = trained().levels[0]
+    f = fit.Fitter(lv, backend="numpy")
+    K = f.data[0].K
+    rng = np.random.default_rng(9)
+    pose = synth.similarity(lv.s0 - lv.s0.mean(0), 1.7, 25.0, 160.0, 120.0)  # scaled 1.7, rotated 25°
+    c = f.project(0, pose)[None, :]
+    c[0, 4:] = rng.normal(0, 2, K - 4)  # plus some expression
+    dc = rng.normal(0, 1, c.shape)
+    got = f.compose(0, c, dc)
+    # explicit: every landmark moves by −M (BΔc)_v, M the linear part of the pose
+    sim_only = c.copy()
+    sim_only[0, 4:] = 0.0
+    m, _ = M.similarity_fit(lv.s0, f.shape_of(0, sim_only[0]))
+    assert np.hypot(*m[:, 0]) == pytest.approx(1.7) and np.degrees(np.arctan2(m[1, 0], m[0, 0])) == pytest.approx(25)
+    s_new = f.shape_of(0, c[0]) - (lv.basis @ dc[0]).reshape(68, 2) @ m.T
+    np.testing.assert_allclose(got[0], f.project(0, s_new), atol=1e-8)
+    assert np.allclose(fit.Fitter(lv, backend="numpy", composition="first_order").compose(0, c, dc), c - dc)
+
+
 def test_residual_safeguard_and_similarity_first_stage():
     model = trained()
     imgs, truths = held_out()
