@@ -317,9 +317,7 @@ class CLKernels:
         if out is None:
             out = self.empty(4 * (N + offset))
         L = LOCAL_DOTS
-        self._run(
-            self.k_sq, (L, N), (L, 1), Y, np.int32(PP // 8), out, np.int32(offset), self.cl.LocalMemory(4 * L)
-        )
+        self._run(self.k_sq, (L, N), (L, 1), Y, np.int32(PP // 8), out, np.int32(offset), self.cl.LocalMemory(4 * L))
         return out
 
     def warp_error(self, images, info, face_of, params, x0, J, A0, P: int, PP: int, K: int, F: int, err):
