@@ -333,3 +333,180 @@ def _print_fit(out: dict) -> None:
                 f"{b:6s} track: {100 * t['tracked_fraction']:.1f}% of {t['frames']} frames tracked, "
                 f"error mean {f(t['error_mean'], '.4f')}, {f(t['ms_per_frame']['median'], '.1f')} ms/frame"
             )
+
+
+# --------------------------------------------------------------------------
+# bench compose (the compositor; the scene and timing live in compose.py)
+
+
+def _compose_args(p):
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.add_argument("--quiet", action="store_true")
+
+
+@bench("compose", "compositor ms per face (native backends vs the numpy reference, one run)", _compose_args)
+def bench_compose(args) -> dict:
+    from .compose import bench_compose as run_compose
+    from .compose import format_bench
+
+    out = run_compose()
+    if not args.json:
+        print(format_bench(out))
+    return out
+
+
+# --------------------------------------------------------------------------
+# bench stream
+
+
+def _stream_args(p):
+    p.add_argument("--frames", type=int, default=600, help="frames of the generated 640x480 video (default 600)")
+    p.add_argument("--long-factor", type=int, default=10, help="the long video is this many times longer (default 10)")
+    p.add_argument("--source", default="alice", help="synthetic source subject (default alice)")
+    p.add_argument("--avatar", default="face=ogre,mouth=goblin,nose=ogre,eyes=joker", help="avatar spec")
+    p.add_argument("--codec", default="libx264")
+    p.add_argument("--preset", default="ultrafast", help="encoder preset, same for both runs (default ultrafast)")
+    p.add_argument("--crf", type=int, default=23)
+    p.add_argument("--compositor", default="native")
+    p.add_argument("--backend", default="auto", help="fitting backend (default auto)")
+    p.add_argument("--workdir", default=None, help="keep the generated videos and models here (default: a temp dir)")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.add_argument("--quiet", action="store_true")
+
+
+def _stream_child(spec: dict) -> dict:
+    """One measured run, in its own process so its peak RSS is its own."""
+    from .pipeline import Engine, IdentityProcessor
+    from .pipeline import run as run_pipeline
+
+    if spec["kind"] == "codec":
+        proc = IdentityProcessor()
+    else:
+        proc = Engine(
+            spec["source"], spec["avatar"], subject_dir=spec["models"], compositor=spec["compositor"],
+            backend=spec["backend"],
+        )  # fmt: skip
+    t0 = time.perf_counter()
+    st = run_pipeline(
+        spec["input"], spec["output"], proc, codec=spec["codec"], preset=spec["preset"], crf=spec["crf"],
+        progress=False,
+    )  # fmt: skip
+    wall = time.perf_counter() - t0
+    d = st.as_dict()
+    d["fps"] = round(d["frames_out"] / wall, 3)
+    d["peak_rss_mb"] = _peak_rss_mb()
+    return d
+
+
+def _peak_rss_mb() -> float:
+    """This process's peak resident set size. VmHWM belongs to the process's
+    own address space; ru_maxrss would carry the parent's peak across fork+exec."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return round(int(line.split()[1]) / 1024.0, 1)
+    except OSError:
+        pass
+    import resource
+
+    return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1)
+
+
+def _run_child(spec: dict) -> dict:
+    import subprocess
+
+    code = (
+        "import json, sys; from pyengine.bench import _stream_child; "
+        "print(json.dumps(_stream_child(json.loads(sys.argv[1]))))"
+    )
+    r = subprocess.run([sys.executable, "-c", code, json.dumps(spec)], capture_output=True, text=True)
+    if r.returncode != 0:
+        from .errors import PyengineError
+
+        raise PyengineError(f"bench stream: {spec['kind']} run failed: {r.stderr.strip().splitlines()[-1:]}")
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def _loop_video(src: str, dst: str, times: int) -> None:
+    """``dst`` = ``src`` repeated ``times`` times, by stream copy (no re-encode)."""
+    import av
+
+    with av.open(src) as inp, av.open(dst, "w") as out:
+        vin = inp.streams.video[0]
+        vout = out.add_stream_from_template(vin)
+        span = None
+        for k in range(times):
+            inp.seek(0)
+            last = 0
+            for pkt in inp.demux(vin):
+                if pkt.dts is None:
+                    continue
+                if span is None and k == 0:
+                    last = max(last, pkt.pts + (pkt.duration or 0))
+                off = 0 if span is None else k * span
+                pkt.pts += off
+                pkt.dts += off
+                pkt.stream = vout
+                out.mux(pkt)
+                if k == 0:
+                    last = max(last, pkt.pts + (pkt.duration or 0))
+            if span is None:
+                span = last
+
+
+@bench("stream", "end-to-end streaming fps vs the codec-only ceiling, per-stage ms, peak RSS", _stream_args)
+def bench_stream(args) -> dict:
+    import os
+    import tempfile
+
+    from .model import TrainingConfig, save_model, train
+    from .synth import training_set, write_performance
+    from .transfer import parse_avatar_spec
+
+    work = args.workdir or tempfile.mkdtemp(prefix="pyengine-bench-stream-")
+    os.makedirs(work, exist_ok=True)
+    models = os.path.join(work, "models")
+    os.makedirs(models, exist_ok=True)
+    names = {args.source} | {v for v in parse_avatar_spec(args.avatar).values() if v != "source"}
+    for name in sorted(names):
+        path = os.path.join(models, f"{name}.npz")
+        if not os.path.exists(path):
+            _log(args, f"training {name}")
+            data = training_set(name, 16, 0)
+            save_model(train([d[0] for d in data], [d[1] for d in data], TrainingConfig(), name_hint=name,
+                             progress=False), path)  # fmt: skip
+    short = os.path.join(work, f"source_{args.frames}.mp4")
+    if not os.path.exists(short):
+        _log(args, f"rendering a {args.frames}-frame 640x480 30 fps performance of {args.source}")
+        write_performance(short, short + ".jsonl", args.source, n_frames=args.frames, fps=30, seed=1, crf=18)
+    long = os.path.join(work, f"source_{args.frames}x{args.long_factor}.mp4")
+    if args.long_factor > 1 and not os.path.exists(long):
+        _loop_video(short, long, args.long_factor)
+    base = {
+        "source": os.path.join(models, f"{args.source}.npz"), "avatar": args.avatar, "models": models,
+        "codec": args.codec, "preset": args.preset, "crf": args.crf, "compositor": args.compositor,
+        "backend": args.backend,
+    }  # fmt: skip
+    out = {"frames": args.frames, "size": [640, 480], "codec": args.codec, "preset": args.preset, "crf": args.crf}
+    _log(args, "codec-only ceiling (decode -> RGB -> encode)")
+    codec = _run_child({**base, "kind": "codec", "input": short, "output": os.path.join(work, "codec.mp4")})
+    _log(args, "end to end (track + transfer + composite)")
+    e2e = _run_child({**base, "kind": "engine", "input": short, "output": os.path.join(work, "e2e.mp4")})
+    out["fps_codec_only"] = codec["fps"]
+    out["fps_end_to_end"] = e2e["fps"]
+    out["ratio_to_ceiling"] = round(e2e["fps"] / codec["fps"], 4) if codec["fps"] else None
+    out["peak_rss_mb"] = e2e["peak_rss_mb"]
+    out["peak_rss_mb_codec_only"] = codec["peak_rss_mb"]
+    out["stages_ms"] = {k: v["ms_per_frame"] for k, v in e2e["stages_ms"].items()}
+    out["frames_tracked"] = e2e.get("frames_tracked")
+    out["fit_backend"] = e2e.get("fit_backend")
+    if args.long_factor > 1:
+        _log(args, f"end to end on the {args.long_factor}x longer video (peak RSS)")
+        lg = _run_child({**base, "kind": "engine", "input": long, "output": os.path.join(work, "e2e_long.mp4")})
+        out["long"] = {"frames": lg["frames_out"], "fps_end_to_end": lg["fps"], "peak_rss_mb": lg["peak_rss_mb"]}
+        out["peak_rss_ratio_long_to_short"] = round(lg["peak_rss_mb"] / e2e["peak_rss_mb"], 3)
+    out["workdir"] = work
+    if not args.json:
+        print(json.dumps(out, indent=2))
+    return out
