@@ -31,3 +31,20 @@ def test_demo_writes_subjects_models_video_and_sheet(demo, capsys):
     assert n_audio == n_audio_in and size == size_in == (640, 480)
     assert summary["video"]["tracked"] >= 10
     assert (demo / "sheet.png").stat().st_size > 10_000
+
+
+def test_readme_python_example_runs(demo, tmp_path, monkeypatch):
+    """The README's embedding example, verbatim, against the demo's output."""
+    import re
+    from pathlib import Path
+
+    readme = (Path(__file__).resolve().parent.parent / "README.md").read_text()
+    section = readme.split("## Embedding", 1)[1]
+    code = re.search(r"```python\n(.*?)```", section, re.S).group(1)
+    assert len(code.strip().splitlines()) <= 12
+    (tmp_path / "demo_out").symlink_to(demo)
+    monkeypatch.chdir(tmp_path)
+    exec(compile(code, "README.md", "exec"), {})
+    got, _, _, _ = probe(tmp_path / "alice_as_ogre.mp4")
+    want, _, _, _ = probe(demo / "subjects" / "alice" / "performance.mp4")
+    assert got == want
