@@ -520,6 +520,20 @@ def _crop_box(shape: np.ndarray, img_h: int, img_w: int, margin: float, f: int) 
     return x0, y0, x1, y1
 
 
+_GREY = np.array([[0.299, 0.587, 0.114]], dtype=np.float32)
+
+
+def _grey(img: np.ndarray) -> np.ndarray:
+    """:func:`pyengine.model.to_grey` (Rec. 601 weights), float32, fast for uint8 RGB."""
+    a = np.asarray(img)
+    if a.ndim == 3 and a.shape[2] >= 3 and a.dtype == np.uint8:
+        import cv2
+
+        g = cv2.transform(np.ascontiguousarray(a[..., :3], dtype=np.float32), _GREY)
+        return g.reshape(a.shape[:2])
+    return to_grey(a).astype(np.float32)
+
+
 def _at_least_2x2(img: np.ndarray) -> np.ndarray:
     """float32, C-contiguous, edge-padded to 2x2 at least (the bilinear cell needs two pixels)."""
     h, w = img.shape
@@ -543,8 +557,9 @@ class Fitter:
         device: str | None = None,
         max_iters: int | tuple[int, ...] = 30,
         tol: float = 0.05,
+        coarse_tol: float = 0.2,
         composition: str = "similarity",
-        crop_margin: float = 0.4,
+        crop_margin: float = 0.3,
         patience: int = 3,
         similarity_first: bool = True,
     ):
@@ -575,6 +590,7 @@ class Fitter:
             raise ValueError(f"max_iters needs {n} values (fine first), got {len(mi)}")
         self.max_iters = mi  # fine first, like levels
         self.tol = float(tol)
+        self.coarse_tol = float(coarse_tol)
         self.composition = composition
         self.crop_margin = float(crop_margin)
         self.patience = int(patience)
@@ -634,7 +650,7 @@ class Fitter:
                 raise ValueError(f"image {i}: expected (H, W) or (H, W, 3), got shape {img.shape}")
             h, w = img.shape[:2]
             x0, y0, x1, y1 = _crop_box(s, h, w, self.crop_margin, f)
-            grey = to_grey(img[y0:y1, x0:x1])
+            grey = _grey(img[y0:y1, x0:x1])
             origins[i] = (x0, y0)
             out.append([_at_least_2x2(level_image(grey, lv.image_scale, lv.blur_sigma)) for lv in self.levels])
         return out, origins
@@ -719,7 +735,7 @@ class Fitter:
                 return self._fit_batch(images, shapes)
         return self._fit_batch(images, shapes)
 
-    def _iterate(self, li, state, c, diverged, iters, sim_only: bool, max_iters: int):
+    def _iterate(self, li, state, c, diverged, iters, sim_only: bool, max_iters: int, tol: float):
         """Iterate level ``li`` on the faces not yet diverged; updates ``c``,
         ``diverged`` and ``iters`` in place, returns ``(converged, stop)``."""
         F = len(c)
@@ -753,7 +769,7 @@ class Fitter:
             c[active] = cn
             diverged[active[bad]] = True
             stop[active[bad]] = "diverged"
-            done = (move < self.tol) & ~bad & ~stalled
+            done = (move < tol) & ~bad & ~stalled
             stuck = stalled & ~bad
             converged[active[done | stuck]] = True
             stop[active[done]] = "tolerance"
@@ -780,8 +796,9 @@ class Fitter:
                 diverged |= bad
                 c[bad] = 0.0
             if self.similarity_first and li == n_levels - 1 and n_levels > 1:
-                self._iterate(li, state, c, diverged, iters, True, self.max_iters[li])
-            converged, stop = self._iterate(li, state, c, diverged, iters, False, self.max_iters[li])
+                self._iterate(li, state, c, diverged, iters, True, self.max_iters[li], self.coarse_tol)
+            tol = self.tol if li == 0 else self.coarse_tol  # coarse levels only bring the fine one in
+            converged, stop = self._iterate(li, state, c, diverged, iters, False, self.max_iters[li], tol)
             shapes = from_level(self.shape_of(li, c), lv.image_scale) + origins[:, None, :]
         # final texture parameters and quality at the fine level
         e = self._warp_error(0, state, np.arange(F), c)

@@ -8,7 +8,9 @@ every later frame starts from the previous frame's fit. A fit **fails** when
 * its quality score (the normalised residual, :mod:`pyengine.fit`) is above
   ``max_quality``,
 * a similarity-free shape parameter lies beyond ``±max_sigma`` standard
-  deviations of the training set, or
+  deviations of the training set (unless the refit from a new detection
+  lands on the same shape: standard deviations from ~16 training images
+  understate how far a performance goes, measured on the demo videos), or
 * a triangle of the mesh folded over.
 
 On a failure the tracker detects the face again and refits; if that fails
@@ -39,7 +41,7 @@ import numpy as np
 
 from . import detect
 from .fit import FitResult, get_fitter
-from .landmarks import folded_triangles
+from .landmarks import folded_triangles, normalised_error
 
 DEFAULT_MAX_QUALITY = 0.6
 DEFAULT_MAX_SIGMA = 3.0
@@ -77,6 +79,7 @@ class Tracker:
         self.max_quality = float(max_quality)
         self.max_sigma = float(max_sigma)
         self.smoothing = float(smoothing)
+        self.agree = 0.01  # two fits agree: mean landmark distance below 1% of the outer-eye-corner distance
         self.reset()
 
     @property
@@ -133,6 +136,7 @@ class Tracker:
         last: FitResult | None = None
         attempts = [("track", self.previous)] if self.previous is not None else []
         attempts.append(("detect", None))
+        sigma_only: FitResult | None = None
         for source, start in attempts:
             if start is None:
                 start = self._detect_start(image)
@@ -141,6 +145,13 @@ class Tracker:
             r = self.fitter.fit(image, start)
             last = r
             why = self.failure(r, np.shape(image))
+            if why.startswith("shape mode"):
+                # beyond ±max_sigma alone: σ from ~16 training images understates the spread of a
+                # performance, so a fit that an independent start (the re-detection) reproduces is
+                # kept; one the refit does not reproduce fails
+                if sigma_only is not None and normalised_error(r.shape, sigma_only.shape) < self.agree:
+                    why = ""
+                sigma_only = r
             if not why:
                 self.previous = r.shape
                 return TrackResult(True, self._smooth(r.shape, source), r.quality, source, "", r)

@@ -97,6 +97,25 @@ def test_failure_tests():
     assert tr.failure(away, img.shape) == "left the image"
 
 
+def test_shape_sigma_failures_are_kept_only_when_the_refit_agrees():
+    m = subject_model()
+    frames = clip()
+    for agree, kept in ((0.01, True), (0.0, False)):
+        tr = track.Tracker(m, backend="numpy")
+        assert tr.step(frames[2][0]).tracked and tr.detections == 1
+        tr.max_sigma, tr.agree = 0.01, agree  # now every fit is "beyond ±σ"
+        r = tr.step(frames[3][0])
+        assert tr.detections == 2  # the tracked fit was flagged: detect again and refit
+        if kept:  # the re-detected refit reproduced the tracked fit: keep it
+            assert r.tracked and r.source == "detect"
+            assert landmarks.normalised_error(r.shape, frames[3][1]) < 0.03
+        else:  # no agreement: skip the frame
+            assert not r.tracked and r.reason.startswith("shape mode")
+    # on a first frame there is no second opinion: skipped
+    tr = track.Tracker(m, backend="numpy", max_sigma=0.01)
+    assert not tr.step(frames[3][0]).tracked
+
+
 def test_smoothing_blends_parameters_without_drift():
     m = subject_model()
     frames = clip()
