@@ -240,6 +240,8 @@ class CLKernels:
         self.k_warp = cl.Kernel(self.program, "warp_error")
         self.k_sq = cl.Kernel(self.program, "row_sqnorms")
         self._keep: list = []
+        self._last_args: dict = {}
+        self._arg_refs: dict = {}
         self.lock = threading.Lock()
 
     # -- buffers
@@ -269,7 +271,20 @@ class CLKernels:
         return out
 
     def _run(self, kernel, gsize, lsize, *args):
-        kernel.set_args(*args)
+        # set_args costs tens of µs on PoCL: skip it when the arguments are those of the last
+        # launch of this kernel (the same buffers, equal scalars and local sizes)
+        key = tuple(
+            a
+            if isinstance(a, (np.integer, np.floating))
+            else ("local", a.size)
+            if isinstance(a, self.cl.LocalMemory)
+            else (id(a), a.size)
+            for a in args
+        )
+        if self._last_args.get(id(kernel)) != key:
+            kernel.set_args(*args)
+            self._last_args[id(kernel)] = key
+            self._arg_refs[id(kernel)] = args  # keeps the ids valid
         self.cl.enqueue_nd_range_kernel(self.queue, kernel, gsize, lsize)
 
     # -- kernels (numpy references above: same names with _ref)
