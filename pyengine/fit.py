@@ -15,10 +15,10 @@ Per iteration, for every face of a batch in one launch:
 * ``warp_error``: the position of every reference pixel under the face's
   parameters, ``x(c) = x0 + J c`` (level coordinates), a bilinear sample of
   the level image and ``e = I(W(x; c)) − A0``;
-* ``row_dots``: ``Δc = R e`` (and ``Qᵀe``); ``row_sqnorms``: ``‖e‖²``.
+* ``row_dots``: ``Δc = R e`` and ``Qᵀe`` (``R`` and ``Qᵀ`` share one buffer);
+  ``row_sqnorms``: ``‖e‖²``.
 
-The reduction also gives ``Qᵀe`` (``R`` and ``Qᵀ`` share one buffer) and a
-second kernel ``‖e‖²``, hence the residual of every iterate: a face keeps its
+From ``Qᵀe`` and ``‖e‖²`` comes the residual of every iterate: a face keeps its
 best iterate and stops when the residual has not improved for ``patience``
 iterations ("stalled"; project-out IC otherwise creeps uphill when the
 face's appearance is far from A0). At the coarsest level a similarity-only
@@ -33,12 +33,14 @@ the basis, which is the inverse-compositional update to first order when
 the face is not at the reference frame's scale and rotation (it is, here:
 the fine level samples the image at full resolution while the reference
 frame has ~10k pixels). The fit stops when the largest landmark move is
-below ``tol`` level pixels, when it stalls, or after ``max_iters`` iterations
-per level.
+below ``tol`` level pixels (``coarse_tol`` on the coarser levels, which only
+bring the fine one in), when it stalls, or after ``max_iters`` iterations per
+level.
 
 Coarse to fine: each level looks at :func:`pyengine.model.level_image` of a
-crop around the face (crop origin and size aligned to the pyramid factors,
-so the result equals the whole image's pyramid inside the crop); shapes
+crop around the start shape (``crop_margin`` × the face size each side;
+origin and size aligned to the pyramid factors, so inside the crop it is the
+whole image's pyramid up to the blur at the crop border); shapes
 move between levels through image coordinates and are projected on each
 level's basis (``c = Bᵀ(s − s0)``; the basis is orthonormal).
 
@@ -48,8 +50,10 @@ texture outside ``span{1, A0, A}``. It lies in [0, 1], 0 is a perfect
 reconstruction, and it is blind to global gain and bias. Lower is better.
 
 Each OpenCL kernel (``kernels/fit.cl``) has its numpy reference with the
-same maths right above its wrapper (``*_ref``); the ``numpy`` backend runs
-the references (float64), the ``opencl`` backend the kernels (float32).
+same maths, ``<kernel>_ref``, in the section just above the kernel wrappers
+(:class:`CLKernels`); the ``numpy`` backend runs the references (float64),
+the ``opencl`` backend the kernels (float32). ``tests/test_opencl.py`` holds
+them together.
 """
 
 from __future__ import annotations
