@@ -86,19 +86,80 @@ def robust_distribution(
     nostrils, lip lines); plain statistics let those shift the mean and
     inflate the spread, so Eq. 16 would tint the component's skin away from
     the face's. Falls back to the plain estimate when too few pixels remain.
+
+    :func:`robust_distributions` computes several at once.
     """
-    x = np.asarray(pixels, dtype=np.float64).reshape(-1, 3)
-    w = np.ones(len(x)) if weights is None else np.asarray(weights, dtype=np.float64).reshape(-1)
-    d = distribution(x, w)
+    return robust_distributions([(pixels, weights)], cutoff=cutoff, iters=iters)[0]
+
+
+def robust_distributions(groups, cutoff: float = 6.25, iters: int = 4) -> list[ColourDistribution]:
+    """:func:`robust_distribution` of each ``(pixels, weights or None)`` in
+    ``groups``, computed together (one pass over all pixels per round).
+
+    Each round's moments are ``Σ w [x, 1][x, 1]ᵀ`` (a 4×4 product per group)
+    and the distance² is ``|L⁻¹ (x − μ)|²`` for the Cholesky factor ``L`` of
+    the guarded covariance: equal to :func:`distribution` on the kept pixels
+    up to rounding, without copying them.
+    """
+    xs, ws = [], []
+    for pixels, weights in groups:
+        x = np.asarray(pixels)
+        if x.ndim != 2 or x.shape[1] != 3:
+            x = x.reshape(-1, 3)
+        w = np.ones(len(x)) if weights is None else np.asarray(weights, dtype=np.float64).reshape(-1)
+        pos = w > 0
+        if not pos.all():  # pixels of weight 0 never count
+            x, w = x[pos], w[pos]
+        if len(x) < 2 or w.sum() <= 0:
+            raise ValueError("a colour distribution needs at least two pixels")
+        xs.append(x)
+        ws.append(w)
+    n_groups = len(xs)
+    if n_groups == 0:
+        return []
+    sizes = np.array([len(x) for x in xs])
+    ends = np.cumsum(sizes)
+    segs = [slice(int(e - n), int(e)) for e, n in zip(ends, sizes)]
+    xt = np.empty((4, int(ends[-1])))  # rows r, g, b, 1
+    for x, sl in zip(xs, segs):
+        xt[:3, sl] = x.T
+    xt[3] = 1.0
+    w_all = np.concatenate(ws)
+    mom = np.stack([(xt[:, sl] * w_all[sl]) @ xt[:, sl].T for sl in segs])  # (G, 4, 4)
+    need = np.maximum(10, 0.2 * sizes)
+    active = np.ones(n_groups, dtype=bool)
+    z = np.empty((3, xt.shape[1]))
+    white = np.empty((n_groups, 3, 4))
+    mu, cov = _from_moments(mom)
     for _ in range(iters):
-        cov = d.cov + np.eye(3) * max(1e-6, 1e-6 * np.trace(d.cov))
-        r = x - d.mean
-        m2 = ((r @ np.linalg.inv(cov)) * r).sum(axis=1)
-        keep = (m2 <= cutoff) & (w > 0)
-        if keep.sum() < max(10, 0.2 * np.count_nonzero(w > 0)):
+        tr = np.trace(cov, axis1=1, axis2=2)
+        guarded = cov + np.eye(3) * np.maximum(1e-6, 1e-6 * tr)[:, None, None]
+        li = np.linalg.inv(np.linalg.cholesky(guarded))
+        white[:, :, :3] = li
+        white[:, :, 3] = -np.einsum("gij,gj->gi", li, mu)
+        for g in np.flatnonzero(active):
+            np.matmul(white[g], xt[:, segs[g]], out=z[:, segs[g]])
+        np.square(z, out=z)
+        keep = z.sum(axis=0) <= cutoff
+        counts = np.add.reduceat(keep, ends - sizes)
+        active &= counts >= need
+        if not active.any():
             break
-        d = distribution(x[keep], w[keep])
-    return d
+        wk = w_all * keep
+        for g in np.flatnonzero(active):
+            sl = segs[g]
+            mom[g] = (xt[:, sl] * wk[sl]) @ xt[:, sl].T
+        mu_new, cov_new = _from_moments(mom)
+        mu[active], cov[active] = mu_new[active], cov_new[active]
+    return [ColourDistribution(mean=m, cov=c) for m, c in zip(mu, cov)]
+
+
+def _from_moments(mom: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Means (G, 3) and covariances (G, 3, 3) from moments ``Σ w [x, 1][x, 1]ᵀ`` (G, 4, 4)."""
+    s0 = mom[:, 3, 3]
+    mu = mom[:, :3, 3] / s0[:, None]
+    cov = mom[:, :3, :3] / s0[:, None, None] - mu[:, :, None] * mu[:, None, :]
+    return mu, 0.5 * (cov + cov.transpose(0, 2, 1))
 
 
 def load_reference_json(path) -> ColourDistribution:

@@ -26,13 +26,14 @@ from __future__ import annotations
 import os
 from collections import OrderedDict
 from dataclasses import dataclass, field
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
 
 from . import colour
 from .errors import AvatarSpecError, InputFileError
-from .landmarks import COMPONENT_NAMES, COMPONENTS, INNER_COMPONENTS, canonical_template, folded_triangles
+from .landmarks import COMPONENT_NAMES, COMPONENTS, INNER_COMPONENTS, canonical_template, signed_areas
 from .model import ComponentModel, Model, component_triangles, load_model, similarity_fit
 from .render import Layer, composite_reference, premultiply
 from .warp import Raster, rasterize, sample
@@ -270,12 +271,29 @@ def to_image(points: np.ndarray, m: np.ndarray, t: np.ndarray) -> np.ndarray:
 # Hybrid mesh
 
 
+@lru_cache(maxsize=1)
 def _parts_of_points() -> np.ndarray:
-    """(68,) part id of each landmark: the index of its inner component, or 4 (jaw)."""
+    """(68,) part id of each landmark: the index of its inner component, or 4 (jaw). Read-only."""
     part = np.full(68, len(INNER_COMPONENTS), dtype=np.int64)
     for k, c in enumerate(INNER_COMPONENTS):
         part[list(COMPONENTS[c])] = k
+    part.setflags(write=False)
     return part
+
+
+_FOLD_REF: dict = {}
+
+
+def _folded(points: np.ndarray, tris: np.ndarray) -> np.ndarray:
+    """:func:`~pyengine.landmarks.folded_triangles` with the template's
+    orientations remembered per mesh."""
+    key = (tris.shape, tris.dtype.str, tris.tobytes())
+    ref = _FOLD_REF.get(key)
+    if ref is None:
+        if len(_FOLD_REF) > 16:
+            _FOLD_REF.clear()
+        ref = _FOLD_REF[key] = np.sign(signed_areas(canonical_template().points, tris))
+    return np.sign(signed_areas(points, tris)) != ref
 
 
 def mesh_triangles() -> np.ndarray:
@@ -295,7 +313,7 @@ def unfold(base: np.ndarray, target: np.ndarray, triangles: np.ndarray | None = 
     triangle folds (``steps`` rounds, then every part touching a fold falls
     back to ``base``).
     """
-    tris = mesh_triangles() if triangles is None else triangles
+    tris = mesh_triangles() if triangles is None else np.asarray(triangles)
     base = np.asarray(base, dtype=np.float64)
     delta = np.asarray(target, dtype=np.float64) - base
     part = _parts_of_points()
@@ -303,7 +321,7 @@ def unfold(base: np.ndarray, target: np.ndarray, triangles: np.ndarray | None = 
     for k in range(steps + 1):
         moved = u[part][:, None] * delta
         pts = base + moved
-        bad = folded_triangles(pts, tris)
+        bad = _folded(pts, tris)
         if not np.any(bad):
             return pts
         if k == steps:
@@ -313,7 +331,7 @@ def unfold(base: np.ndarray, target: np.ndarray, triangles: np.ndarray | None = 
         u[np.unique(part[vt[np.arange(len(vt)), far]])] *= 0.5
     u[np.unique(part[tris[bad].ravel()])] = 0.0
     pts = base + u[part][:, None] * delta
-    return pts if not np.any(folded_triangles(pts, tris)) else base
+    return pts if not np.any(_folded(pts, tris)) else base
 
 
 @dataclass
@@ -410,6 +428,231 @@ def grid_image(values: np.ndarray, component: str) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------
+# The fast per-frame path: frame-independent work done once
+
+
+# OpenBLAS runs a matrix-vector product on several threads above ~460k
+# elements, and on busy cores that hand-off now and then costs milliseconds;
+# the large products below are split into column blocks under that size.
+_BLAS_BLOCK = 400_000
+_LIST_W = 256  # row length of the pixel lists handed to cv2.remap
+# Clone mode needs the source texture only through λ_I = A_Iᵀ (t − ā_I). A
+# component with more raster pixels than this (the bare face) is probed on a
+# checkerboard of them, with the least-squares projector of its eigentextures
+# there: the texture drawn moves by < 0.2 grey levels (measured on the demo).
+_CHECKERBOARD_ABOVE = 20000
+# Eq. 16's bare-face skin distribution, when it is the reference the
+# components are mapped to, from every 9th skin pixel (~3.7k; the reference
+# path takes every 3rd): the composited frame moves by ~0.01 grey levels on
+# average, at most 1 (measured on the demo). With a user reference the skin
+# is what the whole face is mapped from, and every 3rd pixel is used.
+_SKIN_STRIDE = 9
+
+
+class _Blocked:
+    """A (r, N) float32 matrix kept in column blocks (see ``_BLAS_BLOCK``)."""
+
+    def __init__(self, m: np.ndarray):
+        r, n = m.shape
+        step = max(_LIST_W, _BLAS_BLOCK // max(r, 1))
+        self.rows, self.n = r, n
+        self.slices = [slice(i, min(i + step, n)) for i in range(0, n, step)]
+        self.blocks = [np.ascontiguousarray(m[:, sl], dtype=np.float32) for sl in self.slices]
+
+    def apply(self, v: np.ndarray) -> np.ndarray:
+        """``m @ v`` for (N,) float32 ``v``, as (r,) float64."""
+        acc = np.zeros(self.rows)
+        for b, sl in zip(self.blocks, self.slices):
+            acc += b @ v[sl]
+        return acc
+
+    def combine(self, coef: np.ndarray, out: np.ndarray) -> np.ndarray:
+        """``coef @ m`` into ``out`` ((N,) float32)."""
+        coef = np.asarray(coef, dtype=np.float32)
+        for b, sl in zip(self.blocks, self.slices):
+            np.matmul(coef, b, out=out[sl])
+        return out
+
+
+def _readonly(a: np.ndarray) -> np.ndarray:
+    a.setflags(write=False)
+    return a
+
+
+@dataclass
+class _Part:
+    """One component's layer on the canonical grid, restricted to the box of
+    the grid that its texture can reach (the pixels with alpha > 0 and the
+    footprint of its triangles, plus one pixel for bilinear sampling)."""
+
+    name: str
+    y0: int
+    x0: int
+    h: int
+    w: int
+    src: np.ndarray  # (68, 2) float32 template points in box pixels (the layer's ``src``)
+    triangles: np.ndarray  # (T, 3) int32
+    alpha4: dict  # blend (bool) -> (h, w*4) float32 per-channel factors a, a, a, rint(255 a) / 255
+    grid_map: object  # scipy CSR (h*w, 68): frame position of every box pixel = rows @ image points
+    raster: np.ndarray  # (Pc,) box-flat index of each raster pixel (raster order)
+    source_rows: np.ndarray  # (Nn,) box-flat index of the pixels with alpha > 0
+    source_of: np.ndarray  # (Nn,) raster position their colour comes from (itself, or the nearest face pixel)
+    probe: np.ndarray  # (Np,) raster positions clone mode samples (all, or a checkerboard of them)
+    list_map: object  # scipy CSR (Npad, 68): positions of the probed pixels, padded to rows of _LIST_W
+    stat_index: np.ndarray  # box-flat index of the pixels the colour statistics use
+    stat_weights: np.ndarray | None  # their weights (inner components: Eq. 17's W_c)
+    ring_index: dict = field(default_factory=dict)  # face only: component -> box-flat index of its skin ring
+    skin_index: np.ndarray | None = None  # face only: every 3rd skin pixel (as the reference path)
+
+
+def _position_rows(raster: Raster, triangles: np.ndarray, which: np.ndarray, rows: np.ndarray, n_rows: int):
+    """CSR (n_rows, 68): row ``rows[i]`` holds the barycentric weights of raster pixel ``which[i]``."""
+    import scipy.sparse as sp
+
+    cols = np.asarray(triangles)[raster.tri[which]]  # (n, 3)
+    vals = raster.bary[which].astype(np.float32)
+    r = np.repeat(np.asarray(rows), 3)
+    return sp.csr_matrix((vals.ravel(), (r, cols.ravel())), shape=(n_rows, 68), dtype=np.float32)
+
+
+def _make_part(c: str) -> _Part:
+    g = _grid()
+    hh, ww = g.shape
+    r = g.rasters[c]
+    tris = np.ascontiguousarray(g.triangles[c], dtype=np.int32)
+    alphas = {True: g.alpha[c].astype(np.float32)}
+    alphas[False] = alphas[True] if c == "face" else r.mask().astype(np.float32)
+    need = (alphas[True] > 0) | (alphas[False] > 0)
+    ys, xs = np.nonzero(need)
+    used = g.points[np.unique(tris)].astype(np.float64)
+    x0 = max(0, min(int(np.floor(used[:, 0].min())) - 1, int(xs.min())))
+    y0 = max(0, min(int(np.floor(used[:, 1].min())) - 1, int(ys.min())))
+    x1 = min(ww - 1, max(int(np.ceil(used[:, 0].max())) + 1, int(xs.max())))
+    y1 = min(hh - 1, max(int(np.ceil(used[:, 1].max())) + 1, int(ys.max())))
+    h, w = y1 - y0 + 1, x1 - x0 + 1
+
+    def local(flat):
+        fy, fx = np.divmod(np.asarray(flat, dtype=np.int64), ww)
+        return (fy - y0) * w + (fx - x0)
+
+    alpha4 = {}
+    for b, a in alphas.items():
+        a = np.clip(a[y0 : y1 + 1, x0 : x1 + 1].astype(np.float64), 0.0, 1.0)
+        f = np.empty((h, w, 4), dtype=np.float32)
+        f[..., :3] = a[..., None]
+        f[..., 3] = np.rint(a * 255.0) / 255.0  # × 255 (the constant fourth channel) = premultiply's alpha
+        alpha4[b] = _readonly(f.reshape(h, w * 4))
+    pos_of = np.full(hh * ww, -1, dtype=np.int64)
+    pos_of[r.pixel_index] = np.arange(r.n_pixels)
+    need_flat = np.flatnonzero(need)
+    src_flat = g.face_fill[need_flat] if c == "face" else need_flat
+    source_of = pos_of[src_flat]
+    if np.any(source_of < 0):
+        raise AssertionError(f"component {c!r}: a pixel with alpha > 0 has no texture pixel")
+    rows = local(need_flat)
+    raster_rows = local(r.pixel_index)
+    probe = np.arange(r.n_pixels)
+    if r.n_pixels > _CHECKERBOARD_ABOVE:
+        py_, px_ = np.divmod(r.pixel_index, ww)
+        probe = np.flatnonzero((py_ + px_) % 2 == 0)
+    n_pad = -(-len(probe) // _LIST_W) * _LIST_W
+    if c == "face":
+        skin = np.flatnonzero(g.masks.skin)
+        stat_index, skin_index = local(skin[::_SKIN_STRIDE]), local(skin[::3])
+        rings = {k: local(np.flatnonzero(m)) for k, m in g.masks.skin_rings.items()}
+        weights = None
+    else:
+        wc = g.masks.w_c.reshape(-1)[r.pixel_index].astype(np.float64)
+        keep = wc > 0
+        stat_index, weights, rings, skin_index = raster_rows[keep], wc[keep], {}, None
+    return _Part(
+        name=c,
+        y0=y0,
+        x0=x0,
+        h=h,
+        w=w,
+        src=_readonly((g.points - np.array([x0, y0], dtype=np.float32)).astype(np.float32)),
+        triangles=_readonly(tris),
+        alpha4=alpha4,
+        grid_map=_position_rows(r, tris, source_of, rows, h * w),
+        raster=raster_rows,
+        source_rows=rows,
+        source_of=source_of,
+        probe=probe,
+        list_map=_position_rows(r, tris, probe, np.arange(len(probe)), n_pad),
+        stat_index=stat_index,
+        stat_weights=weights,
+        ring_index=rings,
+        skin_index=skin_index,
+    )
+
+
+_PARTS: dict[str, _Part] = {}
+
+
+def _part(c: str) -> _Part:
+    if c not in _PARTS:
+        _PARTS[c] = _make_part(c)
+    return _PARTS[c]
+
+
+@dataclass
+class _CloneBases:
+    """Clone-mode maps of one (source, target) component pair, float32."""
+
+    project: _Blocked  # A_Iᵀ (k_I, 3 Pc), or its least-squares version on the probed pixels
+    offset: np.ndarray  # project · ā_I (float64)
+    texture_map: np.ndarray  # (k_O, k_I) Eq. 15's inner products
+    rebuild: _Blocked  # (k_O + 1, h*w*4): [A_O; ā_O] laid out on the box (RGB + a constant 255)
+
+
+def _clone_bases(pair: ComponentTransfer, part: _Part) -> _CloneBases:
+    src, tgt = pair.source, pair.target
+    k = tgt.texture_basis.shape[1]
+    a3 = np.asarray(tgt.texture_basis).reshape(-1, 3, k)
+    m = np.zeros((k + 1, part.h * part.w, 4), dtype=np.float32)
+    m[:k, part.source_rows, :3] = a3[part.source_of].transpose(2, 0, 1)
+    m[k, part.source_rows, :3] = np.asarray(tgt.mean_texture)[part.source_of]
+    m[k, :, 3] = 255.0
+    basis = np.asarray(src.texture_basis, dtype=np.float64)
+    mean = np.asarray(src.mean_texture, dtype=np.float64)
+    if len(part.probe) == len(part.raster):
+        proj = basis.T  # orthonormal eigentextures: the projector is A_Iᵀ
+    else:
+        rows = (3 * part.probe[:, None] + np.arange(3)).ravel()
+        sub = basis[rows]
+        proj = np.linalg.solve(sub.T @ sub, sub.T)
+        mean = mean[part.probe]
+    return _CloneBases(
+        project=_Blocked(proj),
+        offset=proj @ mean.ravel(),
+        texture_map=np.asarray(pair.texture_map, dtype=np.float64),
+        rebuild=_Blocked(m.reshape(k + 1, -1)),
+    )
+
+
+def _frame_crop(frame_rgb: np.ndarray, image_points: np.ndarray, channels: int) -> tuple[np.ndarray, np.ndarray]:
+    """The part of the frame that sampling under the mesh at ``image_points``
+    can reach (their bounding box, one pixel wider, within the frame), as a
+    contiguous float32 RGB or RGBA (alpha 255) image, and its origin (x, y).
+    Sampling in it with replicated borders equals edge-clamped sampling in
+    the whole frame."""
+    import cv2
+
+    rgb = np.asarray(frame_rgb)
+    h, w = rgb.shape[:2]
+    lim = np.array([w - 1, h - 1])
+    lo = np.clip(np.floor(image_points.min(axis=0)) - 1, 0, lim).astype(np.int64)
+    hi = np.clip(np.ceil(image_points.max(axis=0)) + 1, 0, lim).astype(np.int64)
+    crop = rgb[lo[1] : hi[1] + 1, lo[0] : hi[0] + 1, :3]
+    if crop.dtype != np.uint8:
+        crop = np.clip(np.rint(crop), 0, 255).astype(np.uint8)
+    if channels == 4:
+        crop = cv2.cvtColor(np.ascontiguousarray(crop), cv2.COLOR_RGB2RGBA)
+    return crop.astype(np.float32), lo.astype(np.float64)
+
+
+# --------------------------------------------------------------------------
 # Per frame
 
 
@@ -477,6 +720,7 @@ class Avatar:
         self.pairs = {c: component_transfer(source.components[c], models[c].components[c]) for c in COMPONENT_NAMES}
         self.layout = hybrid_layout(self.models)
         self._triangles = mesh_triangles()
+        self._indices = {c: np.asarray(COMPONENTS[c], dtype=np.intp) for c in COMPONENT_NAMES}
 
     @classmethod
     def from_spec(cls, spec: str, source: Model, subject_dir=None, cache: dict | None = None, **kw) -> Avatar:
@@ -499,13 +743,13 @@ class Avatar:
         p_tgt["face"] = face_pair.shape_params(p_src["face"])
         neutral = self.layout.neutral
         # the bare-face motion moves every point (the jaw keeps it) ...
-        motion = face_pair.shape_deformation(p_src["face"])
+        motion = (face_pair.target.shape_basis @ p_tgt["face"]).reshape(-1, 2)
         # ... the inner components move with their own transferred deformation
         for c in INNER_COMPONENTS:
             pair = self.pairs[c]
             p_src[c] = component_shape_params(self.source.components[c], aligned)
             p_tgt[c] = pair.shape_params(p_src[c])
-            motion[list(COMPONENTS[c])] = pair.shape_deformation(p_src[c])
+            motion[self._indices[c]] = (pair.target.shape_basis @ p_tgt[c]).reshape(-1, 2)
         composed = unfold(neutral, neutral + motion, self._triangles)
         return {
             "similarity": (m, t),
@@ -523,6 +767,16 @@ class Avatar:
         rgb = np.asarray(frame_rgb)[..., :3]
         return {c: sample(rgb, image_points, g.triangles[c], g.rasters[c]) for c in COMPONENT_NAMES}
 
+    def _settings(self, mode, colour_method, blend) -> tuple[str, str, bool]:
+        mode = self.mode if mode is None else mode
+        blend = self.blend if blend is None else bool(blend)
+        method = self.colour_method if colour_method is None else colour_method
+        if mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+        if method not in colour.METHODS:
+            raise ValueError(f"colour method must be one of {colour.METHODS}, got {method!r}")
+        return mode, method, blend
+
     def analyse(
         self,
         frame_rgb: np.ndarray,
@@ -535,12 +789,59 @@ class Avatar:
 
         ``mode``, ``colour_method`` and ``blend`` override the avatar's
         settings for this frame (``blend=False`` draws the components with
-        hard edges, no Eq. 17, for comparisons)."""
-        mode = self.mode if mode is None else mode
-        blend = self.blend if blend is None else blend
-        method = self.colour_method if colour_method is None else colour_method
-        if mode not in MODES:
-            raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+        hard edges, no Eq. 17, for comparisons).
+
+        This is the fast path (:meth:`layers` without the bookkeeping):
+        float32, frame-independent work done once, textures written straight
+        into premultiplied RGBA boxes of the canonical grid, the frame
+        sampled by ``cv2.remap`` (bilinear at 1/32 pixel). The result's
+        ``source_textures`` are, in reshape mode, those samples (the texture
+        drawn), in clone mode :meth:`source_textures` (the λ_I in
+        ``texture_params`` come from the fast path's own samples); clone
+        mode's ``textures`` are Eq. 14 in float64 from those λ_I.
+        :meth:`analyse_reference` is the
+        straightforward float64 implementation it is held to.
+        """
+        mode, method, blend = self._settings(mode, colour_method, blend)
+        work = self._fast(frame_rgb, image_points, mode, method, blend)
+        sh = work["shape"]
+        if mode == "clone":
+            src_tex = self.source_textures(frame_rgb, image_points)
+            tex = {c: self.pairs[c].texture(work["lambda"][c]) for c in COMPONENT_NAMES}
+        else:
+            src_tex = {
+                c: t.reshape(-1, 4)[_part(c).raster, :3].astype(np.float64) for c, t in work["samples"].items()
+            }
+            tex = dict(src_tex)
+            work["lambda"] = {
+                c: component_texture_params(self.source.components[c], src_tex[c]) for c in COMPONENT_NAMES
+            }
+        return FrameTransfer(
+            image_points=np.asarray(image_points, dtype=np.float64),
+            similarity=sh["similarity"],
+            source_aligned=sh["aligned"],
+            shape_params=sh["p_source"],
+            target_shape_params=sh["p_target"],
+            target_aligned=sh["target_aligned"],
+            target_points=sh["target_points"],
+            source_textures=src_tex,
+            texture_params=work["lambda"],
+            textures=tex,
+            colour_matrices=work["matrices"],
+            layers=work["layers"],
+        )
+
+    def analyse_reference(
+        self,
+        frame_rgb: np.ndarray,
+        image_points: np.ndarray,
+        mode: str | None = None,
+        colour_method: str | None = None,
+        blend: bool | None = None,
+    ) -> FrameTransfer:
+        """:meth:`analyse` computed the plain way, in float64 on whole
+        canonical-grid textures (slow; the reference for the fast path)."""
+        mode, method, blend = self._settings(mode, colour_method, blend)
         sh = self.transfer_shape(image_points)
         src_tex = self.source_textures(frame_rgb, image_points)
         lam = {c: component_texture_params(self.source.components[c], src_tex[c]) for c in COMPONENT_NAMES}
@@ -564,6 +865,107 @@ class Avatar:
         )
         ft.layers = self._layers(frame_rgb, ft, blend)
         return ft
+
+    # ------------------------------------------------------------ fast path
+    def _clone(self, c: str) -> _CloneBases:
+        cache = self.__dict__.setdefault("_clone_cache", {})
+        if c not in cache:
+            cache[c] = _clone_bases(self.pairs[c], _part(c))
+        return cache[c]
+
+    def _fast(self, frame_rgb, image_points, mode: str, method: str, blend: bool) -> dict:
+        """One frame by the fast path: shape transfer, per component the
+        sampled source (clone: the raster pixels, for λ_I only; reshape: the
+        box, which is the texture), the premultiplied box texture, then
+        Eq. 16's matrices from the same pixels the reference uses."""
+        import cv2
+
+        pts = np.asarray(image_points, dtype=np.float64)
+        sh = self.transfer_shape(pts)
+        crop, origin = _frame_crop(frame_rgb, pts, 3 if mode == "clone" else 4)
+        rel = (pts - origin).astype(np.float32)
+        px, py = np.ascontiguousarray(rel[:, 0]), np.ascontiguousarray(rel[:, 1])
+        textures, samples, lam, boxes = {}, {}, {}, {}
+        for c in COMPONENT_NAMES:
+            part = _part(c)
+            if mode == "clone":
+                b = self._clone(c)
+                mx = (part.list_map @ px).reshape(-1, _LIST_W)
+                my = (part.list_map @ py).reshape(-1, _LIST_W)
+                s = cv2.remap(crop, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+                t = s.reshape(-1)[: 3 * len(part.probe)]
+                lam[c] = b.project.apply(t) - b.offset  # λ_I = A_Iᵀ (t − ā_I)
+                coef = np.append(b.texture_map @ lam[c], 1.0)  # Eq. 15, and 1 for the mean row
+                x = b.rebuild.combine(coef, np.empty(b.rebuild.n, dtype=np.float32))  # Eq. 14 on the box
+                x2 = x.reshape(part.h, part.w * 4)
+                cv2.min(x2, 255.0, dst=x2)  # (negatives saturate to 0 below)
+                boxes[c] = x.reshape(-1, 4)
+                texture = cv2.multiply(x2, part.alpha4[blend], dtype=cv2.CV_8U)
+            else:
+                mx = (part.grid_map @ px).reshape(part.h, part.w)
+                my = (part.grid_map @ py).reshape(part.h, part.w)
+                s = cv2.remap(crop, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+                samples[c] = s
+                boxes[c] = s.reshape(-1, 4)
+                texture = cv2.multiply(s.reshape(part.h, part.w * 4), part.alpha4[blend], dtype=cv2.CV_8U)
+            textures[c] = texture.reshape(part.h, part.w, 4)
+        matrices = self._fast_colour(boxes, mode, method)
+        dst = sh["target_points"].astype(np.float32)
+        g = _grid()
+        layers = [
+            Layer(
+                texture=textures[c],
+                src=_part(c).src,
+                dst=dst,
+                triangles=_part(c).triangles,
+                color=matrices.get(c),
+            )
+            for c in ("face",) + INNER_COMPONENTS  # the bare face first, then the inner components over it
+        ]
+        layers.append(missing_texture_layer(frame_rgb, pts, dst, g.hole_triangles))
+        if self.forehead:
+            layers.insert(0, forehead_layer(frame_rgb, pts, dst))
+        return {"shape": sh, "samples": samples, "lambda": lam, "matrices": matrices, "layers": layers}
+
+    def _fast_colour(self, boxes: dict, mode: str, method: str) -> dict[str, np.ndarray | None]:
+        """:meth:`_colour_matrices` on the fast path's box textures: each
+        component's pixels weighted by W_c, the bare-face skin's every
+        ``_SKIN_STRIDE``-th pixel (every 3rd with a user reference; the
+        local rings: all their pixels)."""
+        out: dict[str, np.ndarray | None] = dict.fromkeys(COMPONENT_NAMES)
+        if method == "none":
+            return out
+        face_subject = self.models["face"]
+        foreign = [c for c in INNER_COMPONENTS if not (mode == "reshape" or self.models[c] is face_subject)]
+        if self.reference is None and not foreign:
+            return out  # nothing to correct
+
+        def pixels(c, index):
+            v = np.take(boxes[c], index, axis=0)  # (much faster than fancy indexing)
+            if v.dtype != np.uint8:
+                np.maximum(v, 0.0, out=v)  # the texture's clip at 0 (255 is applied already)
+            return v[:, :3]
+
+        face = _part("face")
+        skin_index = face.stat_index if self.reference is None else face.skin_index
+        groups = {"skin": (pixels("face", skin_index), None)}
+        for c in foreign:
+            part = _part(c)
+            groups[c] = (pixels(c, part.stat_index), part.stat_weights)
+            ring = face.ring_index[c]
+            if self.reference is None and self.skin == "local" and len(ring) >= 50:
+                groups[("ring", c)] = (pixels("face", ring), None)
+        dists = dict(zip(groups, colour.robust_distributions(list(groups.values()))))
+        skin = dists["skin"]
+        if self.reference is not None:
+            out["face"] = colour.correction_matrix(skin, self.reference, method)
+        for c in INNER_COMPONENTS:
+            if c not in foreign:
+                out[c] = out["face"]
+                continue
+            ref = self.reference if self.reference is not None else dists.get(("ring", c), skin)
+            out[c] = colour.correction_matrix(dists[c], ref, method)
+        return out
 
     def _colour_matrices(self, tex: dict, mode: str, method: str) -> dict[str, np.ndarray | None]:
         """Eq. 16 per layer. Reference: the bare-face skin (default) or the
@@ -621,8 +1023,17 @@ class Avatar:
             layers.insert(0, forehead_layer(frame_rgb, ft.image_points, dst))
         return layers
 
-    def layers(self, frame_rgb: np.ndarray, image_points: np.ndarray, **kw) -> list[Layer]:
-        return self.analyse(frame_rgb, image_points, **kw).layers
+    def layers(
+        self,
+        frame_rgb: np.ndarray,
+        image_points: np.ndarray,
+        mode: str | None = None,
+        colour_method: str | None = None,
+        blend: bool | None = None,
+    ) -> list[Layer]:
+        """The frame's layers (what :meth:`analyse` returns in ``layers``, without the bookkeeping)."""
+        mode, method, blend = self._settings(mode, colour_method, blend)
+        return self._fast(frame_rgb, image_points, mode, method, blend)["layers"]
 
     def render(self, frame_rgb: np.ndarray, image_points: np.ndarray, **kw) -> np.ndarray:
         """The frame with the avatar drawn in (RGB uint8), by the reference compositor."""
@@ -643,15 +1054,41 @@ def missing_texture_layer(
     source shape to the target shape."""
     rgb = np.asarray(frame_rgb)[..., :3]
     h, w = rgb.shape[:2]
-    used = np.unique(triangles)
+    used = _used_vertices(triangles)
     pts = np.asarray(source_points, dtype=np.float64)
-    lo = np.clip(np.floor(pts[used].min(axis=0)) - margin, 0, [w - 1, h - 1]).astype(int)
-    hi = np.clip(np.ceil(pts[used].max(axis=0)) + margin, 0, [w - 1, h - 1]).astype(int)
-    crop = rgb[lo[1] : hi[1] + 1, lo[0] : hi[0] + 1]
+    lim = np.array([w - 1, h - 1])
+    p = pts[used]
+    lo = np.clip(np.floor(p.min(axis=0)) - margin, 0, lim).astype(int)
+    hi = np.clip(np.ceil(p.max(axis=0)) + margin, 0, lim).astype(int)
+    tex = _opaque_crop(rgb[lo[1] : hi[1] + 1, lo[0] : hi[0] + 1])
+    return Layer(texture=tex, src=(pts - lo).astype(np.float32), dst=target_points, triangles=triangles)
+
+
+_USED: dict = {}
+
+
+def _used_vertices(triangles) -> np.ndarray:
+    """``np.unique(triangles)``, remembered for the few meshes used every frame."""
+    tri = np.asarray(triangles)
+    key = (tri.shape, tri.dtype.str, tri.tobytes())
+    hit = _USED.get(key)
+    if hit is None:
+        if len(_USED) > 32:
+            _USED.clear()
+        hit = _USED[key] = np.unique(tri)
+    return hit
+
+
+def _opaque_crop(crop: np.ndarray) -> np.ndarray:
+    """(h, w, 4) uint8 RGBA copy of an RGB crop with alpha 255."""
+    if crop.dtype == np.uint8 and crop.strides[1:] == (3, 1):
+        import cv2
+
+        return cv2.cvtColor(crop, cv2.COLOR_RGB2RGBA)  # (much faster than numpy's strided copy)
     tex = np.empty(crop.shape[:2] + (4,), dtype=np.uint8)
     tex[..., :3] = crop
     tex[..., 3] = 255
-    return Layer(texture=tex, src=(pts - lo).astype(np.float32), dst=target_points, triangles=triangles)
+    return tex
 
 
 def forehead_layer(
@@ -689,16 +1126,98 @@ def forehead_layer(
     top = lo_dst + (reach.max() * 0.5 + reach * 0.5 + band * d)[:, None] * up
     verts_src = np.vstack([lo_src, top])
     verts_dst = np.vstack([lo_dst, top])
-    n = len(lo_src)
-    tris = []
-    for k in range(n - 1):
-        tris += [(k, k + 1, n + k), (k + 1, n + k + 1, n + k)]
-    lo = np.clip(np.floor(verts_src.min(axis=0)) - 2, 0, [w - 1, h - 1]).astype(int)
-    hi = np.clip(np.ceil(verts_src.max(axis=0)) + 2, 0, [w - 1, h - 1]).astype(int)
-    crop = rgb[lo[1] : hi[1] + 1, lo[0] : hi[0] + 1]
-    tex = np.empty(crop.shape[:2] + (4,), dtype=np.uint8)
-    tex[..., :3] = crop
-    tex[..., 3] = 255
+    tris = _band_triangles(len(lo_src))
+    lim = np.array([w - 1, h - 1])
+    lo = np.clip(np.floor(verts_src.min(axis=0)) - 2, 0, lim).astype(int)
+    hi = np.clip(np.ceil(verts_src.max(axis=0)) + 2, 0, lim).astype(int)
+    tex = _opaque_crop(rgb[lo[1] : hi[1] + 1, lo[0] : hi[0] + 1])
     return Layer(
         texture=tex, src=(verts_src - lo).astype(np.float32), dst=verts_dst.astype(np.float32), triangles=tris
     )
+
+
+@lru_cache(maxsize=4)
+def _band_triangles(n: int) -> np.ndarray:
+    """Triangles of a band of ``n`` lower and ``n`` upper vertices (read-only)."""
+    tris = []
+    for k in range(n - 1):
+        tris += [(k, k + 1, n + k), (k + 1, n + k + 1, n + k)]
+    return _readonly(np.array(tris, dtype=np.int32))
+
+
+# --------------------------------------------------------------------------
+# Benchmark
+
+
+def bench_transfer(
+    frames,
+    points,
+    source: Model,
+    avatar,
+    subject_dir=None,
+    modes=MODES,
+    colour_method: str = "pca",
+    reference_frames: int = 5,
+    warmup: int = 2,
+    cv_threads: int | None = 1,
+) -> dict:
+    """Milliseconds per frame of :meth:`Avatar.layers` (the streaming
+    engine's per-frame transfer) for each mode, median over ``frames``
+    (RGB uint8) driven by ``points`` ((68, 2) each), and of the float64
+    reference path (:meth:`Avatar.analyse_reference`) on the first
+    ``reference_frames`` of them, in the same run.
+
+    ``avatar``: a spec (``face=ogre,eyes=joker``, names resolved in
+    ``subject_dir``) or ``{component: Model}``. ``cv_threads``: OpenCV's
+    thread count while timing (1: one core; None: leave it). The fast path's
+    BLAS calls stay single-threaded by construction; for a one-core
+    reference figure run with ``OPENBLAS_NUM_THREADS=1``.
+    """
+    import time
+
+    import cv2
+
+    frames = list(frames)
+    points = [np.asarray(p, dtype=np.float64) for p in points]
+    if not frames or len(frames) != len(points):
+        raise ValueError(f"need as many landmark sets as frames, got {len(frames)} and {len(points)}")
+    if isinstance(avatar, str):
+        parts = parse_avatar_spec(avatar)
+        models = load_avatar_models(parts, subject_dir, source=source)
+        label = spec_label({c: (source.name if v == SOURCE else v) for c, v in parts.items()})
+    else:
+        models, label = dict(avatar), None
+    old_threads = cv2.getNumThreads()
+    if cv_threads is not None:
+        cv2.setNumThreads(int(cv_threads))
+    out = {
+        "avatar": label or spec_label({c: m.name for c, m in models.items()}),
+        "size": list(np.asarray(frames[0]).shape[:2]),
+        "colour": colour_method,
+        "cv_threads": cv2.getNumThreads(),
+        "modes": {},
+    }
+    try:
+        for mode in modes:
+            av = Avatar(source, models, mode=mode, colour_method=colour_method)
+            for k in range(min(warmup, len(frames))):  # builds the per-avatar tables
+                av.layers(frames[k], points[k])
+            fast = []
+            for rgb, pts in zip(frames, points):
+                t = time.perf_counter()
+                av.layers(rgb, pts)
+                fast.append(time.perf_counter() - t)
+            slow = []
+            for rgb, pts in list(zip(frames, points))[: max(0, int(reference_frames))]:
+                t = time.perf_counter()
+                av.analyse_reference(rgb, pts)
+                slow.append(time.perf_counter() - t)
+            ms = np.asarray(fast) * 1e3
+            r = {"frames": len(fast), "ms_median": float(np.median(ms)), "ms_p90": float(np.percentile(ms, 90))}
+            if slow:
+                r["reference_ms_median"] = float(np.median(slow) * 1e3)
+                r["speedup"] = r["reference_ms_median"] / r["ms_median"]
+            out["modes"][mode] = r
+    finally:
+        cv2.setNumThreads(old_threads)
+    return out

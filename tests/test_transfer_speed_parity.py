@@ -1,0 +1,124 @@
+"""The fast per-frame transfer path (Avatar.layers / analyse) against the
+plain float64 reference (Avatar.analyse_reference): composited frames agree."""
+
+import numpy as np
+import pytest
+
+from pyengine import colour, synth
+from pyengine.landmarks import COMPONENT_NAMES, INNER_COMPONENTS
+from pyengine.model import TrainingConfig, train
+from pyengine.render import composite_reference
+from pyengine.transfer import Avatar, _grid, _part, bench_transfer
+
+SUBJECTS = ("alice", "ogre", "joker", "goblin")
+
+
+@pytest.fixture(scope="module")
+def models():
+    cfg = TrainingConfig(n_levels=1, target_pixels=2000)
+    out = {}
+    for name in SUBJECTS:
+        data = synth.training_set(name, n=8, seed=0)
+        out[name] = train([d[0] for d in data], [d[1] for d in data], cfg, name_hint=name, progress=False)
+    return out
+
+
+@pytest.fixture(scope="module")
+def frames():
+    return list(synth.performance("alice", n_frames=30, seed=1))[::10]
+
+
+def _hybrid(models, **kw):
+    parts = {"face": models["ogre"], "mouth": models["goblin"], "nose": models["ogre"],
+             "right_eye": models["joker"], "left_eye": models["joker"]}
+    return Avatar(models["alice"], parts, **kw)
+
+
+def _composite(rgb, layers):
+    out = np.empty(rgb.shape[:2] + (4,), dtype=np.uint8)
+    out[..., :3] = rgb
+    out[..., 3] = 255
+    composite_reference(out, layers)
+    return out[..., :3].astype(np.int16)
+
+
+def _agree(rgb, fast, ref, mean_tol=0.05, max_tol=2):
+    a, b = _composite(rgb, fast), _composite(rgb, ref)
+    d = np.abs(a - b)
+    drawn = np.any(b != rgb, axis=2)
+    assert drawn.sum() > 5000  # the avatar is there
+    assert d.mean() <= 1.0 and d[drawn].mean() <= mean_tol, (d.mean(), d[drawn].mean())
+    assert d.max() <= max_tol, d.max()
+    assert (d > 1).mean() < 1e-3
+    print(f"|fast - reference|: mean {d.mean():.4f}, mean over the avatar {d[drawn].mean():.4f}, max {d.max()}")
+    return d
+
+
+@pytest.mark.parametrize("mode", ["clone", "reshape"])
+def test_fast_layers_composite_like_the_reference(models, frames, mode):
+    av = _hybrid(models, mode=mode)
+    for rgb, pts in frames:
+        ref = av.analyse_reference(rgb, pts)
+        fast = av.analyse(rgb, pts)
+        _agree(rgb, fast.layers, ref.layers)
+        assert len(fast.layers) == len(ref.layers)
+        for lf, lr in zip(fast.layers, ref.layers):  # same meshes, same colour matrices (up to sampling noise)
+            np.testing.assert_array_equal(lf.triangles, lr.triangles)
+            np.testing.assert_allclose(lf.dst, lr.dst, atol=1e-4)
+            assert (lf.color is None) == (lr.color is None)
+            if lf.color is not None:
+                np.testing.assert_allclose(lf.color, lr.color, atol=0.1)
+            assert np.all(lf.texture[..., :3] <= lf.texture[..., 3:4])  # premultiplied
+        # λ_I: the same up to the fast path's rounded samples (and the face's checkerboard probe)
+        for c in COMPONENT_NAMES:
+            sd = av.source.components[c].texture_sd
+            assert np.all(np.abs(fast.texture_params[c] - ref.texture_params[c]) <= 0.02 * sd + 1.0), c
+        # the layers() entry point draws the same as analyse()
+        for lf, ll in zip(fast.layers, av.layers(rgb, pts)):
+            np.testing.assert_array_equal(lf.texture, ll.texture)
+
+
+@pytest.mark.parametrize(
+    "kw", [dict(colour_method="mk"), dict(blend=False), dict(colour_method="none"), dict(mode="reshape", blend=False)]
+)
+def test_fast_path_options(models, frames, kw):
+    av = _hybrid(models)
+    rgb, pts = frames[1]
+    _agree(rgb, av.layers(rgb, pts, **kw), av.analyse_reference(rgb, pts, **kw).layers)
+
+
+@pytest.mark.parametrize("mode", ["clone", "reshape"])
+def test_fast_path_user_reference_and_local_skin(models, frames, mode):
+    ref = colour.ColourDistribution(np.array([200.0, 120.0, 100.0]), np.diag([60.0, 30.0, 30.0]))
+    rgb, pts = frames[2]
+    for av in (_hybrid(models, mode=mode, reference=ref), _hybrid(models, mode=mode, skin="local")):
+        fast, slow = av.analyse(rgb, pts), av.analyse_reference(rgb, pts)
+        for c in COMPONENT_NAMES:
+            assert (fast.colour_matrices[c] is None) == (slow.colour_matrices[c] is None)
+        _agree(rgb, fast.layers, slow.layers)
+
+
+def test_layer_boxes_hold_every_visible_texel():
+    """A component's texture is its box of the canonical grid: everything
+    outside it is transparent in the full-grid texture, and the layer's
+    source triangles (with a pixel for bilinear sampling) lie inside it."""
+    g = _grid()
+    for c in COMPONENT_NAMES:
+        p = _part(c)
+        outside = np.ones(g.shape, dtype=bool)
+        outside[p.y0 : p.y0 + p.h, p.x0 : p.x0 + p.w] = False
+        assert not np.any(g.alpha[c][outside] > 0)
+        used = p.src[np.unique(p.triangles)]
+        assert used.min() >= 0 or p.x0 == 0 or p.y0 == 0
+        assert np.all(used.max(axis=0) <= [p.w - 1, p.h - 1]) or p.x0 + p.w == g.shape[1] or p.y0 + p.h == g.shape[0]
+    assert _part("face").h * _part("face").w < g.shape[0] * g.shape[1]
+    assert all(_part(c).h * _part(c).w < 0.1 * g.shape[0] * g.shape[1] for c in INNER_COMPONENTS)
+
+
+def test_bench_transfer_reports_both_paths(models, frames):
+    pts = [p for _, p in frames]
+    rgb = [f for f, _ in frames]
+    out = bench_transfer(rgb, pts, models["alice"], _hybrid(models).models, reference_frames=1)
+    for mode in ("clone", "reshape"):
+        r = out["modes"][mode]
+        assert r["ms_median"] > 0 and r["reference_ms_median"] > 0 and r["frames"] == len(frames)
