@@ -721,6 +721,11 @@ class Avatar:
         self.layout = hybrid_layout(self.models)
         self._triangles = mesh_triangles()
         self._indices = {c: np.asarray(COMPONENTS[c], dtype=np.intp) for c in COMPONENT_NAMES}
+        # the fast path's tables for the avatar's own mode now, not on the first frame
+        for c in COMPONENT_NAMES:
+            _part(c)
+            if mode == "clone":
+                self._clone(c)
 
     @classmethod
     def from_spec(cls, spec: str, source: Model, subject_dir=None, cache: dict | None = None, **kw) -> Avatar:
