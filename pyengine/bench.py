@@ -455,17 +455,15 @@ def _loop_video(src: str, dst: str, times: int) -> None:
                 span = last
 
 
-@bench("stream", "end-to-end streaming fps vs the codec-only ceiling, per-stage ms, peak RSS", _stream_args)
-def bench_stream(args) -> dict:
+def _synthetic_models(args, work: str) -> str:
+    """Train (once, cached in ``work/models``) the synthetic subjects that
+    ``args.source`` and ``args.avatar`` name; returns the models directory."""
     import os
-    import tempfile
 
     from .model import TrainingConfig, save_model, train
-    from .synth import training_set, write_performance
+    from .synth import training_set
     from .transfer import parse_avatar_spec
 
-    work = args.workdir or tempfile.mkdtemp(prefix="pyengine-bench-stream-")
-    os.makedirs(work, exist_ok=True)
     models = os.path.join(work, "models")
     os.makedirs(models, exist_ok=True)
     names = {args.source} | {v for v in parse_avatar_spec(args.avatar).values() if v != "source"}
@@ -474,8 +472,20 @@ def bench_stream(args) -> dict:
         if not os.path.exists(path):
             _log(args, f"training {name}")
             data = training_set(name, 16, 0)
-            save_model(train([d[0] for d in data], [d[1] for d in data], TrainingConfig(), name_hint=name,
-                             progress=False), path)  # fmt: skip
+            model = train([d[0] for d in data], [d[1] for d in data], TrainingConfig(), name_hint=name, progress=False)
+            save_model(model, path)
+    return models
+
+
+@bench("stream", "end-to-end streaming fps vs the codec-only ceiling, per-stage ms, peak RSS", _stream_args)
+def bench_stream(args) -> dict:
+    import os
+    import tempfile
+
+    from .synth import write_performance
+
+    work = args.workdir or tempfile.mkdtemp(prefix="pyengine-bench-stream-")
+    models = _synthetic_models(args, work)
     short = os.path.join(work, f"source_{args.frames}.mp4")
     if not os.path.exists(short):
         _log(args, f"rendering a {args.frames}-frame 640x480 30 fps performance of {args.source}")
@@ -507,6 +517,38 @@ def bench_stream(args) -> dict:
         out["long"] = {"frames": lg["frames_out"], "fps_end_to_end": lg["fps"], "peak_rss_mb": lg["peak_rss_mb"]}
         out["peak_rss_ratio_long_to_short"] = round(lg["peak_rss_mb"] / e2e["peak_rss_mb"], 3)
     out["workdir"] = work
+    if not args.json:
+        print(json.dumps(out, indent=2))
+    return out
+
+
+# --------------------------------------------------------------------------
+# bench transfer
+
+
+def _transfer_args(p):
+    p.add_argument("--frames", type=int, default=60, help="performance frames to transfer (default 60)")
+    p.add_argument("--source", default="alice", help="synthetic source subject (default alice)")
+    p.add_argument("--avatar", default="face=ogre,mouth=goblin,nose=ogre,eyes=joker", help="avatar spec")
+    p.add_argument("--workdir", default=None, help="keep the trained models here (default: a temp dir)")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.add_argument("--quiet", action="store_true")
+
+
+@bench("transfer", "per-frame transfer ms (clone, reshape) vs the float64 reference path, one run", _transfer_args)
+def bench_transfer(args) -> dict:
+    import os
+    import tempfile
+
+    from .model import load_model
+    from .synth import performance
+    from .transfer import bench_transfer as run_transfer
+
+    work = args.workdir or tempfile.mkdtemp(prefix="pyengine-bench-transfer-")
+    models = _synthetic_models(args, work)
+    frames, points = zip(*performance(args.source, n_frames=args.frames, seed=1))
+    source = load_model(os.path.join(models, f"{args.source}.npz"))
+    out = run_transfer(frames, points, source, args.avatar, subject_dir=models)
     if not args.json:
         print(json.dumps(out, indent=2))
     return out

@@ -21,3 +21,11 @@ def test_bench_compose_json(capsys):
     out = json.loads(capsys.readouterr().out)
     assert out["speedup_vs_reference"] > 0
     assert all("ms_per_face" in v for v in out["backends"].values())
+
+
+def test_bench_transfer_json(tmp_path, capsys):
+    assert main(["bench", "transfer", "--frames", "4", "--workdir", str(tmp_path), "--json", "--quiet"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    for mode in ("clone", "reshape"):
+        m = out["modes"][mode]
+        assert m["frames"] == 4 and m["ms_median"] > 0 and m["reference_ms_median"] > 0
