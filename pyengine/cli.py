@@ -11,6 +11,11 @@ import argparse
 import os
 import sys
 
+# One BLAS thread per stage thread: the pipeline already runs its stages in
+# parallel, and multi-threaded OpenBLAS calls on small products stall under
+# load (set before numpy is first imported; the user's own setting wins).
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
 from . import __version__
 from .errors import PyengineError
 
@@ -62,8 +67,16 @@ def cmd_demo_data(args):
 
 # --------------------------------------------------------------------- train
 def _train_args(p):
-    p.add_argument("directory", help="directory of images (png/jpg/ppm) with a .pts beside each")
+    p.add_argument("directory", nargs="?", default=None,
+                   help="directory of images (png/jpg/ppm) with a .pts beside each (or use --from-video)")  # fmt: skip
+    p.add_argument("--from-video", metavar="VIDEO", default=None,
+                   help="annotate a clip of the subject automatically (as pyengine annotate), then train")  # fmt: skip
     p.add_argument("-o", "--output", required=True, help="model file to write (.npz)")
+    p.add_argument("--frames", type=int, default=None, help="with --from-video: training frames to pick (default 16)")
+    p.add_argument("--annotations", metavar="DIR", default=None,
+                   help="with --from-video: where to write the annotated frames (default MODEL_frames/ beside "
+                   "the model); check its preview.png, correct any .pts, retrain with pyengine train DIR")  # fmt: skip
+    _annotate_common_args(p, "with --from-video: ")
     p.add_argument("--variance", type=float, default=0.98, help="retained variance (default 0.98)")
     p.add_argument("--shape-modes", type=int, default=None, help="cap on fitting shape modes")
     p.add_argument("--appearance-modes", type=int, default=None, help="cap on fitting appearance modes")
@@ -72,10 +85,25 @@ def _train_args(p):
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
-@command("train", "train a person-specific AAM from annotated images", _train_args)
-def cmd_train(args):
-    from .model import TrainingConfig, load_training_set, save_model, train
+def _annotate_common_args(p, prefix=""):
+    p.add_argument("--detector", default="dlib", help=f"{prefix}landmark detector (default dlib; pip install "
+                   "'pyengine[annotate]')")  # fmt: skip
+    p.add_argument("--step", type=int, default=None,
+                   help=f"{prefix}detect on every STEP-th frame (default 1; more over 600 frames)")  # fmt: skip
+    p.add_argument("--no-refine", action="store_true",
+                   help=f"{prefix}keep the detector's landmarks (no AAM refinement)")  # fmt: skip
+    _backend_args(p)
 
+
+@command("train", "train a person-specific AAM from annotated images (or from a video clip: --from-video)", _train_args)
+def cmd_train(args):
+    from .errors import UsageError
+    from .model import TrainingConfig, save_model, train
+
+    if (args.directory is None) == (args.from_video is None):
+        raise UsageError("give either a training DIRECTORY or --from-video VIDEO (exactly one)")
+    if args.from_video is None and (args.frames is not None or args.annotations is not None or args.step is not None):
+        raise UsageError("--frames, --annotations and --step go with --from-video")
     cfg = TrainingConfig(
         variance=args.variance,
         max_shape_modes=args.shape_modes,
@@ -83,11 +111,50 @@ def cmd_train(args):
         n_levels=args.levels,
         target_pixels=args.pixels,
     )
-    images, shapes, names = load_training_set(args.directory)
-    model = train(images, shapes, cfg, name_hint=args.directory, progress=not args.quiet, names=names)
+    cfg.validate()
+    if args.from_video is not None:
+        from .annotate import DEFAULT_FRAMES, annotate_video
+
+        outdir = args.annotations or os.path.splitext(args.output)[0] + "_frames"
+        ann = annotate_video(
+            args.from_video, outdir, n_frames=DEFAULT_FRAMES if args.frames is None else args.frames,
+            detector=args.detector, step=args.step, refine=not args.no_refine, cfg=cfg, backend=args.backend,
+            device=args.device, progress=not args.quiet,
+        )  # fmt: skip
+        model = ann.model
+        if model is None:  # --no-refine: train once on the detector's landmarks
+            model = train(ann.images, ann.shapes, cfg, name_hint=ann.name, progress=not args.quiet, names=ann.names)
+    else:
+        from .annotate import load_training_dir
+
+        images, shapes, names = load_training_dir(args.directory)
+        model = train(images, shapes, cfg, name_hint=args.directory, progress=not args.quiet, names=names)
     save_model(model, args.output)
     if not args.quiet:
         print(f"wrote {args.output}", file=sys.stderr)
+
+
+# ------------------------------------------------------------------ annotate
+def _annotate_args(p):
+    p.add_argument("video", help="a clip of the subject (a file): their range of expressions and poses")
+    p.add_argument("-o", "--outdir", required=True, help="directory to write NNN.png + NNN.pts, preview.png")
+    p.add_argument("--frames", type=int, default=16, help="frames to pick, covering its expressions (default 16)")
+    _annotate_common_args(p)
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+
+
+@command("annotate", "landmark a clip automatically: pick frames covering its expressions, write .png + .pts",
+         _annotate_args)  # fmt: skip
+def cmd_annotate(args):
+    from .annotate import annotate_video
+
+    ann = annotate_video(
+        args.video, args.outdir, n_frames=args.frames, detector=args.detector, step=args.step,
+        refine=not args.no_refine, backend=args.backend, device=args.device, progress=not args.quiet,
+    )  # fmt: skip
+    if not args.quiet:
+        print(f"wrote {len(ann.names)} annotated frames to {args.outdir} (check {args.outdir}/preview.png)",
+              file=sys.stderr)  # fmt: skip
 
 
 # ------------------------------------------------------------------- inspect

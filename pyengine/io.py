@@ -353,6 +353,20 @@ def frame_to_rgb(frame: av.VideoFrame) -> np.ndarray:
     return frame.to_ndarray(format="rgb24")
 
 
+def frame_to_rgba(frame: av.VideoFrame) -> np.ndarray:
+    """(H, W, 4) uint8 RGBA (opaque) of a decoded frame: the layout the
+    compositor draws into, so the pipeline never copies a frame."""
+    return frame.to_ndarray(format="rgba")
+
+
+def rgba_to_frame(rgba: np.ndarray, like: av.VideoFrame) -> av.VideoFrame:
+    """A new frame from an (H, W, 4) RGBA array carrying ``like``'s timestamps."""
+    out = av.VideoFrame.from_ndarray(np.ascontiguousarray(rgba), format="rgba")
+    out.pts = like.pts
+    out.time_base = like.time_base
+    return out
+
+
 def rgb_to_frame(rgb: np.ndarray, like: av.VideoFrame) -> av.VideoFrame:
     """A new frame from ``rgb`` carrying ``like``'s timestamps."""
     out = av.VideoFrame.from_ndarray(np.ascontiguousarray(rgb[..., :3]), format="rgb24")

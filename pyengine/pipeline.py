@@ -5,11 +5,14 @@ stream is. Every input frame yields exactly one output frame with the same
 ``pts``; packets of the other streams (audio, subtitles) are remuxed in their
 demux order without re-encoding.
 
-The per-frame work is a *processor* with two steps, run in two threads:
+Frames travel as ``(H, W, 4)`` uint8 RGBA arrays (decoded straight to RGBA,
+encoded straight from it: the compositor draws into the very array the
+decoder made, no frame is copied). The per-frame work is a *processor* with
+two steps, run in two threads:
 
-* ``analyse(rgb, index) -> state`` — fitting/tracking and transfer (the
-  expensive, mostly GIL-free part: OpenCL / numpy);
-* ``render(rgb, state) -> rgb`` — compositing the avatar into the frame.
+* ``analyse(rgba, index) -> state`` — fitting/tracking and transfer;
+* ``render(rgba, state) -> rgba`` — compositing the avatar into the frame
+  (in place is allowed: the array belongs to the pipeline).
 
 ``state`` is ``None`` for a frame where no face is tracked; ``render`` must
 then return the frame unchanged. A processor may also expose ``stats()``
@@ -29,7 +32,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import PyengineError
-from .io import Reader, Writer, frame_to_rgb, rgb_to_frame
+from .io import Reader, Writer, frame_to_rgba, rgba_to_frame
 
 _END = object()
 
@@ -203,7 +206,7 @@ def run(
             t = time.perf_counter()
             for kind, obj in reader.items():
                 if kind == "video":
-                    rgb = frame_to_rgb(obj)
+                    rgb = frame_to_rgba(obj)
                     clock.add(time.perf_counter() - t)
                     if not _put(q_dec, ("video", index, obj, rgb), stop):
                         return
@@ -288,7 +291,7 @@ def run(
                     stats.packets_copied += 1
                 pending_packets.clear()
             t = time.perf_counter()
-            w.write(rgb_to_frame(out, frame))
+            w.write(rgba_to_frame(out, frame))
             clock.add(time.perf_counter() - t)
             stats.frames_out += 1
             bar.update(stats.frames_out, tracked_fn() if tracked_fn else None)
@@ -332,6 +335,29 @@ def run(
 
 # --------------------------------------------------------------------------
 # The engine: source model + avatar -> avatar replacement, frame by frame
+
+
+def stream_backend(backend: str = "auto", device: str | None = None) -> str:
+    """The fitting backend for tracking one stream.
+
+    ``auto`` picks OpenCL when the chosen OpenCL device is a GPU and numpy
+    otherwise: tracking fits one face per frame, each started from the last,
+    so nothing can be batched, and on a CPU device (PoCL) the per-launch
+    overhead makes one fit slower than numpy (measured here: 7.0 vs 3.7 ms
+    per tracked frame, ``pyengine bench fit``). ``--backend opencl`` forces
+    OpenCL.
+    """
+    if backend != "auto":
+        return backend
+    from .opencl import get_context
+
+    got = get_context(device)
+    if got is None:
+        return "numpy"
+    import pyopencl as cl
+
+    dev = got[0].devices[0]
+    return "opencl" if dev.type & cl.device_type.GPU else "numpy"
 
 
 class Engine:
@@ -390,7 +416,7 @@ class Engine:
         self.compositor = compositor
         self.compositor_threads = compositor_threads
         self._compose = compose.composite
-        self.tracker = Tracker(source, backend=backend, device=device, smoothing=smoothing)
+        self.tracker = Tracker(source, backend=stream_backend(backend, device), device=device, smoothing=smoothing)
         self.frames = 0
         self.tracked = 0
         self.redetected = 0
@@ -410,17 +436,19 @@ class Engine:
             self.redetected += 1
         return self.avatar.layers(rgb, r.shape)
 
-    def render(self, rgb, layers):
-        """Composite ``layers`` into a copy of ``rgb`` (RGB or RGBA uint8)."""
-        h, w = rgb.shape[:2]
-        if rgb.shape[2] == 4:
-            out = np.ascontiguousarray(rgb).copy()
-        else:
-            out = np.empty((h, w, 4), dtype=np.uint8)
-            out[..., :3] = rgb
-            out[..., 3] = 255
+    def render(self, frame, layers):
+        """Composite ``layers`` into ``frame``: an RGBA (H, W, 4) uint8
+        C-contiguous frame is drawn into in place and returned; an RGB frame
+        is copied into a new RGB result."""
+        if frame.shape[2] == 4 and frame.flags.c_contiguous and frame.flags.writeable:
+            self._compose(frame, layers, backend=self.compositor, threads=self.compositor_threads)
+            return frame
+        h, w = frame.shape[:2]
+        out = np.empty((h, w, 4), dtype=np.uint8)
+        out[..., :3] = frame[..., :3]
+        out[..., 3] = frame[..., 3] if frame.shape[2] == 4 else 255
         self._compose(out, layers, backend=self.compositor, threads=self.compositor_threads)
-        return out if rgb.shape[2] == 4 else out[..., :3]
+        return out if frame.shape[2] == 4 else out[..., :3]
 
     # ---- embedding API
     def process(self, frame: np.ndarray) -> np.ndarray:
@@ -429,13 +457,15 @@ class Engine:
         a = np.asarray(frame)
         if a.dtype != np.uint8 or a.ndim != 3 or a.shape[2] not in (3, 4):
             raise ValueError(f"expected an (H, W, 3|4) uint8 frame, got {a.dtype} {a.shape}")
-        layers = self.analyse(a[..., :3])
-        return a.copy() if layers is None else self.render(a, layers)
+        layers = self.analyse(a)
+        return a.copy() if layers is None else self.render(np.array(a, order="C", copy=True), layers)
 
     def process_frames(self, frames):
         """Generator: ``av.VideoFrame`` in, ``av.VideoFrame`` out (same pts)."""
         for f in frames:
-            yield rgb_to_frame(self.process(frame_to_rgb(f)), f)
+            rgba = frame_to_rgba(f)  # a fresh array: drawn into in place
+            layers = self.analyse(rgba)
+            yield rgba_to_frame(rgba if layers is None else self.render(rgba, layers), f)
 
     def tracked_count(self) -> int:
         return self.tracked
