@@ -132,3 +132,18 @@ class NoFaceError(PyengineError):
     """The face detector found no face where one was needed (``pyengine fit`` without ``--init``)."""
 
     exit_code = 19
+
+
+# --- annotation (annotate.py) --------------------------------------------------
+
+
+class MissingExtraError(PyengineError):
+    """An optional extra (e.g. the landmark detector of ``pyengine[annotate]``) is not installed."""
+
+    exit_code = 20
+
+
+class AnnotateError(PyengineError):
+    """A clip cannot be annotated automatically (no usable face in enough frames)."""
+
+    exit_code = 21
