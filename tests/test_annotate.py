@@ -265,7 +265,7 @@ def test_clip_model_tracks_the_rest_of_the_clip(clip_annotation, tmp_path):
     ev = A.evaluate_tracking(m, CLIP, clip_annotation.scan, clip_annotation.frames, backend="auto")
     print("tracking the rest of the clip:", json.dumps(ev))
     assert ev["frames"] == 472 and ev["frames_not_used"] == 456
-    # measured 0.50 (0.79 without the tracker's fold test on the brow sliver triangles, see README)
+    # measured 0.57-0.59 (0.84 without the fold test on the two brow triangles, see README)
     assert ev["fraction_tracked"] >= 0.4
     # tracked AAM landmarks vs dlib on the frames not used for training (by the eye-corner distance)
     assert ev["compared"] >= 80
