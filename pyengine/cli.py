@@ -393,6 +393,55 @@ def cmd_transfer(args):
         )
 
 
+# --------------------------------------------------------------------- batch
+def _batch_args(p):
+    p.add_argument("manifest", help="JSON lines, one job each: input, output (relative to OUTDIR), source, avatar, "
+                   "optional mode, color, color_reference, subjects, codec, crf, preset, smoothing")  # fmt: skip
+    p.add_argument("-o", "--outdir", required=True, help="directory the outputs (and batch_summary.json) go to")
+    p.add_argument("--ray-address", default=None, help="join this Ray cluster (default: start a local Ray)")
+    p.add_argument("--num-cpus", type=int, default=None, help="CPUs of the local Ray (default: this machine's cores)")
+    p.add_argument("--segment-seconds", type=float, default=10.0,
+                   help="split inputs at the keyframes nearest to every S seconds (default 10; 0: never)")  # fmt: skip
+    p.add_argument("--warmup", type=int, default=15, help="frames tracked before each segment's start (default 15)")
+    p.add_argument("--retries", type=int, default=2, help="retries of a failed segment task (default 2)")
+    p.add_argument("--force", action="store_true", help="redo jobs whose outputs are already complete")
+    p.add_argument("--max-pixels", type=int, default=None, help="largest frame accepted, in pixels (default 1920*1080)")
+    p.add_argument("--summary", default=None, metavar="FILE.json", help="default: OUTDIR/batch_summary.json")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
+    p.add_argument("--quiet", action="store_true", help="no progress line")
+
+
+@command("batch", "run a manifest of videos on a Ray cluster (long videos split at keyframes)", _batch_args)
+def cmd_batch(args):
+    import json
+
+    from .batch import run_batch
+    from .errors import BatchError, UsageError
+
+    if args.segment_seconds < 0:
+        raise UsageError(f"--segment-seconds must be >= 0, got {args.segment_seconds}")
+    if args.warmup < 0 or args.retries < 0:
+        raise UsageError("--warmup and --retries must be >= 0")
+    summary = run_batch(
+        args.manifest, args.outdir, ray_address=args.ray_address, num_cpus=args.num_cpus,
+        segment_seconds=args.segment_seconds or None, warmup=args.warmup, retries=args.retries, force=args.force,
+        progress=(not args.quiet) and sys.stderr.isatty(), max_pixels=args.max_pixels, summary_path=args.summary,
+    )  # fmt: skip
+    if args.json:
+        print(json.dumps(summary, indent=1))
+    if not args.quiet:
+        print(
+            f"batch: {summary['done']} done, {summary['skipped']} skipped, {summary['failed']} failed; "
+            f"{summary['frames']} frames in {summary['wall_s']} s; summary {summary['summary_path']}",
+            file=sys.stderr,
+        )
+        for r in summary["results"]:
+            if r["status"] == "failed":
+                print(f"batch: line {r['line']} ({r['input']}): {r['error']}", file=sys.stderr)
+    if summary["failed"]:
+        raise BatchError(f"{summary['failed']} of {summary['jobs']} jobs failed (see {summary['summary_path']})")
+
+
 # --------------------------------------------------------------------- bench
 def _bench_args(p):
     from .bench import configure_parser

@@ -147,3 +147,23 @@ class AnnotateError(PyengineError):
     """A clip cannot be annotated automatically (no usable face in enough frames)."""
 
     exit_code = 21
+
+
+# --- batches on Ray (batch.py) -------------------------------------------------
+
+
+class BatchError(PyengineError):
+    """A batch cannot run (Ray unreachable), or some of its jobs failed (the summary names them)."""
+
+    exit_code = 22
+
+
+class ManifestError(BatchError):
+    """A malformed batch manifest; the message names the file and line."""
+
+    exit_code = 23
+
+    def __init__(self, message: str, path=None, line: int | None = None):
+        self.line = line
+        where = f" (line {line})" if line is not None else ""
+        super().__init__(message + where, path)
