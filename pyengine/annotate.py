@@ -43,7 +43,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import AnnotateError, InputFileError, MissingExtraError, TrainingError, UsageError
-from .landmarks import PARTS, canonical_template, folded_triangles, normalisation_distance, normalised_error
+from .landmarks import (
+    PARTS,
+    canonical_template,
+    fold_test_triangles,
+    folded_triangles,
+    normalisation_distance,
+    normalised_error,
+)
 
 INSTALL_HINT = "pip install 'pyengine[annotate]'  (dlib-bin + face-recognition-models)"
 DEFAULT_FRAMES = 16
@@ -524,7 +531,7 @@ def refine_shapes(model, images, shapes, backend: str = "auto", device: str | No
             and np.isfinite(r.quality)
             and r.quality < r0.quality
             and moved < MAX_REFINE_MOVE
-            and not folded_triangles(r.shape).any()
+            and not folded_triangles(r.shape, fold_test_triangles()).any()
         )
         out.append(np.array(r.shape if keep else s, dtype=np.float64))
         rep.detector_quality.append(float(r0.quality))

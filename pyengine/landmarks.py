@@ -114,6 +114,30 @@ def folded_triangles(points: np.ndarray, triangles: np.ndarray | None = None) ->
     return np.sign(signed_areas(points, tris)) != ref
 
 
+@lru_cache(maxsize=1)
+def fold_test_triangles(min_angle_deg: float = 10.0) -> np.ndarray:
+    """The face-mesh triangles whose flipping means a failed fit.
+
+    Leaves out the hole triangles (a closed mouth or eye collapses them, and
+    crossing lids or lips is no mesh failure) and the template's slivers (the
+    triangles along the brow tops, smallest angle under ``min_angle_deg``:
+    they flip with ordinary straight or frowning brows on real faces)."""
+    t = canonical_template()
+    holes = {tuple(sorted(tr)) for h in t.hole_triangles.values() for tr in h.tolist()}
+    keep = []
+    for tr in t.triangles.tolist():
+        if tuple(sorted(tr)) in holes:
+            continue
+        p = t.points[tr]
+        angles = []
+        for k in range(3):
+            u, v = p[(k + 1) % 3] - p[k], p[(k + 2) % 3] - p[k]
+            angles.append(np.degrees(np.arccos(np.clip(u @ v / (np.linalg.norm(u) * np.linalg.norm(v)), -1, 1))))
+        if min(angles) >= min_angle_deg:
+            keep.append(tr)
+    return np.asarray(keep, dtype=np.int32)
+
+
 def normalisation_distance(points: np.ndarray) -> float:
     """Outer-eye-corner distance (landmarks 36 and 45)."""
     p = np.asarray(points)

@@ -11,7 +11,8 @@ every later frame starts from the previous frame's fit. A fit **fails** when
   deviations of the training set (unless the refit from a new detection
   lands on the same shape: standard deviations from ~16 training images
   understate how far a performance goes, measured on the demo videos), or
-* a triangle of the mesh folded over.
+* a triangle of the mesh folded over (hole triangles and the template's
+  brow-top slivers excluded: :func:`~pyengine.landmarks.fold_test_triangles`).
 
 On a failure the tracker detects the face again and refits; if that fails
 too, the frame is skipped (``tracked: false``) and the next frame starts
@@ -41,7 +42,7 @@ import numpy as np
 
 from . import detect
 from .fit import FitResult, get_fitter
-from .landmarks import folded_triangles, normalised_error
+from .landmarks import fold_test_triangles, folded_triangles, normalised_error
 
 DEFAULT_MAX_QUALITY = 0.6
 DEFAULT_MAX_SIGMA = 3.0
@@ -105,7 +106,7 @@ class Tracker:
         if r.shape_sigmas is not None and r.shape_sigmas.size and np.abs(r.shape_sigmas).max() > self.max_sigma:
             k = int(np.argmax(np.abs(r.shape_sigmas)))
             return f"shape mode {k} at {r.shape_sigmas[k]:+.1f} sd"
-        if folded_triangles(r.shape).any():
+        if folded_triangles(r.shape, fold_test_triangles()).any():
             return "folded mesh"
         return ""
 

@@ -124,3 +124,21 @@ def test_normalised_error():
     d = lm.normalisation_distance(t.points)
     assert d == pytest.approx(np.linalg.norm(t.points[36] - t.points[45]))
     assert lm.normalised_error(t.points + [0.0, 0.1 * d], t.points) == pytest.approx(0.1)
+
+
+def test_fold_test_triangles_leave_out_holes_and_slivers():
+    t = lm.canonical_template()
+    tris = lm.fold_test_triangles()
+    holes = {tuple(sorted(tr)) for h in t.hole_triangles.values() for tr in h.tolist()}
+    kept = {tuple(sorted(tr)) for tr in tris.tolist()}
+    assert not kept & holes
+    assert (19, 23, 24) not in kept and (19, 20, 23) not in kept  # the brow-top slivers
+    assert len(tris) >= len(t.triangles) - len(holes) - 4
+    # a clear fold is still seen
+    p = t.points.copy()
+    p[30] = p[8] + (0, 40)
+    assert lm.folded_triangles(p, tris).any()
+    # lifting one brow point by 3 px flips a brow-top sliver, which is no failure
+    q = t.points.copy()
+    q[23, 1] -= 3.0
+    assert lm.folded_triangles(q).any() and not lm.folded_triangles(q, tris).any()
