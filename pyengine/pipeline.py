@@ -24,6 +24,7 @@ from __future__ import annotations
 import json
 import os
 import queue
+import re
 import sys
 import threading
 import time
@@ -429,7 +430,8 @@ class Engine:
         r = self.tracker.step(rgb)
         self.frames += 1
         if not r.tracked:
-            self.failures[r.reason] = self.failures.get(r.reason, 0) + 1
+            why = re.sub(r"[-+]?\d+(\.\d+)?", "N", r.reason)  # "quality 0.71 > 0.6" -> "quality N > N"
+            self.failures[why] = self.failures.get(why, 0) + 1
             return None
         self.tracked += 1
         if r.source == "detect":
