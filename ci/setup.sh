@@ -15,8 +15,10 @@ if [ ! -x .venv/bin/python ]; then
 fi
 export PIP_DISABLE_PIP_VERSION_CHECK=1
 .venv/bin/python -m pip install -q --upgrade pip
-# The package itself (maturin builds engine_rs into pyengine/_native) plus test tools.
-.venv/bin/python -m pip install -q -e ".[test]"
+# The package itself (maturin builds engine_rs into pyengine/_native), the test tools
+# and the optional extras named in $EXTRAS (default: test; ci/test.sh adds annotate
+# (dlib) and ray, which the tests exercise).
+.venv/bin/python -m pip install -q -e ".[${EXTRAS:-test}]"
 # Keep PoCL's compiled-kernel cache with the checkout.
 mkdir -p .cache/pocl
 echo "setup: ok ($(.venv/bin/pyengine --version))" >&2

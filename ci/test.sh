@@ -3,7 +3,7 @@
 # lint and tests. This is the README's test command and what CI runs.
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
-bash ci/setup.sh
+EXTRAS=test,annotate,ray bash ci/setup.sh
 bash ci/apt.sh
 source ci/env.sh
 mkdir -p "$POCL_CACHE_DIR" "$PYENGINE_CACHE"
