@@ -552,3 +552,120 @@ def bench_transfer(args) -> dict:
     if not args.json:
         print(json.dumps(out, indent=2))
     return out
+
+
+# --------------------------------------------------------------------------
+# bench batch
+
+
+def _batch_args(p):
+    p.add_argument("--videos", type=int, default=4, help="demo videos, one per subject (default 4)")
+    p.add_argument("--frames", type=int, default=150, help="frames of each 30 fps video (default 150)")
+    p.add_argument("--size", default="480x640", help="frame size HxW of the videos (default 480x640)")
+    p.add_argument("--avatar", default="face=ogre,mouth=goblin,nose=ogre,eyes=joker", help="avatar spec")
+    p.add_argument("--cpus", type=int, default=2, help="CPUs of the local Ray (default 2)")
+    p.add_argument("--segment-seconds", type=float, default=10.0, help="as pyengine batch (default 10)")
+    p.add_argument("--preset", default="ultrafast", help="encoder preset, same for both runs (default ultrafast)")
+    p.add_argument("--crf", type=int, default=23)
+    p.add_argument("--workdir", default=None, help="keep the generated videos and models here (default: a temp dir)")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.add_argument("--quiet", action="store_true")
+
+
+@bench("batch", "throughput of pyengine batch on a local Ray vs the same videos one after another", _batch_args)
+def bench_batch(args) -> dict:
+    """The same ``--videos`` demo videos (each subject's performance, its own
+    model as the source, one avatar) through ``pyengine transfer``'s
+    streaming engine one after another in this process, then through
+    :func:`pyengine.batch.run_batch` on a local Ray with ``--cpus`` CPUs. Ray's
+    start is timed separately; the ratio is of frames per second, batch
+    (without the start) over sequential."""
+    import os
+    import tempfile
+
+    from .batch import run_batch
+    from .errors import UsageError
+    from .model import TrainingConfig, save_model, train
+    from .pipeline import Engine
+    from .pipeline import run as run_pipeline
+    from .synth import SUBJECTS, training_set, write_performance
+    from .transfer import parse_avatar_spec
+
+    try:
+        h, w = (int(x) for x in args.size.lower().split("x"))
+    except ValueError:
+        raise UsageError(f"--size must be HxW, got {args.size!r}") from None
+    sources = [s for s in SUBJECTS if s not in set(parse_avatar_spec(args.avatar).values())]
+    sources = (sources + [s for s in SUBJECTS if s not in sources])[: args.videos]
+    if len(sources) < args.videos:
+        raise UsageError(f"--videos at most {len(SUBJECTS)}")
+    work = args.workdir or tempfile.mkdtemp(prefix="pyengine-bench-batch-")
+    models = os.path.join(work, "models")
+    os.makedirs(models, exist_ok=True)
+    names = set(sources) | {v for v in parse_avatar_spec(args.avatar).values() if v != "source"}
+    for name in sorted(names):
+        path = os.path.join(models, f"{name}.npz")
+        if not os.path.exists(path):
+            _log(args, f"training {name}")
+            data = training_set(name, 16, 0, size=(h, w))
+            save_model(train([d[0] for d in data], [d[1] for d in data], TrainingConfig(), name_hint=name,
+                             progress=False), path)  # fmt: skip
+    videos = []
+    for i, name in enumerate(sources):
+        v = os.path.join(work, f"{name}_{args.frames}_{h}x{w}.mp4")
+        if not os.path.exists(v):
+            _log(args, f"rendering {name}'s {args.frames}-frame performance")
+            write_performance(v, v + ".jsonl", name, n_frames=args.frames, fps=30, seed=10 + i, size=(h, w))
+        videos.append((name, v))
+    frames = args.frames * len(videos)
+
+    _log(args, f"sequential: {len(videos)} videos one after another")
+    seq_dir = os.path.join(work, "sequential")
+    os.makedirs(seq_dir, exist_ok=True)
+    t0 = time.perf_counter()
+    for name, v in videos:
+        eng = Engine(os.path.join(models, f"{name}.npz"), args.avatar, subject_dir=models)
+        run_pipeline(v, os.path.join(seq_dir, f"{name}.mp4"), eng, preset=args.preset, crf=args.crf, progress=False)
+    seq_s = time.perf_counter() - t0
+
+    manifest = os.path.join(work, "manifest.jsonl")
+    with open(manifest, "w") as f:
+        for name, v in videos:
+            job = {"input": v, "output": f"{name}.mp4", "source": os.path.join(models, f"{name}.npz"),
+                   "avatar": args.avatar, "preset": args.preset, "crf": args.crf}  # fmt: skip
+            f.write(json.dumps(job) + "\n")
+    os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    from .batch import _import_ray
+
+    ray = _import_ray()
+    _log(args, f"starting a local Ray with {args.cpus} CPUs")
+    t0 = time.perf_counter()
+    ray.init(address="local", num_cpus=args.cpus, include_dashboard=False, log_to_driver=False)
+    start_s = time.perf_counter() - t0
+    try:
+        _log(args, f"batch: {len(videos)} videos on Ray")
+        t0 = time.perf_counter()
+        summary = run_batch(manifest, os.path.join(work, "batch"), segment_seconds=args.segment_seconds,
+                            force=True, progress=False)  # fmt: skip
+        batch_s = time.perf_counter() - t0
+    finally:
+        ray.shutdown()
+    if summary["failed"]:
+        from .errors import PyengineError
+
+        raise PyengineError(f"bench batch: {summary['failed']} jobs failed: {summary['results']}")
+    out = {
+        "videos": len(videos), "frames_per_video": args.frames, "size": [w, h], "cpus": args.cpus,
+        "os_cpus": os.cpu_count(), "segment_seconds": args.segment_seconds,
+        "segments": summary["segments"], "preset": args.preset, "crf": args.crf,
+        "sequential_s": round(seq_s, 3), "sequential_fps": round(frames / seq_s, 3),
+        "ray_start_s": round(start_s, 3), "batch_s": round(batch_s, 3), "batch_fps": round(frames / batch_s, 3),
+        "batch_fps_with_ray_start": round(frames / (batch_s + start_s), 3),
+        "ratio": round(seq_s / batch_s, 3), "ratio_with_ray_start": round(seq_s / (batch_s + start_s), 3),
+        "fit_backends": sorted({b for r in summary["results"] for b in r.get("fit_backends", [])}),
+        "workdir": work,
+    }  # fmt: skip
+    if not args.json:
+        print(json.dumps(out, indent=2))
+    return out

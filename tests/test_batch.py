@@ -177,6 +177,16 @@ def test_scan_and_split_real_video(assets, tmp_path):
         assert n == s.last_packet - s.first_packet
 
 
+def test_cli_manifest_error_exit_code(tmp_path, capsys):
+    from pyengine.cli import main
+
+    m = tmp_path / "m.jsonl"
+    m.write_text(json.dumps(_job("a.mp4", "a.mp4")) + "\n{oops\n")
+    assert main(["batch", str(m), "-o", str(tmp_path / "out"), "--quiet"]) == ManifestError.exit_code
+    err = capsys.readouterr().err
+    assert "pyengine batch: error:" in err and "(line 2)" in err and "Traceback" not in err
+
+
 # ---------------------------------------------------------------- Ray
 
 ray = pytest.importorskip("ray", reason="Ray is not installed (pip install 'pyengine[ray]')")
@@ -252,6 +262,21 @@ def test_local_ray_segmented_matches_unsegmented(assets, local_ray, tmp_path):
     s3 = run_batch(m, out, segment_seconds=0.8, summary_path=tmp_path / "s3.json")
     assert [x["status"] for x in s3["results"]] == ["skipped", "done", "failed"]
     assert len(_frames(tmp_path / "short.mp4")[0]) == 20
+
+
+def test_cli_batch_reports_failed_jobs(assets, local_ray, tmp_path, capsys):
+    from pyengine.cli import main
+    from pyengine.errors import BatchError
+
+    m = _manifest(assets / "m_cli.jsonl", [_job("short.mp4", "ok.mp4"), _job("short.mp4", "bad.mp4", avatar="nobody")])
+    rc = main(["batch", str(m), "-o", str(tmp_path), "--json"])
+    cap = capsys.readouterr()
+    assert rc == BatchError.exit_code, cap.err
+    s = json.loads(cap.out)
+    assert [r["status"] for r in s["results"]] == ["done", "failed"]
+    assert "unknown subject 'nobody'" in s["results"][1]["error"]
+    assert "1 of 2 jobs failed" in cap.err and "line 2" in cap.err
+    assert len(_frames(tmp_path / "ok.mp4")[0]) == 20 and not (tmp_path / "bad.mp4").exists()
 
 
 def _segment_task_pids():
