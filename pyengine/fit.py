@@ -10,22 +10,27 @@ Precompute, once per model level (:func:`precompute`):
   the Hessian ``H = SDᵀSD`` (``row_dots``; inverted on the host, it is
   ``K × K``) and the update matrix ``R = H⁻¹SDᵀ`` (``combine_rows``).
 
-Per iteration, for every face of a batch in one launch:
+Per iteration and face (numpy: :func:`iterate_ref`, batched over the active
+faces; OpenCL: kernel ``fit_level`` in ``kernels/fit_level.cl``, a whole level
+of the whole batch in **one launch**, one work-group per face iterating until
+the face stops, so the per-launch cost is paid once per level, not per
+iteration):
 
-* ``warp_error``: the position of every reference pixel under the face's
-  parameters, ``x(c) = x0 + J c`` (level coordinates), a bilinear sample of
-  the level image and ``e = I(W(x; c)) − A0``;
-* ``row_dots``: ``Δc = R e`` and ``Qᵀe`` (``R`` and ``Qᵀ`` share one buffer);
-  ``row_sqnorms``: ``‖e‖²``.
+* the position of every reference pixel under the face's parameters,
+  ``x(c) = x0 + J c`` (level coordinates), a bilinear sample of the level
+  image and ``e = I(W(x; c)) − A0`` (``warp_error_ref``; kernel
+  ``warp_error`` does just this step);
+* ``Δc = R e`` and ``Qᵀe`` (``R`` and ``Qᵀ`` share one matrix, ``row_dots_ref``)
+  and ``‖e‖²`` (``row_sqnorms_ref``).
 
-From ``Qᵀe`` and ``‖e‖²`` comes the residual of every iterate: a face keeps its
-best iterate and stops when the residual has not improved for ``patience``
-iterations ("stalled"; project-out IC otherwise creeps uphill when the
-face's appearance is far from A0). At the coarsest level a similarity-only
+From ``Qᵀe`` and ``‖e‖²`` comes the residual of every iterate (:func:`quality_ref`):
+a face keeps its best iterate and stops when the residual has not improved for
+``patience`` iterations ("stalled"; project-out IC otherwise creeps uphill when
+the face's appearance is far from A0). At the coarsest level a similarity-only
 stage (``R4 = H₄₄⁻¹SD₁..₄``) runs before the full one: it widens the basin
 (measured with ``pyengine bench fit``).
 
-The update is composed on the host: ``"first_order"`` is ``c ← c − Δc``
+The update (:func:`compose_ref`): ``"first_order"`` is ``c ← c − Δc``
 (menpofit's first-order composition); ``"similarity"`` (the default) first
 maps the reference-frame displacement ``BΔc`` of every landmark through the
 current pose's 2×2 similarity before subtracting it and projecting back on
@@ -35,9 +40,10 @@ the fine level samples the image at full resolution while the reference
 frame has ~10k pixels). The fit stops when the largest landmark move is
 below ``tol`` level pixels (``coarse_tol`` on the coarser levels, which only
 bring the fine one in), when it stalls, or after ``max_iters`` iterations per
-level.
+level. :func:`fit_level_ref` is one level (both stages, and at the fine level
+the final pass for ``λ`` and the quality), the reference of ``fit_level``.
 
-Coarse to fine: each level looks at :func:`pyengine.model.level_image` of a
+Coarse to fine: each level looks at :func:`pyengine.model.level_image` (in float32) of a
 crop around the start shape (``crop_margin`` × the face size each side;
 origin and size aligned to the pyramid factors, so inside the crop it is the
 whole image's pyramid up to the blur at the crop border); shapes
@@ -49,8 +55,8 @@ residual ``‖r‖ / ‖I(W) − mean I(W)‖`` where ``r`` is the part of the w
 texture outside ``span{1, A0, A}``. It lies in [0, 1], 0 is a perfect
 reconstruction, and it is blind to global gain and bias. Lower is better.
 
-Each OpenCL kernel (``kernels/fit.cl``) has its numpy reference with the
-same maths, ``<kernel>_ref``, in the section just above the kernel wrappers
+Each OpenCL kernel (``kernels/fit.cl``, ``kernels/fit_level.cl``) has its numpy
+reference with the same maths, ``<kernel>_ref``, in the section just above the kernel wrappers
 (:class:`CLKernels`); the ``numpy`` backend runs the references (float64),
 the ``opencl`` backend the kernels (float32). ``tests/test_opencl.py`` holds
 them together.
@@ -66,13 +72,16 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .landmarks import canonical_template
-from .model import FitLevel, Model, from_level, level_image, to_grey, to_level
+from .model import FitLevel, Model, from_level, to_grey, to_level
 
 BACKENDS = ("numpy", "opencl")
 COMPOSITIONS = ("similarity", "first_order")
 PAD = 64  # reference pixels are padded to a multiple of this (the warp kernels' local size)
 LOCAL_DOTS = 16  # work-group size of the row_dots reduction (a power of 2)
 KERNEL_FILE = "fit.cl"
+LEVEL_KERNEL_FILE = "fit_level.cl"
+LEVEL_LS_CPU = 16  # work-group size of fit_level on CPU devices
+LEVEL_LS_GPU = 128
 
 
 def _pad_to(n: int, m: int = PAD) -> int:
@@ -164,7 +173,9 @@ def quality_ref(qe: np.ndarray, ee: np.ndarray, ld: LevelData) -> np.ndarray:
     r2 = np.maximum(ee - (qe * qe).sum(axis=1), 0.0)
     e_sum = qe @ ld.q_one
     e_a0 = qe @ ld.q_a0
-    den2 = ee + 2.0 * e_a0 + ld.a0_sq - (e_sum + ld.a0_sum) ** 2 / ld.P
+    # ‖e + A0‖² − (1ᵀ(e + A0))²/P, arranged without the cancellation of ‖A0‖² against (1ᵀA0)²/P
+    # (the kernel evaluates it in float32)
+    den2 = ee + 2.0 * e_a0 + ld.a0_var - e_sum * (e_sum + 2.0 * ld.a0_sum) / ld.P
     with np.errstate(divide="ignore", invalid="ignore"):
         q = np.where(den2 > 1e-9, np.sqrt(r2 / np.maximum(den2, 1e-300)), 1.0)
     return np.minimum(q, 1.0)
@@ -205,6 +216,111 @@ def warp_error_ref(images, face_of, params, x0, J, A0) -> np.ndarray:
     return out
 
 
+STOPS = ("max_iters", "tolerance", "stalled", "diverged")  # the kernel's stop codes, in order
+
+
+def compose_ref(ld: LevelData, c: np.ndarray, dc: np.ndarray, composition: str = "similarity") -> np.ndarray:
+    """The inverse-compositional update of parameters ``c`` (F, K) by ``Δc`` (as ``fit_level``).
+
+    ``"first_order"``: ``c − Δc``. ``"similarity"``: ``s_new = s − M (BΔc)`` per landmark with
+    ``M = [[a, −b], [b, a]]`` the current pose's linear part; projected back,
+    ``c_new = c − a Δc − b (BᵀΩB) Δc`` (``BᵀB = I``, ``Ω`` rotates every point by 90°).
+    """
+    if composition == "first_order":
+        return c - dc
+    raw = c[:, :4] @ ld.sim.T  # (F, 4): a − 1, b, tx, ty
+    a = 1.0 + raw[:, 0:1]
+    b = raw[:, 1:2]
+    return c - a * dc - b * (dc @ ld.rot.T)
+
+
+@dataclass
+class LevelResult:
+    """What one level's iterations give, per face (:func:`fit_level_ref`, kernel ``fit_level``)."""
+
+    c: np.ndarray  # (F, K) final parameters
+    iterations: np.ndarray  # (F,) over both stages
+    stop: np.ndarray  # (F,) object: one of STOPS (the last stage's)
+    converged: np.ndarray  # (F,) bool (the last stage's)
+    diverged: np.ndarray  # (F,) bool
+    qe: np.ndarray | None = None  # (F, q) Qᵀe at the final parameters (final_pass)
+    ee: np.ndarray | None = None  # (F,) ‖e‖²
+
+
+def iterate_ref(ld: LevelData, images, c, diverged, iters, sim_only: bool, max_iters: int, tol: float,
+                patience: int, composition: str):  # fmt: skip
+    """One stage of a level on the faces not yet diverged (numpy, batched over the active
+    faces); updates ``c`` (F, K), ``diverged`` and ``iters`` (F,) in place and returns
+    ``(converged, stop)``. ``images[f]`` is face ``f``'s level image."""
+    F = len(c)
+    best_c = c.copy()
+    best_q = np.full(F, np.inf)
+    worse = np.zeros(F, dtype=np.int64)
+    converged = np.zeros(F, dtype=bool)
+    stop = np.where(diverged, "diverged", "max_iters").astype(object)
+    active = np.nonzero(~diverged)[0]
+    B = ld.level.basis
+    k = 4 if sim_only else ld.K
+    RQ = ld.RQ4 if sim_only else ld.RQ
+    for _ in range(max_iters):
+        if active.size == 0:
+            break
+        ca = c[active]
+        e = warp_error_ref(images, active, ca, ld.x0, ld.J, ld.level.A0)
+        out = row_dots_ref(RQ, e)
+        dc = np.zeros((len(active), ld.K))
+        dc[:, :k] = out[:, :k]
+        # safeguard: the residual of the evaluated parameters; keep the best and stop a face
+        # whose residual has not improved for `patience` iterations (project-out IC can
+        # creep uphill when the face's appearance is far from A0)
+        q = quality_ref(out[:, k:], row_sqnorms_ref(e), ld)
+        better = q < best_q[active]
+        best_q[active[better]] = q[better]
+        best_c[active[better]] = ca[better]
+        worse[active] = np.where(better, 0, worse[active] + 1)
+        stalled = worse[active] >= patience
+        cn = compose_ref(ld, ca, dc, composition)
+        iters[active] += 1
+        bad = ~np.all(np.isfinite(cn), axis=1)
+        with np.errstate(invalid="ignore"):
+            d = (cn - ca) @ B.T  # the landmark moves B (c_new − c)
+            move = np.sqrt((d[:, 0::2] ** 2 + d[:, 1::2] ** 2).max(axis=1))
+        cn[bad | stalled] = ca[bad | stalled]
+        c[active] = cn
+        diverged[active[bad]] = True
+        stop[active[bad]] = "diverged"
+        done = (move < tol) & ~bad & ~stalled
+        stuck = stalled & ~bad
+        converged[active[done | stuck]] = True
+        stop[active[done]] = "tolerance"
+        stop[active[stuck]] = "stalled"
+        active = active[~done & ~bad & ~stalled]
+    # faces that stalled or ran out of iterations end at their best evaluated parameters
+    back = ((stop == "stalled") | (stop == "max_iters")) & np.isfinite(best_q)
+    c[back] = best_c[back]
+    return converged, stop
+
+
+def fit_level_ref(ld: LevelData, images, c, diverged, sim_iters: int, sim_tol: float, max_iters: int, tol: float,
+                  patience: int, composition: str = "similarity", final_pass: bool = False) -> LevelResult:  # fmt: skip
+    """One pyramid level (kernel ``fit_level``): ``sim_iters`` iterations of the similarity
+    alone (stopping at ``sim_tol``), then up to ``max_iters`` of the full update (``tol``),
+    every face from its own ``c`` (F, K) in its own level image ``images[f]``; faces marked
+    ``diverged`` do not iterate. ``final_pass``: also ``Qᵀe`` and ``‖e‖²`` at the end."""
+    c = np.array(c, dtype=np.float64)
+    diverged = np.array(diverged, dtype=bool)
+    iters = np.zeros(len(c), dtype=np.int64)
+    if sim_iters > 0:
+        iterate_ref(ld, images, c, diverged, iters, True, sim_iters, sim_tol, patience, composition)
+    converged, stop = iterate_ref(ld, images, c, diverged, iters, False, max_iters, tol, patience, composition)
+    res = LevelResult(c, iters, stop, converged, diverged)
+    if final_pass:
+        e = warp_error_ref(images, np.arange(len(c)), c, ld.x0, ld.J, ld.level.A0)
+        res.qe = row_dots_ref(ld.RQ, e)[:, ld.K :]
+        res.ee = row_sqnorms_ref(e)
+    return res
+
+
 # ============================================================================
 # OpenCL kernel wrappers
 
@@ -243,6 +359,12 @@ class CLKernels:
         self.k_dots = cl.Kernel(self.program, "row_dots")
         self.k_warp = cl.Kernel(self.program, "warp_error")
         self.k_sq = cl.Kernel(self.program, "row_sqnorms")
+        self._level_programs: dict = {}
+        self._scratch: dict = {}
+        # one work-group per face: a CPU runs a work-group on one core (vectorised 8 pixels at a
+        # time, few work-items are enough); a GPU wants a wider group
+        cpu = bool(ctx.devices[0].type & cl.device_type.CPU)
+        self.level_ls = LEVEL_LS_CPU if cpu else LEVEL_LS_GPU
         self._keep: list = []
         self._last_args: dict = {}
         self._arg_refs: dict = {}
@@ -346,6 +468,61 @@ class CLKernels:
             self.k_warp, (PP, F), (PAD, 1), images, info, face_of, params, x0, J, A0, i32(P), i32(PP), i32(K), err
         )
 
+    # -- the whole-level kernel (fit_level.cl, specialised per K, q and work-group size)
+    def level_program(self, K: int, q: int):
+        """``fit_level.cl`` built for ``K`` parameters and ``q`` span columns (cached)."""
+        key = (K, q, self.level_ls)
+        prg = self._level_programs.get(key)
+        if prg is None:
+            from .opencl import build_program
+
+            opts = (f"-DNK={K}", f"-DNQ={q}", f"-DLS={self.level_ls}")
+            prg = self._level_programs[key] = build_program(self.ctx, LEVEL_KERNEL_FILE, options=opts)
+        return prg
+
+    def buffer(self, name: str, nbytes: int):
+        """A scratch device buffer of at least ``nbytes`` (reused between calls)."""
+        buf = self._scratch.get(name)
+        if buf is None or buf.size < nbytes:
+            buf = self._scratch[name] = self.empty(max(int(nbytes), 2 * (buf.size if buf is not None else 0)))
+        return buf
+
+    def fit_level(self, dev, images, info, c, diverged, sim_iters: int, sim_tol: float, max_iters: int, tol: float,
+                  patience: int, composition: str = "similarity", final_pass: bool = False) -> LevelResult:  # fmt: skip
+        """One pyramid level for every face in one launch (one work-group per face);
+        ``images``/``info`` as for :meth:`warp_error` (``info`` (F, 4), face ``f`` looks at
+        packed image ``f``), ``dev`` the level's :class:`_CLLevel`. See :func:`fit_level_ref`."""
+        K, q = dev.K, dev.q
+        F = len(c)
+        width = K + q + 5
+        pbuf = self.buffer("params", 4 * F * K)
+        dbuf = self.buffer("diverged", 4 * F)
+        obuf = self.buffer("out", 4 * F * width)
+        self.write(pbuf, _f32(c))
+        self.write(dbuf, np.ascontiguousarray(diverged, dtype=np.int32))
+        i32, f32 = np.int32, np.float32
+        kernel = getattr(dev, "k_level", None)
+        if kernel is None:  # one kernel object per level: its arguments stay set between fits
+            kernel = dev.k_level = self.cl.Kernel(self.level_program(K, q), "fit_level")
+        self._run(
+            kernel, (F * self.level_ls,), (self.level_ls,),
+            images, info, dev.x0, dev.J, dev.A0, dev.RQ, dev.RQ4z, dev.consts, i32(dev.P), i32(dev.PP),
+            i32(sim_iters), f32(sim_tol), i32(max_iters), f32(tol), i32(patience),
+            i32(composition == "first_order"), i32(bool(final_pass)), pbuf, dbuf, obuf,
+        )  # fmt: skip
+        out = self.read(obuf, (F, width)).astype(np.float64)
+        codes = out[:, K + q + 2].astype(np.int64)
+        res = LevelResult(
+            out[:, :K].copy(),
+            out[:, K + q + 1].astype(np.int64),
+            np.array([STOPS[i] for i in codes], dtype=object),
+            out[:, K + q + 3] != 0,
+            out[:, K + q + 4] != 0,
+        )
+        if final_pass:
+            res.qe, res.ee = out[:, K : K + q].copy(), out[:, K + q].copy()
+        return res
+
 
 # ============================================================================
 # Precompute
@@ -373,6 +550,7 @@ class LevelData:
         a0 = np.asarray(self.level.A0, dtype=np.float64)
         self.a0_sq = float(np.sum(a0 * a0))
         self.a0_sum = float(np.sum(a0))
+        self.a0_var = float(np.sum((a0 - a0.mean()) ** 2))  # ‖A0‖² − (1ᵀA0)²/P
         self.q_one = self.Q.sum(axis=0)  # Qᵀ1
         self.q_a0 = self.Q.T @ a0  # QᵀA0
         self.q_A = self.Q.T @ np.asarray(self.level.A, dtype=np.float64)  # QᵀA: λ = (QᵀA)ᵀ(Qᵀe)
@@ -452,7 +630,24 @@ def precompute(level: FitLevel, kernels: CLKernels | None = None) -> LevelData:
         R4 = combine_rows_ref(None, SD[:4], _inv_hessian(H[:4, :4]), 0.0)
         return LevelData(level, P, PP, K, x0, J, SD, H, R, Q, G, R4)
     dev = _CLLevel(kernels, level, a0img, mask, pix, tri_v, basis, x0, Q)
-    return LevelData(level, P, PP, K, x0, dev.J_host, dev.SD_host, dev.H, dev.R_host, Q, G, dev.R4_host, device=dev)
+    ld = LevelData(level, P, PP, K, x0, dev.J_host, dev.SD_host, dev.H, dev.R_host, Q, G, dev.R4_host, device=dev)
+    with kernels.lock:
+        dev.consts = kernels.upload(level_consts(ld))
+    return ld
+
+
+def level_consts(ld: LevelData) -> np.ndarray:
+    """The ``consts`` buffer of kernel ``fit_level`` (float32): basis (136, K), ``BᵀΩB`` (K, K),
+    similarity rows 0 and 1 (2, 4), ``Qᵀ1``, ``QᵀA0``, ``‖A0 − mean A0‖²``, ``1ᵀA0``, ``P``."""
+    parts = [
+        np.asarray(ld.level.basis, dtype=np.float64).ravel(),
+        ld.rot.ravel(),
+        ld.sim[:2].ravel(),
+        ld.q_one,
+        ld.q_a0,
+        [ld.a0_var, ld.a0_sum, float(ld.P)],
+    ]
+    return _f32(np.concatenate([np.ravel(p) for p in parts]))
 
 
 def _padded(a: np.ndarray, PP: int) -> np.ndarray:
@@ -494,6 +689,12 @@ class _CLLevel:
             self.RQ4 = kern.empty(4 * (4 + q) * PP)
             kern.cl.enqueue_copy(kern.queue, self.RQ4, R4, byte_count=4 * 4 * PP)
             kern.cl.enqueue_copy(kern.queue, self.RQ4, Qrows, byte_count=4 * q * PP, dst_offset=4 * 4 * PP)
+            # fit_level: [R4; 0; Qᵀ] (the similarity stage with the full stage's row count) and the
+            # small constants of the composition, the landmark moves and the quality score
+            self.q = q
+            self.RQ4z = kern.upload(np.zeros((K + q) * PP, dtype=np.float32))
+            kern.cl.enqueue_copy(kern.queue, self.RQ4z, R4, byte_count=4 * 4 * PP)
+            kern.cl.enqueue_copy(kern.queue, self.RQ4z, Qrows, byte_count=4 * q * PP, dst_offset=4 * K * PP)
             self.R4_host = kern.read(R4, (4, PP))[:, :P].astype(np.float64)
             self._keep = (Qrows, R4)
 
@@ -551,6 +752,20 @@ def _grey(img: np.ndarray) -> np.ndarray:
         g = cv2.transform(np.ascontiguousarray(a[..., :3], dtype=np.float32), _GREY)
         return g.reshape(a.shape[:2])
     return to_grey(a).astype(np.float32)
+
+
+def _level_image32(grey: np.ndarray, image_scale: float, blur_sigma: float = 0.0) -> np.ndarray:
+    """:func:`pyengine.model.level_image` in float32 (``cv2.INTER_AREA`` resize, then the blur)."""
+    import cv2
+
+    g = np.asarray(grey, dtype=np.float32)
+    if image_scale != 1.0:
+        h, w = g.shape[:2]
+        size = (max(int(round(w * image_scale)), 1), max(int(round(h * image_scale)), 1))
+        g = cv2.resize(g, size, interpolation=cv2.INTER_AREA)
+    if blur_sigma > 0:
+        g = cv2.GaussianBlur(g, (0, 0), blur_sigma, borderType=cv2.BORDER_REPLICATE)
+    return g
 
 
 def _at_least_2x2(img: np.ndarray) -> np.ndarray:
@@ -616,8 +831,8 @@ class Fitter:
         self.similarity_first = bool(similarity_first)
         scales = [lv.image_scale for lv in self.levels]
         self._factor = max(1, int(round(1.0 / min(scales))))
-        self._buffers: dict = {}
-        self._face_of = None  # the active-face list last written to the device
+        self._host: dict = {}  # reused host staging arrays
+        self._dev: dict = {}  # reused device buffers (the packed level images)
 
     # ------------------------------------------------------------------ helpers
     def project(self, li: int, shape_level: np.ndarray) -> np.ndarray:
@@ -632,16 +847,8 @@ class Fitter:
         return lv.s0 + (c @ lv.basis.T).reshape(c.shape[:-1] + (68, 2))
 
     def compose(self, li: int, c: np.ndarray, dc: np.ndarray) -> np.ndarray:
-        """The inverse-compositional update of parameters ``c`` (F, K) by ``Δc``."""
-        if self.composition == "first_order":
-            return c - dc
-        # s_new = s − M (BΔc) per landmark with M = [[a, −b], [b, a]] the current pose's linear
-        # part; projected back, c_new = c − a Δc − b (BᵀΩB) Δc (BᵀB = I, Ω rotates every point by 90°)
-        ld = self.data[li]
-        raw = c[:, :4] @ ld.sim.T  # (F, 4): a − 1, b, tx, ty
-        a = 1.0 + raw[:, 0:1]
-        b = raw[:, 1:2]
-        return c - a * dc - b * (dc @ ld.rot.T)
+        """The inverse-compositional update of parameters ``c`` (F, K) by ``Δc`` (:func:`compose_ref`)."""
+        return compose_ref(self.data[li], c, dc, self.composition)
 
     def shape_params(self, li: int, shape_level: np.ndarray) -> np.ndarray:
         """Similarity-free shape parameters: the shape aligned to ``s0`` by the
@@ -652,15 +859,8 @@ class Fitter:
         aligned = align_to(shape_level, lv.s0)
         return (aligned - lv.s0).ravel() @ lv.basis[:, 4:]
 
-    def final_stats(self, li: int, e, F: int) -> tuple[np.ndarray, np.ndarray]:
-        """``(λ (F, m), quality (F,))`` of warped texture errors ``e = I(W) − A0``
-        (host (F, P) for numpy, the device error buffer for OpenCL)."""
-        ld = self.data[li]
-        _, qe, ee = self._reduce(li, e, F)
-        return qe @ ld.q_A, quality_ref(qe, ee, ld)
-
     def _level_images(self, images, shapes) -> tuple[list, np.ndarray]:
-        """Per face: crop origin and one float32 level image per level."""
+        """Per face: crop origin and one float32 level image per level (fine first)."""
         out, origins = [], np.zeros((len(images), 2))
         f = self._factor
         for i, (img, s) in enumerate(zip(images, shapes)):
@@ -671,78 +871,51 @@ class Fitter:
             x0, y0, x1, y1 = _crop_box(s, h, w, self.crop_margin, f)
             grey = _grey(img[y0:y1, x0:x1])
             origins[i] = (x0, y0)
-            out.append([_at_least_2x2(level_image(grey, lv.image_scale, lv.blur_sigma)) for lv in self.levels])
+            out.append([_at_least_2x2(_level_image32(grey, lv.image_scale, lv.blur_sigma)) for lv in self.levels])
         return out, origins
 
-    # ------------------------------------------------------------------ backends
-    def _begin_level(self, li: int, imgs: list[np.ndarray]):
-        if self.kernels is None:
-            return imgs
-        kern = self.kernels
-        sizes = [im.size for im in imgs]
-        offsets = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
-        if offsets[-1] + sizes[-1] >= 2**31:
-            raise ValueError("too many pixels in one batch for 32-bit offsets")
-        info = np.zeros((len(imgs), 4), dtype=np.int32)
-        info[:, 0] = offsets
-        info[:, 1] = [im.shape[1] for im in imgs]
-        info[:, 2] = [im.shape[0] for im in imgs]
-        packed = np.concatenate([im.ravel() for im in imgs]).astype(np.float32, copy=False)
-        return kern.upload(packed), kern.upload(info)
-
-    def _scratch(self, name: str, nbytes: int):
-        buf = self._buffers.get(name)
+    def _device_buffer(self, name: str, nbytes: int):
+        buf = self._dev.get(name)
         if buf is None or buf.size < nbytes:
-            buf = self.kernels.empty(max(nbytes, 2 * (buf.size if buf is not None else 0)))
-            self._buffers[name] = buf
-            if name == "face_of":
-                self._face_of = None
+            buf = self._dev[name] = self.kernels.empty(max(int(nbytes), 2 * (buf.size if buf is not None else 0)))
         return buf
 
-    def _warp_error(self, li: int, state, face_of: np.ndarray, c: np.ndarray):
-        ld = self.data[li]
-        if self.kernels is None:
-            return warp_error_ref(state, face_of, c, ld.x0, ld.J, self.levels[li].A0)
-        kern, dev = self.kernels, ld.device
-        F = len(face_of)
-        pbuf = self._scratch("params", 4 * F * ld.K)
-        fbuf = self._scratch("face_of", 4 * F)
-        err = self._scratch("err", 4 * F * ld.PP)
-        kern.write(pbuf, _f32(c))
-        fo = _i32(face_of)
-        if self._face_of is None or not np.array_equal(self._face_of, fo):  # unchanged while no face stops
-            kern.write(fbuf, fo)
-            self._face_of = fo
-        kern.warp_error(state[0], state[1], fbuf, pbuf, dev.x0, dev.J, dev.A0, ld.P, ld.PP, ld.K, F, err)
-        return err
-
-    def _reduce(self, li: int, e, F: int, sim_only: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``(Δc = R e (F, K), Qᵀe (F, q), ‖e‖² (F,))`` in one reduction (plus the norms).
-        ``sim_only``: the similarity-alone update (``R4``), zero for the shape modes."""
-        ld = self.data[li]
-        k = 4 if sim_only else ld.K
-        if self.kernels is None:
-            out = row_dots_ref(ld.RQ4 if sim_only else ld.RQ, e)
-            ee = row_sqnorms_ref(e)
-        else:
-            kern = self.kernels
-            rows = k + ld.nq
-            obuf = self._scratch("dots", 4 * F * (rows + 1))
-            kern.row_dots(ld.device.RQ4 if sim_only else ld.device.RQ, e, rows, F, ld.PP, out=obuf)
-            kern.row_sqnorms(e, F, ld.PP, out=obuf, offset=F * rows)  # one read for both
-            both = kern.read(obuf, (F * (rows + 1),)).astype(np.float64)
-            out, ee = both[: F * rows].reshape(F, rows), both[F * rows :]
-        dc = np.zeros((F, ld.K))
-        dc[:, :k] = out[:, :k]
-        return dc, out[:, k:], ee
+    def _upload_images(self, per_face: list) -> tuple[object, list]:
+        """Every face's level images packed in one device buffer (one write per batch) and,
+        per level, the (F, 4) ``info`` buffer of :meth:`CLKernels.fit_level`."""
+        kern = self.kernels
+        n = len(self.levels)
+        sizes = np.array([[im.size for im in pf] for pf in per_face], dtype=np.int64)  # (F, n)
+        total = int(sizes.sum())
+        if total >= 2**31:
+            raise ValueError("too many pixels in one batch for 32-bit offsets")
+        host = self._host.get("images")
+        if host is None or host.size < total:
+            host = self._host["images"] = np.empty(max(total, 2 * (host.size if host is not None else 0)), np.float32)
+        infos = np.zeros((n, len(per_face), 4), dtype=np.int32)
+        o = 0
+        for fi, pf in enumerate(per_face):
+            for li, im in enumerate(pf):
+                host[o : o + im.size] = im.ravel()
+                infos[li, fi] = (o, im.shape[1], im.shape[0], 0)
+                o += im.size
+        buf = self._device_buffer("images", 4 * total)
+        kern.write(buf, host[:total])
+        info_bufs = []
+        for li in range(n):
+            ib = self._device_buffer(f"info{li}", infos[li].nbytes)
+            kern.write(ib, infos[li])
+            info_bufs.append(ib)
+        return buf, info_bufs
 
     # ------------------------------------------------------------------ fitting
     def fit(self, image: np.ndarray, initial_shape: np.ndarray) -> FitResult:
         return self.fit_batch([image], [initial_shape])[0]
 
     def fit_batch(self, images, initial_shapes) -> list[FitResult]:
-        """Fit every ``(image, initial image-space shape)`` pair, all faces of a
-        level in one launch per iteration. Returns one :class:`FitResult` each."""
+        """Fit every ``(image, initial image-space shape)`` pair; with OpenCL every
+        level of the whole batch is one launch (one work-group per face). Returns
+        one :class:`FitResult` each."""
         F = len(images)
         if F != len(initial_shapes):
             raise ValueError(f"{F} images but {len(initial_shapes)} initial shapes")
@@ -754,80 +927,41 @@ class Fitter:
                 return self._fit_batch(images, shapes)
         return self._fit_batch(images, shapes)
 
-    def _iterate(self, li, state, c, diverged, iters, sim_only: bool, max_iters: int, tol: float):
-        """Iterate level ``li`` on the faces not yet diverged; updates ``c``,
-        ``diverged`` and ``iters`` in place, returns ``(converged, stop)``."""
-        F = len(c)
-        ld = self.data[li]
-        best_c = c.copy()
-        best_q = np.full(F, np.inf)
-        worse = np.zeros(F, dtype=np.int64)
-        converged = np.zeros(F, dtype=bool)
-        stop = np.where(diverged, "diverged", "max_iters").astype(object)
-        active = np.nonzero(~diverged)[0]
-        for _ in range(max_iters):
-            if active.size == 0:
-                break
-            ca = c[active]
-            e = self._warp_error(li, state, active, ca)
-            dc, qe, ee = self._reduce(li, e, len(active), sim_only)
-            # safeguard: the residual of the evaluated parameters; keep the best and stop a face
-            # whose residual has not improved for `patience` iterations (project-out IC can
-            # creep uphill when the face's appearance is far from A0)
-            q = quality_ref(qe, ee, ld)
-            better = q < best_q[active]
-            best_q[active[better]] = q[better]
-            best_c[active[better]] = ca[better]
-            worse[active] = np.where(better, 0, worse[active] + 1)
-            stalled = worse[active] >= self.patience
-            cn = self.compose(li, ca, dc)
-            iters[active, li] += 1
-            bad = ~np.all(np.isfinite(cn), axis=1)
-            move = np.linalg.norm(self.shape_of(li, cn) - self.shape_of(li, ca), axis=-1).max(axis=-1)
-            cn[bad | stalled] = ca[bad | stalled]
-            c[active] = cn
-            diverged[active[bad]] = True
-            stop[active[bad]] = "diverged"
-            done = (move < tol) & ~bad & ~stalled
-            stuck = stalled & ~bad
-            converged[active[done | stuck]] = True
-            stop[active[done]] = "tolerance"
-            stop[active[stuck]] = "stalled"
-            active = active[~done & ~bad & ~stalled]
-        # faces that stalled or ran out of iterations end at their best evaluated parameters
-        back = ((stop == "stalled") | (stop == "max_iters")) & np.isfinite(best_q)
-        c[back] = best_c[back]
-        return converged, stop
-
     def _fit_batch(self, images, shapes: np.ndarray) -> list[FitResult]:
         F = len(images)
         per_face, origins = self._level_images(images, shapes)
+        if self.kernels is not None:
+            packed, infos = self._upload_images(per_face)
         n_levels = len(self.levels)
         iters = np.zeros((F, n_levels), dtype=np.int64)
         diverged = np.zeros(F, dtype=bool)
-        c = state = converged = stop = None
+        r = None
         for li in reversed(range(n_levels)):
-            lv = self.levels[li]
-            state = self._begin_level(li, [pf[li] for pf in per_face])
+            lv, ld = self.levels[li], self.data[li]
             c = self.project(li, to_level(shapes - origins[:, None, :], lv.image_scale))
             bad = ~np.all(np.isfinite(c), axis=1)
             if bad.any():  # a non-finite start: nothing to fit (the kernels take finite parameters only)
                 diverged |= bad
                 c[bad] = 0.0
-            if self.similarity_first and li == n_levels - 1 and n_levels > 1:
-                self._iterate(li, state, c, diverged, iters, True, self.max_iters[li], self.coarse_tol)
-            tol = self.tol if li == 0 else self.coarse_tol  # coarse levels only bring the fine one in
-            converged, stop = self._iterate(li, state, c, diverged, iters, False, self.max_iters[li], tol)
+            # at the coarsest level a similarity-only stage first; coarse levels only bring the fine one in
+            sim = self.max_iters[li] if (self.similarity_first and li == n_levels - 1 and n_levels > 1) else 0
+            tol = self.tol if li == 0 else self.coarse_tol
+            args = (sim, self.coarse_tol, self.max_iters[li], tol, self.patience, self.composition, li == 0)
+            if self.kernels is None:
+                r = fit_level_ref(ld, [pf[li] for pf in per_face], c, diverged, *args)
+            else:
+                r = self.kernels.fit_level(ld.device, packed, infos[li], c, diverged, *args)
+            c, diverged = r.c, r.diverged
+            iters[:, li] = r.iterations
             shapes = from_level(self.shape_of(li, c), lv.image_scale) + origins[:, None, :]
-        # final texture parameters and quality at the fine level
-        e = self._warp_error(0, state, np.arange(F), c)
-        lam, qual = self.final_stats(0, e, F)
-        lv = self.levels[0]
+        # final texture parameters and quality at the fine level (the fine level's final pass)
+        ld0, lv = self.data[0], self.levels[0]
+        lam, qual = r.qe @ ld0.q_A, quality_ref(r.qe, r.ee, ld0)
         results = []
         for f in range(F):
             sl = self.shape_of(0, c[f])
             sp = self.shape_params(0, sl) if np.all(np.isfinite(sl)) else np.full(lv.n_shape, np.nan)
-            r = FitResult(
+            res = FitResult(
                 shape=shapes[f],
                 params=c[f].copy(),
                 shape_params=sp,
@@ -835,13 +969,13 @@ class Fitter:
                 quality=float(qual[f]),
                 iterations=int(iters[f].sum()),
                 level_iterations=tuple(int(v) for v in iters[f][::-1]),
-                converged=bool(converged[f]),
+                converged=bool(r.converged[f]),
                 diverged=bool(diverged[f]),
-                stop=str(stop[f]),
+                stop=str(r.stop[f]),
             )
             with np.errstate(divide="ignore", invalid="ignore"):
-                r.shape_sigmas = np.where(lv.shape_sd > 0, sp / lv.shape_sd, 0.0)
-            results.append(r)
+                res.shape_sigmas = np.where(lv.shape_sd > 0, sp / lv.shape_sd, 0.0)
+            results.append(res)
         return results
 
 

@@ -149,6 +149,47 @@ def test_combine_rows_kernel(kern):
 
 
 @needs_cl
+@pytest.mark.parametrize("composition", ["similarity", "first_order"])
+def test_fit_level_kernel_matches_the_numpy_loop(composition):
+    model = trained()
+    imgs, truths = held_out()
+    fc = fit.Fitter(model, backend="opencl", composition=composition)
+    rng = np.random.default_rng(11)
+    inits = [perturb(model, s, rng, 0.10, 10.0, 0.08) for s in truths]  # large perturbations
+    shapes = np.stack(inits)
+    per_face, origins = fc._level_images(imgs, shapes)
+    packed, infos = fc._upload_images(per_face)
+    F = len(imgs)
+    same_iters = []
+    for li, (sim, mi, tol, final) in ((1, (30, 30, 0.2, False)), (0, (0, 30, 0.05, True))):
+        ld, lv = fc.data[li], fc.levels[li]
+        c = fc.project(li, M.to_level(shapes - origins[:, None, :], lv.image_scale))
+        div = np.zeros(F, dtype=bool)
+        div[-1] = True  # a face that does not iterate
+        args = (sim, 0.2, mi, tol, 3, composition, final)
+        want = fit.fit_level_ref(ld, [pf[li] for pf in per_face], c, div, *args)
+        got = fc.kernels.fit_level(ld.device, packed, infos[li], c, div, *args)
+        moved = np.abs(fc.shape_of(li, got.c) - fc.shape_of(li, want.c)).max(axis=(1, 2))
+        assert moved.max() < 0.05  # level pixels
+        assert np.all(got.diverged == want.diverged) and got.diverged[-1] and got.iterations[-1] == 0
+        np.testing.assert_allclose(got.c[-1], c[-1], atol=1e-3 * np.abs(c[-1]).max())  # left alone
+        same_iters.extend(got.iterations[:-1] == want.iterations[:-1])
+        assert np.mean(got.stop == want.stop) >= 0.8 and np.mean(got.converged == want.converged) >= 0.8
+        if final:  # the residual statistics of the final parameters
+            np.testing.assert_allclose(got.ee, want.ee, rtol=1e-4)
+            np.testing.assert_allclose(got.qe, want.qe, atol=1e-4 * np.abs(want.qe).max())
+        else:
+            assert got.qe is None and want.qe is None
+    assert np.mean(same_iters) >= 0.8
+    # no iterations at all: the start comes back, max_iters as the reason
+    ld = fc.data[0]
+    c = fc.project(0, M.to_level(shapes - origins[:, None, :], 1.0))
+    got = fc.kernels.fit_level(ld.device, packed, infos[0], c, np.zeros(F, bool), 0, 0.2, 0, 0.05, 3, composition, True)
+    assert not got.iterations.any() and set(got.stop) == {"max_iters"} and not got.converged.any()
+    np.testing.assert_allclose(got.c, c, atol=1e-3 * np.abs(c).max())
+
+
+@needs_cl
 def test_whole_fit_matches_numpy_within_005_px(both):
     model, fn, fc = both
     imgs, truths = held_out()
