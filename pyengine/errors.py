@@ -167,3 +167,9 @@ class ManifestError(BatchError):
         self.line = line
         where = f" (line {line})" if line is not None else ""
         super().__init__(message + where, path)
+
+
+class SheetError(PyengineError):
+    """A contact sheet cannot be made from these inputs (no landmarks, too few frames)."""
+
+    exit_code = 24

@@ -20,16 +20,9 @@ import cv2
 import numpy as np
 
 from . import colour
-from .errors import InputFileError, PyengineError
+from .errors import InputFileError, PyengineError, SheetError
 from .model import Model, similarity_fit
 from .transfer import Avatar
-
-
-class SheetError(PyengineError):
-    """The sheet cannot be made from these inputs (no landmarks, too few frames)."""
-
-    exit_code = 2
-
 
 # --------------------------------------------------------------------------
 # Inputs

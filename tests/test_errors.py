@@ -1,4 +1,14 @@
+import importlib
+import pkgutil
+
+import pyengine
 import pyengine.errors as errors
+
+
+def _import_all_modules():
+    for m in pkgutil.iter_modules(pyengine.__path__):
+        if not m.name.startswith("_"):
+            importlib.import_module(f"pyengine.{m.name}")
 
 
 def _subclasses(cls):
@@ -8,6 +18,7 @@ def _subclasses(cls):
 
 
 def test_every_error_class_that_sets_an_exit_code_has_its_own():
+    _import_all_modules()  # error classes defined anywhere in the package
     seen = {}
     for cls in _subclasses(errors.PyengineError):
         if "exit_code" in vars(cls):
