@@ -24,6 +24,9 @@
 // out, per face (OUTW floats): c (NK) | Q^T e (NQ) | |e|^2 | iterations |
 //   stop (0 max_iters, 1 tolerance, 2 stalled, 3 diverged) | converged | diverged
 // (Q^T e and |e|^2 of the final parameters when final_pass, else 0).
+// The face state (diverged, c) is read at the start and overwritten at the end with the
+// next level's start (c mapped by the level transfer), so the levels of a batch are
+// launched back to back with one upload before and one read after.
 
 #define NR (NK + NQ)
 #define NS (NR + 1)
@@ -41,6 +44,12 @@
 #define C_A0VAR (C_QA0 + NQ)
 #define C_A0SUM (C_A0VAR + 1)
 #define C_P (C_A0SUM + 1)
+
+// Plain loads and vector ternaries in the per-pixel loop, no builtins: PoCL's CPU build
+// calls vload8, select, clamp, min, isfinite out of line (~2x slower). Rows start at multiples
+// of PP (64) floats, so every 8-float chunk is aligned.
+#define LOAD8(ptr, j) (((__global const float8 *)(ptr))[j])
+#define FINITE8(v) (((v) - (v)) == 0.0f)  // inf - inf and NaN - NaN are NaN
 
 #define GATHER8(im, i) \
     (float8)(im[i.s0], im[i.s1], im[i.s2], im[i.s3], im[i.s4], im[i.s5], im[i.s6], im[i.s7])
@@ -63,19 +72,22 @@ static void partial_sums(__global const float *im, const int w, const int h, __g
         // the displacement J c first (small numbers), then cell + fraction (as warp_error)
         float8 dx = (float8)(0.0f), dy = (float8)(0.0f);
         for (int k = 0; k < NK; ++k) {
-            dx += vload8(j, J + (2 * k) * PP) * cp[k];
-            dy += vload8(j, J + (2 * k + 1) * PP) * cp[k];
+            dx += LOAD8(J + (2 * k) * PP, j) * cp[k];
+            dy += LOAD8(J + (2 * k + 1) * PP, j) * cp[k];
         }
-        dx = select((float8)(0.0f), dx, isfinite(dx));
-        dy = select((float8)(0.0f), dy, isfinite(dy));
-        const float8 px = vload8(j, x0), py = vload8(j, x0 + PP);
+        dx = FINITE8(dx) ? dx : (float8)(0.0f);
+        dy = FINITE8(dy) ? dy : (float8)(0.0f);
+        const float8 px = LOAD8(x0, j), py = LOAD8(x0 + PP, j);
         const float8 xs = px + dx, ys = py + dy;
-        const int8 ix = min(convert_int8(clamp(xs, 0.0f, wm1)), (int8)(w - 2));
-        const int8 iy = min(convert_int8(clamp(ys, 0.0f, hm1)), (int8)(h - 2));
+        const float8 xc = xs > wm1 ? (float8)(wm1) : (xs < 0.0f ? (float8)(0.0f) : xs);
+        const float8 yc = ys > hm1 ? (float8)(hm1) : (ys < 0.0f ? (float8)(0.0f) : ys);
+        int8 ix = convert_int8(xc), iy = convert_int8(yc);
+        ix = ix > w - 2 ? (int8)(w - 2) : ix;
+        iy = iy > h - 2 ? (int8)(h - 2) : iy;
         float8 fx = (px - convert_float8(ix)) + dx;
         float8 fy = (py - convert_float8(iy)) + dy;
-        fx = select(select(fx, (float8)(1.0f), xs >= wm1), (float8)(0.0f), xs <= 0.0f);
-        fy = select(select(fy, (float8)(1.0f), ys >= hm1), (float8)(0.0f), ys <= 0.0f);
+        fx = xs <= 0.0f ? (float8)(0.0f) : (xs >= wm1 ? (float8)(1.0f) : fx);
+        fy = ys <= 0.0f ? (float8)(0.0f) : (ys >= hm1 ? (float8)(1.0f) : fy);
         const int8 i00 = iy * w + ix;
         const int8 i10 = i00 + w;
         const float8 v00 = GATHER8(im, i00);
@@ -84,9 +96,9 @@ static void partial_sums(__global const float *im, const int w, const int h, __g
         const float8 v11 = GATHER8(im, (i10 + 1));
         const float8 top = v00 + (v01 - v00) * fx;
         const float8 bot = v10 + (v11 - v10) * fx;
-        float8 e = top + (bot - top) * fy - vload8(j, A0);
-        e = select((float8)(0.0f), e, (lane + 8 * j) < P);  // the padding does not count
-        for (int r = 0; r < NR; ++r) acc[r] += vload8(j, M + r * PP) * e;
+        float8 e = top + (bot - top) * fy - LOAD8(A0, j);
+        e = (lane + 8 * j) < P ? e : (float8)(0.0f);  // the padding does not count
+        for (int r = 0; r < NR; ++r) acc[r] += LOAD8(M + r * PP, j) * e;
         acc[NR] += e * e;
     }
     for (int r = 0; r < NS; ++r) {
@@ -145,13 +157,16 @@ static float quality(__local const float *tot, __global const float *cs) {
     } while (0)
 
 __kernel __attribute__((reqd_work_group_size(LS, 1, 1))) void fit_level(
-    __global const float *images, __global const int *info,  // info[4 f] = (offset, w, h, 0) of face f's image
-    __global const float *x0, __global const float *J, __global const float *A0, __global const float *RQ,
-    __global const float *RQ4, __global const float *cs, const int P, const int PP, const int sim_iters,
-    const float sim_tol, const int max_iters, const float tol, const int patience, const int first_order,
-    const int final_pass, __global const float *params,  // (F, NK) starting parameters
-    __global const int *div_in,                          // (F) 1: already diverged (no iterations)
-    __global float *out) {
+    __global float *buf,    // one upload per batch: headers (int bits) | face states | level images
+    const int hdr_off,      // this level's headers: per face (image offset from img_off, w, h, 0)
+    const int st_off,       // face states, per face ST_W floats: diverged, c (this level's basis)
+    const int st_w, const int img_off, __global const float *x0, __global const float *J,
+    __global const float *A0, __global const float *RQ, __global const float *RQ4, __global const float *cs,
+    const int P, const int PP, const int sim_iters, const float sim_tol, const int max_iters, const float tol,
+    const int patience, const int first_order, const int final_pass,
+    __global const float *xf,  // to the next (finer) level: c' = T c + t, T (kn, NK) then t (kn)
+    const int kn,              // the next level's parameter count (0: the last level)
+    __global float *out, const int out_off) {  // this level's (F, OUTW) results at out + out_off
     const int f = get_group_id(0);
     const int lid = get_local_id(0);
     __local float red[NS * LS];
@@ -161,12 +176,14 @@ __kernel __attribute__((reqd_work_group_size(LS, 1, 1))) void fit_level(
     __local float st_best_q;
     __local int st_worse, st_it, st_stop, st_run, st_diverged, st_converged, st_iters, st_phase;
 
-    __global const float *im = images + info[4 * f];
-    const int w = info[4 * f + 1], h = info[4 * f + 2];
+    __global const float *hd = buf + hdr_off + 4 * f;
+    __global const float *im = buf + img_off + as_int(hd[0]);
+    const int w = as_int(hd[1]), h = as_int(hd[2]);
+    __global float *state = buf + st_off + f * st_w;
     if (lid == 0) {
-        for (int k = 0; k < NK; ++k) c_l[k] = params[f * NK + k];
+        for (int k = 0; k < NK; ++k) c_l[k] = state[1 + k];
         for (int r = 0; r < NS; ++r) tot[r] = 0.0f;
-        st_diverged = div_in[f] != 0;
+        st_diverged = state[0] != 0.0f;
         st_iters = 0;
         st_phase = sim_iters > 0 ? PH_SIM : PH_FULL;
         START_STAGE(st_phase == PH_SIM ? sim_iters : max_iters);
@@ -255,7 +272,18 @@ __kernel __attribute__((reqd_work_group_size(LS, 1, 1))) void fit_level(
         barrier(CLK_LOCAL_MEM_FENCE);
     }
     if (lid == 0) {
-        __global float *o = out + f * OUTW;
+        // the next level starts where this one ended (no host round trip between levels)
+        state[0] = (float)st_diverged;
+        if (kn > 0) {
+            for (int i = 0; i < kn; ++i) {
+                float v = xf[kn * NK + i];
+                for (int k = 0; k < NK; ++k) v += xf[i * NK + k] * c_l[k];
+                state[1 + i] = v;
+            }
+        } else {
+            for (int k = 0; k < NK; ++k) state[1 + k] = c_l[k];
+        }
+        __global float *o = out + out_off + f * OUTW;
         for (int k = 0; k < NK; ++k) o[k] = c_l[k];
         for (int j = 0; j <= NQ; ++j) o[NK + j] = final_pass ? tot[NK + j] : 0.0f;
         o[NR + 1] = (float)st_iters;

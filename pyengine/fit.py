@@ -13,8 +13,11 @@ Precompute, once per model level (:func:`precompute`):
 Per iteration and face (numpy: :func:`iterate_ref`, batched over the active
 faces; OpenCL: kernel ``fit_level`` in ``kernels/fit_level.cl``, a whole level
 of the whole batch in **one launch**, one work-group per face iterating until
-the face stops, so the per-launch cost is paid once per level, not per
-iteration):
+the face stops; the levels are launched back to back, each starting where the
+previous one ended (:class:`LevelTransfer` on the device), with one upload of
+the level images before and one read after (:meth:`CLKernels.fit_levels`), so
+the per-command cost of PoCL (tens of µs each) is paid a few times per batch,
+not per iteration):
 
 * the position of every reference pixel under the face's parameters,
   ``x(c) = x0 + J c`` (level coordinates), a bilinear sample of the level
@@ -80,7 +83,7 @@ PAD = 64  # reference pixels are padded to a multiple of this (the warp kernels'
 LOCAL_DOTS = 16  # work-group size of the row_dots reduction (a power of 2)
 KERNEL_FILE = "fit.cl"
 LEVEL_KERNEL_FILE = "fit_level.cl"
-LEVEL_LS_CPU = 16  # work-group size of fit_level on CPU devices
+LEVEL_LS_CPU = 1  # work-group size of fit_level on CPU devices (PoCL runs a group on one core)
 LEVEL_LS_GPU = 128
 
 
@@ -247,6 +250,27 @@ class LevelResult:
     ee: np.ndarray | None = None  # (F,) ‖e‖²
 
 
+@dataclass
+class LevelTransfer:
+    """Parameters of one level to the next: ``c' = T c + t`` (the shape ``s0 + B c`` carried
+    through image coordinates, :func:`pyengine.model.from_level` then ``to_level``, and
+    projected on the next basis; the crop origin cancels)."""
+
+    T: np.ndarray  # (K', K)
+    t: np.ndarray  # (K',)
+    device: object = None  # [T; t] on the device (kernel fit_level's xf)
+
+    @classmethod
+    def between(cls, src: FitLevel, dst: FitLevel) -> LevelTransfer:
+        r = dst.image_scale / src.image_scale  # to_level(from_level(p, a), b) = (p + 0.5) r − 0.5
+        Bs, Bd = np.asarray(src.basis, dtype=np.float64), np.asarray(dst.basis, dtype=np.float64)
+        s0s, s0d = np.asarray(src.s0, dtype=np.float64).ravel(), np.asarray(dst.s0, dtype=np.float64).ravel()
+        return cls(r * (Bd.T @ Bs), Bd.T @ (r * (s0s + 0.5) - 0.5 - s0d))
+
+    def __call__(self, c: np.ndarray) -> np.ndarray:
+        return c @ self.T.T + self.t
+
+
 def iterate_ref(ld: LevelData, images, c, diverged, iters, sim_only: bool, max_iters: int, tol: float,
                 patience: int, composition: str):  # fmt: skip
     """One stage of a level on the faces not yet diverged (numpy, batched over the active
@@ -360,9 +384,11 @@ class CLKernels:
         self.k_warp = cl.Kernel(self.program, "warp_error")
         self.k_sq = cl.Kernel(self.program, "row_sqnorms")
         self._level_programs: dict = {}
-        self._scratch: dict = {}
-        # one work-group per face: a CPU runs a work-group on one core (vectorised 8 pixels at a
-        # time, few work-items are enough); a GPU wants a wider group
+        self._scratch: dict = {}  # reused device buffers
+        self._host: dict = {}  # reused host staging arrays
+        # one work-group per face: a CPU runs a work-group on one core, vectorised 8 pixels at a
+        # time by the kernel itself, so one work-item is fastest there (measured); a GPU wants
+        # a wide group
         cpu = bool(ctx.devices[0].type & cl.device_type.CPU)
         self.level_ls = LEVEL_LS_CPU if cpu else LEVEL_LS_GPU
         self._keep: list = []
@@ -487,41 +513,78 @@ class CLKernels:
             buf = self._scratch[name] = self.empty(max(int(nbytes), 2 * (buf.size if buf is not None else 0)))
         return buf
 
-    def fit_level(self, dev, images, info, c, diverged, sim_iters: int, sim_tol: float, max_iters: int, tol: float,
-                  patience: int, composition: str = "similarity", final_pass: bool = False) -> LevelResult:  # fmt: skip
-        """One pyramid level for every face in one launch (one work-group per face);
-        ``images``/``info`` as for :meth:`warp_error` (``info`` (F, 4), face ``f`` looks at
-        packed image ``f``), ``dev`` the level's :class:`_CLLevel`. See :func:`fit_level_ref`."""
-        K, q = dev.K, dev.q
-        F = len(c)
-        width = K + q + 5
-        pbuf = self.buffer("params", 4 * F * K)
-        dbuf = self.buffer("diverged", 4 * F)
-        obuf = self.buffer("out", 4 * F * width)
-        self.write(pbuf, _f32(c))
-        self.write(dbuf, np.ascontiguousarray(diverged, dtype=np.int32))
+    def fit_levels(self, levels, images, c, diverged) -> list[LevelResult]:
+        """Pyramid levels for every face: one upload, one launch per level (one work-group per
+        face; a level starts where the previous one ended, on the device), one read.
+
+        ``levels``: in the order they run (coarse to fine), ``(dev, args, xf)`` with ``dev``
+        the level's :class:`_CLLevel`, ``args`` those of :func:`fit_level_ref` after
+        ``diverged`` and ``xf`` the :class:`LevelTransfer` to the next level (``None`` for
+        the last). ``images[f][i]``: face ``f``'s image for
+        ``levels[i]``; ``c`` (F, K) the first level's start. See :func:`fit_level_ref`.
+        """
+        n, F = len(levels), len(c)
+        kmax = max(dev.K for dev, _, _ in levels)
+        st_w = 1 + kmax
+        sizes = np.array([[im.size for im in pf] for pf in images], dtype=np.int64)  # (F, n)
+        st_off = n * F * 4
+        img_off = st_off + F * st_w
+        total = img_off + int(sizes.sum())
+        if total >= 2**31:
+            raise ValueError("too many pixels in one batch for 32-bit offsets")
+        host = self._host.get("stage")
+        if host is None or host.size < total:
+            host = self._host["stage"] = np.empty(max(total, 2 * (host.size if host is not None else 0)), np.float32)
+        hdr = host[:st_off].view(np.int32).reshape(n, F, 4)
+        state = host[st_off:img_off].reshape(F, st_w)
+        state[:, 0] = np.asarray(diverged, dtype=bool)
+        state[:, 1 : 1 + c.shape[1]] = _f32(c)
+        o = 0
+        for fi, pf in enumerate(images):
+            for li, im in enumerate(pf):
+                host[img_off + o : img_off + o + im.size] = im.ravel()
+                hdr[li, fi] = (o, im.shape[1], im.shape[0], 0)
+                o += im.size
+        buf = self.buffer("stage", 4 * total)
+        self.write(buf, host[:total])
+        widths = [dev.K + dev.q + 5 for dev, _, _ in levels]
+        out_offs = np.concatenate([[0], np.cumsum([F * w for w in widths])])
+        obuf = self.buffer("out", 4 * int(out_offs[-1]))
         i32, f32 = np.int32, np.float32
-        kernel = getattr(dev, "k_level", None)
-        if kernel is None:  # one kernel object per level: its arguments stay set between fits
-            kernel = dev.k_level = self.cl.Kernel(self.level_program(K, q), "fit_level")
-        self._run(
-            kernel, (F * self.level_ls,), (self.level_ls,),
-            images, info, dev.x0, dev.J, dev.A0, dev.RQ, dev.RQ4z, dev.consts, i32(dev.P), i32(dev.PP),
-            i32(sim_iters), f32(sim_tol), i32(max_iters), f32(tol), i32(patience),
-            i32(composition == "first_order"), i32(bool(final_pass)), pbuf, dbuf, obuf,
-        )  # fmt: skip
-        out = self.read(obuf, (F, width)).astype(np.float64)
-        codes = out[:, K + q + 2].astype(np.int64)
-        res = LevelResult(
-            out[:, :K].copy(),
-            out[:, K + q + 1].astype(np.int64),
-            np.array([STOPS[i] for i in codes], dtype=object),
-            out[:, K + q + 3] != 0,
-            out[:, K + q + 4] != 0,
-        )
-        if final_pass:
-            res.qe, res.ee = out[:, K : K + q].copy(), out[:, K + q].copy()
-        return res
+        for li, (dev, args, xf) in enumerate(levels):
+            sim_iters, sim_tol, max_iters, tol, patience, composition, final_pass = args
+            kernel = getattr(dev, "k_level", None)
+            if kernel is None:  # one kernel object per level: its arguments stay set between fits
+                kernel = dev.k_level = self.cl.Kernel(self.level_program(dev.K, dev.q), "fit_level")
+            if xf is None:
+                xbuf, kn = dev.consts, 0  # (unused)
+            else:
+                if xf.device is None:
+                    xf.device = self.upload(_f32(np.concatenate([xf.T.ravel(), xf.t])))
+                xbuf, kn = xf.device, xf.T.shape[0]
+            self._run(
+                kernel, (F * self.level_ls,), (self.level_ls,),
+                buf, i32(li * F * 4), i32(st_off), i32(st_w), i32(img_off),
+                dev.x0, dev.J, dev.A0, dev.RQ, dev.RQ4z, dev.consts, i32(dev.P), i32(dev.PP),
+                i32(sim_iters), f32(sim_tol), i32(max_iters), f32(tol), i32(patience),
+                i32(composition == "first_order"), i32(bool(final_pass)), xbuf, i32(kn), obuf, i32(out_offs[li]),
+            )  # fmt: skip
+        out = self.read(obuf, (int(out_offs[-1]),)).astype(np.float64)
+        results = []
+        for li, (dev, args, _) in enumerate(levels):
+            K, q = dev.K, dev.q
+            o = out[out_offs[li] : out_offs[li + 1]].reshape(F, K + q + 5)
+            res = LevelResult(
+                o[:, :K].copy(),
+                o[:, K + q + 1].astype(np.int64),
+                np.array([STOPS[i] for i in o[:, K + q + 2].astype(np.int64)], dtype=object),
+                o[:, K + q + 3] != 0,
+                o[:, K + q + 4] != 0,
+            )
+            if args[-1]:  # final_pass
+                res.qe, res.ee = o[:, K : K + q].copy(), o[:, K + q].copy()
+            results.append(res)
+        return results
 
 
 # ============================================================================
@@ -831,8 +894,8 @@ class Fitter:
         self.similarity_first = bool(similarity_first)
         scales = [lv.image_scale for lv in self.levels]
         self._factor = max(1, int(round(1.0 / min(scales))))
-        self._host: dict = {}  # reused host staging arrays
-        self._dev: dict = {}  # reused device buffers (the packed level images)
+        # level li's parameters to level li − 1's (coarse to fine)
+        self._transfers = [None] + [LevelTransfer.between(self.levels[i], self.levels[i - 1]) for i in range(1, n)]
 
     # ------------------------------------------------------------------ helpers
     def project(self, li: int, shape_level: np.ndarray) -> np.ndarray:
@@ -874,40 +937,6 @@ class Fitter:
             out.append([_at_least_2x2(_level_image32(grey, lv.image_scale, lv.blur_sigma)) for lv in self.levels])
         return out, origins
 
-    def _device_buffer(self, name: str, nbytes: int):
-        buf = self._dev.get(name)
-        if buf is None or buf.size < nbytes:
-            buf = self._dev[name] = self.kernels.empty(max(int(nbytes), 2 * (buf.size if buf is not None else 0)))
-        return buf
-
-    def _upload_images(self, per_face: list) -> tuple[object, list]:
-        """Every face's level images packed in one device buffer (one write per batch) and,
-        per level, the (F, 4) ``info`` buffer of :meth:`CLKernels.fit_level`."""
-        kern = self.kernels
-        n = len(self.levels)
-        sizes = np.array([[im.size for im in pf] for pf in per_face], dtype=np.int64)  # (F, n)
-        total = int(sizes.sum())
-        if total >= 2**31:
-            raise ValueError("too many pixels in one batch for 32-bit offsets")
-        host = self._host.get("images")
-        if host is None or host.size < total:
-            host = self._host["images"] = np.empty(max(total, 2 * (host.size if host is not None else 0)), np.float32)
-        infos = np.zeros((n, len(per_face), 4), dtype=np.int32)
-        o = 0
-        for fi, pf in enumerate(per_face):
-            for li, im in enumerate(pf):
-                host[o : o + im.size] = im.ravel()
-                infos[li, fi] = (o, im.shape[1], im.shape[0], 0)
-                o += im.size
-        buf = self._device_buffer("images", 4 * total)
-        kern.write(buf, host[:total])
-        info_bufs = []
-        for li in range(n):
-            ib = self._device_buffer(f"info{li}", infos[li].nbytes)
-            kern.write(ib, infos[li])
-            info_bufs.append(ib)
-        return buf, info_bufs
-
     # ------------------------------------------------------------------ fitting
     def fit(self, image: np.ndarray, initial_shape: np.ndarray) -> FitResult:
         return self.fit_batch([image], [initial_shape])[0]
@@ -927,33 +956,38 @@ class Fitter:
                 return self._fit_batch(images, shapes)
         return self._fit_batch(images, shapes)
 
+    def _level_args(self, li: int) -> tuple:
+        """:func:`fit_level_ref`'s stage arguments for level ``li``."""
+        n = len(self.levels)
+        # at the coarsest level a similarity-only stage first; coarse levels only bring the fine one in
+        sim = self.max_iters[li] if (self.similarity_first and li == n - 1 and n > 1) else 0
+        tol = self.tol if li == 0 else self.coarse_tol
+        return (sim, self.coarse_tol, self.max_iters[li], tol, self.patience, self.composition, li == 0)
+
     def _fit_batch(self, images, shapes: np.ndarray) -> list[FitResult]:
         F = len(images)
         per_face, origins = self._level_images(images, shapes)
-        if self.kernels is not None:
-            packed, infos = self._upload_images(per_face)
         n_levels = len(self.levels)
-        iters = np.zeros((F, n_levels), dtype=np.int64)
-        diverged = np.zeros(F, dtype=bool)
-        r = None
-        for li in reversed(range(n_levels)):
-            lv, ld = self.levels[li], self.data[li]
-            c = self.project(li, to_level(shapes - origins[:, None, :], lv.image_scale))
-            bad = ~np.all(np.isfinite(c), axis=1)
-            if bad.any():  # a non-finite start: nothing to fit (the kernels take finite parameters only)
-                diverged |= bad
-                c[bad] = 0.0
-            # at the coarsest level a similarity-only stage first; coarse levels only bring the fine one in
-            sim = self.max_iters[li] if (self.similarity_first and li == n_levels - 1 and n_levels > 1) else 0
-            tol = self.tol if li == 0 else self.coarse_tol
-            args = (sim, self.coarse_tol, self.max_iters[li], tol, self.patience, self.composition, li == 0)
-            if self.kernels is None:
-                r = fit_level_ref(ld, [pf[li] for pf in per_face], c, diverged, *args)
-            else:
-                r = self.kernels.fit_level(ld.device, packed, infos[li], c, diverged, *args)
-            c, diverged = r.c, r.diverged
-            iters[:, li] = r.iterations
-            shapes = from_level(self.shape_of(li, c), lv.image_scale) + origins[:, None, :]
+        top = n_levels - 1
+        c = self.project(top, to_level(shapes - origins[:, None, :], self.levels[top].image_scale))
+        diverged = ~np.all(np.isfinite(c), axis=1)
+        c[diverged] = 0.0  # a non-finite start: nothing to fit (the kernels take finite parameters only)
+        order = list(reversed(range(n_levels)))  # coarse to fine
+        if self.kernels is None:
+            levels = []
+            for li in order:
+                if li != top:
+                    c = self._transfers[li + 1](levels[-1].c)
+                    diverged = levels[-1].diverged
+                r = fit_level_ref(self.data[li], [pf[li] for pf in per_face], c, diverged, *self._level_args(li))
+                levels.append(r)
+        else:
+            plan = [(self.data[li].device, self._level_args(li), self._transfers[li]) for li in order]
+            levels = self.kernels.fit_levels(plan, [[pf[li] for li in order] for pf in per_face], c, diverged)
+        iters = np.stack([r.iterations for r in levels[::-1]], axis=1)  # (F, n_levels), fine first
+        r = levels[-1]
+        c, diverged = r.c, r.diverged
+        shapes = from_level(self.shape_of(0, c), self.levels[0].image_scale) + origins[:, None, :]
         # final texture parameters and quality at the fine level (the fine level's final pass)
         ld0, lv = self.data[0], self.levels[0]
         lam, qual = r.qe @ ld0.q_A, quality_ref(r.qe, r.ee, ld0)

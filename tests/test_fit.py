@@ -125,6 +125,18 @@ def test_update_matrix_is_projected_out_gauss_newton():
     np.testing.assert_allclose(ld.Q.T @ ld.Q, np.eye(ld.Q.shape[1]), atol=1e-10)
 
 
+def test_level_transfer_carries_the_shape_through_image_coordinates():
+    model = trained(3)
+    f = fit.Fitter(model, backend="numpy")
+    rng = np.random.default_rng(12)
+    for li in (2, 1):
+        c = f.project(li, model.levels[li].s0 + rng.normal(0, 2, (4, 68, 2)) + [30.0, 20.0])
+        image = M.from_level(f.shape_of(li, c), model.levels[li].image_scale) + [17.0, 9.0]  # any crop origin
+        want = f.project(li - 1, M.to_level(image - [17.0, 9.0], model.levels[li - 1].image_scale))
+        xf = fit.LevelTransfer.between(model.levels[li], model.levels[li - 1])
+        np.testing.assert_allclose(xf(c), want, atol=1e-9)
+
+
 def test_warp_error_ref_matches_warp_sample():
     lv = trained().levels[0]
     ld = fit.precompute(lv)

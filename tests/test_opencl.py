@@ -158,7 +158,6 @@ def test_fit_level_kernel_matches_the_numpy_loop(composition):
     inits = [perturb(model, s, rng, 0.10, 10.0, 0.08) for s in truths]  # large perturbations
     shapes = np.stack(inits)
     per_face, origins = fc._level_images(imgs, shapes)
-    packed, infos = fc._upload_images(per_face)
     F = len(imgs)
     same_iters = []
     for li, (sim, mi, tol, final) in ((1, (30, 30, 0.2, False)), (0, (0, 30, 0.05, True))):
@@ -168,7 +167,7 @@ def test_fit_level_kernel_matches_the_numpy_loop(composition):
         div[-1] = True  # a face that does not iterate
         args = (sim, 0.2, mi, tol, 3, composition, final)
         want = fit.fit_level_ref(ld, [pf[li] for pf in per_face], c, div, *args)
-        got = fc.kernels.fit_level(ld.device, packed, infos[li], c, div, *args)
+        got = fc.kernels.fit_levels([(ld.device, args, None)], [[pf[li]] for pf in per_face], c, div)[0]
         moved = np.abs(fc.shape_of(li, got.c) - fc.shape_of(li, want.c)).max(axis=(1, 2))
         assert moved.max() < 0.05  # level pixels
         assert np.all(got.diverged == want.diverged) and got.diverged[-1] and got.iterations[-1] == 0
@@ -184,7 +183,8 @@ def test_fit_level_kernel_matches_the_numpy_loop(composition):
     # no iterations at all: the start comes back, max_iters as the reason
     ld = fc.data[0]
     c = fc.project(0, M.to_level(shapes - origins[:, None, :], 1.0))
-    got = fc.kernels.fit_level(ld.device, packed, infos[0], c, np.zeros(F, bool), 0, 0.2, 0, 0.05, 3, composition, True)
+    args = (0, 0.2, 0, 0.05, 3, composition, True)
+    got = fc.kernels.fit_levels([(ld.device, args, None)], [[pf[0]] for pf in per_face], c, np.zeros(F, bool))[0]
     assert not got.iterations.any() and set(got.stop) == {"max_iters"} and not got.converged.any()
     np.testing.assert_allclose(got.c, c, atol=1e-3 * np.abs(c).max())
 
@@ -196,6 +196,8 @@ def test_whole_fit_matches_numpy_within_005_px(both):
     rng = np.random.default_rng(4)
     inits = [perturb(model, s, rng) for s in truths]
     rn, rc = fn.fit_batch(imgs, inits), fc.fit_batch(imgs, inits)
+    assert np.mean([a.level_iterations == b.level_iterations for a, b in zip(rn, rc)]) >= 0.8
+    assert np.mean([a.stop == b.stop for a, b in zip(rn, rc)]) >= 0.8
     for a, b, s in zip(rn, rc, truths):
         assert np.abs(a.shape - b.shape).max() < 0.05
         assert b.quality == pytest.approx(a.quality, abs=1e-3)
