@@ -553,9 +553,9 @@ class CLKernels:
         i32, f32 = np.int32, np.float32
         for li, (dev, args, xf) in enumerate(levels):
             sim_iters, sim_tol, max_iters, tol, patience, composition, final_pass = args
-            kernel = getattr(dev, "k_level", None)
+            kernel = dev.k_level.get(self.level_ls)
             if kernel is None:  # one kernel object per level: its arguments stay set between fits
-                kernel = dev.k_level = self.cl.Kernel(self.level_program(dev.K, dev.q), "fit_level")
+                kernel = dev.k_level[self.level_ls] = self.cl.Kernel(self.level_program(dev.K, dev.q), "fit_level")
             if xf is None:
                 xbuf, kn = dev.consts, 0  # (unused)
             else:
@@ -755,6 +755,7 @@ class _CLLevel:
             # fit_level: [R4; 0; Qᵀ] (the similarity stage with the full stage's row count) and the
             # small constants of the composition, the landmark moves and the quality score
             self.q = q
+            self.k_level: dict = {}  # fit_level kernel objects by work-group size
             self.RQ4z = kern.upload(np.zeros((K + q) * PP, dtype=np.float32))
             kern.cl.enqueue_copy(kern.queue, self.RQ4z, R4, byte_count=4 * 4 * PP)
             kern.cl.enqueue_copy(kern.queue, self.RQ4z, Qrows, byte_count=4 * q * PP, dst_offset=4 * K * PP)

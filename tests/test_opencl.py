@@ -149,11 +149,15 @@ def test_combine_rows_kernel(kern):
 
 
 @needs_cl
-@pytest.mark.parametrize("composition", ["similarity", "first_order"])
-def test_fit_level_kernel_matches_the_numpy_loop(composition):
+@pytest.mark.parametrize("composition,ls", [("similarity", None), ("first_order", None), ("similarity", 16)])
+def test_fit_level_kernel_matches_the_numpy_loop(composition, ls):
     model = trained()
     imgs, truths = held_out()
     fc = fit.Fitter(model, backend="opencl", composition=composition)
+    kern = fc.kernels
+    if ls is not None:  # a wide work-group (the GPU layout: partial sums reduced in local memory)
+        kern = fit.CLKernels(kern.ctx, kern.queue)
+        kern.level_ls = ls
     rng = np.random.default_rng(11)
     inits = [perturb(model, s, rng, 0.10, 10.0, 0.08) for s in truths]  # large perturbations
     shapes = np.stack(inits)
@@ -167,7 +171,7 @@ def test_fit_level_kernel_matches_the_numpy_loop(composition):
         div[-1] = True  # a face that does not iterate
         args = (sim, 0.2, mi, tol, 3, composition, final)
         want = fit.fit_level_ref(ld, [pf[li] for pf in per_face], c, div, *args)
-        got = fc.kernels.fit_levels([(ld.device, args, None)], [[pf[li]] for pf in per_face], c, div)[0]
+        got = kern.fit_levels([(ld.device, args, None)], [[pf[li]] for pf in per_face], c, div)[0]
         moved = np.abs(fc.shape_of(li, got.c) - fc.shape_of(li, want.c)).max(axis=(1, 2))
         assert moved.max() < 0.05  # level pixels
         assert np.all(got.diverged == want.diverged) and got.diverged[-1] and got.iterations[-1] == 0
@@ -184,7 +188,7 @@ def test_fit_level_kernel_matches_the_numpy_loop(composition):
     ld = fc.data[0]
     c = fc.project(0, M.to_level(shapes - origins[:, None, :], 1.0))
     args = (0, 0.2, 0, 0.05, 3, composition, True)
-    got = fc.kernels.fit_levels([(ld.device, args, None)], [[pf[0]] for pf in per_face], c, np.zeros(F, bool))[0]
+    got = kern.fit_levels([(ld.device, args, None)], [[pf[0]] for pf in per_face], c, np.zeros(F, bool))[0]
     assert not got.iterations.any() and set(got.stop) == {"max_iters"} and not got.converged.any()
     np.testing.assert_allclose(got.c, c, atol=1e-3 * np.abs(c).max())
 
