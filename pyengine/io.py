@@ -160,6 +160,16 @@ class Reader:
         self.container.close()
 
 
+def check_encoder(codec: str, format: str | None = None) -> None:
+    """Raise :class:`CodecError` for an unknown encoder or output format name."""
+    try:
+        av.codec.Codec(codec, "w")
+    except (av.error.FFmpegError, ValueError, av.codec.codec.UnknownCodecError):
+        raise CodecError(f"unknown encoder {codec!r} (e.g. libx264, libx265, mpeg4, libvpx-vp9)") from None
+    if format is not None and format not in STREAM_FORMATS:
+        raise CodecError(f"unknown output format {format!r} (choose from {', '.join(sorted(STREAM_FORMATS))})")
+
+
 class Writer:
     """Encode video frames (input timestamps kept) and remux other packets.
 
@@ -183,12 +193,7 @@ class Writer:
         self.dst = dst if dst == "-" else os.fspath(dst)
         self.label = "<stdout>" if self.dst == "-" else self.dst
         self.keep_partial = keep_partial
-        try:
-            av.codec.Codec(codec, "w")
-        except (av.error.FFmpegError, ValueError, av.codec.codec.UnknownCodecError):
-            raise CodecError(f"unknown encoder {codec!r} (e.g. libx264, libx265, mpeg4, libvpx-vp9)") from None
-        if format is not None and format not in STREAM_FORMATS:
-            raise CodecError(f"unknown output format {format!r} (choose from {', '.join(sorted(STREAM_FORMATS))})")
+        check_encoder(codec, format)
         options = {}
         if self.dst == "-":
             fmt = STREAM_FORMATS[format or "mpegts"]

@@ -1,4 +1,4 @@
-"""The streaming engine (DESIGN §1, §8): decode ∥ analyse ∥ composite ∥ encode.
+"""The streaming engine (DESIGN §1, §8): decode ∥ track ∥ transfer ∥ composite ∥ encode.
 
 Four threads joined by bounded queues, so memory stays flat however long the
 stream is. Every input frame yields exactly one output frame with the same
@@ -7,16 +7,17 @@ demux order without re-encoding.
 
 Frames travel as ``(H, W, 4)`` uint8 RGBA arrays (decoded straight to RGBA,
 encoded straight from it: the compositor draws into the very array the
-decoder made, no frame is copied). The per-frame work is a *processor* with
-two steps, run in two threads:
-
-* ``analyse(rgba, index) -> state`` — fitting/tracking and transfer;
-* ``render(rgba, state) -> rgba`` — compositing the avatar into the frame
-  (in place is allowed: the array belongs to the pipeline).
-
-``state`` is ``None`` for a frame where no face is tracked; ``render`` must
-then return the frame unchanged. A processor may also expose ``stats()``
-(a dict merged into ``--stats``).
+decoder made, no frame is copied). The per-frame work is a *processor*
+whose ``steps`` are ``(name, fn)`` pairs, each run in its own thread between
+decode and encode: ``fn(rgba, index, state) -> state``. The first step gets
+``state=None``; a step that returns ``None`` means "no face here": the later
+steps are skipped and the frame passes through unchanged; the last step
+returns the output frame (drawing in place is allowed: the array belongs to
+the pipeline). The engine's steps are *track* (fit the AAM, from the last
+frame's fit) ∥ *transfer* (Eq. 9–17 → layers) ∥ *composite* (Rust). A
+processor with ``analyse(rgba, index)`` and ``render(rgba, state)`` instead
+gets those two as its steps. A processor may also expose ``stats()`` (a dict
+merged into ``--stats``) and ``tracked_count()`` (for the progress bar).
 """
 
 from __future__ import annotations
@@ -33,19 +34,30 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import PyengineError
-from .io import Reader, Writer, frame_to_rgba, rgba_to_frame
+from .io import Reader, Writer, check_encoder, frame_to_rgba, rgba_to_frame
 
 _END = object()
 
 
+_START = object()  # the state a frame enters the first step with
+
+
 class IdentityProcessor:
-    """Passes every frame through (the codec-only ceiling)."""
+    """Passes every frame through (the codec-only ceiling): no steps."""
 
-    def analyse(self, rgb, index):
-        return None
+    steps: list = []
 
-    def render(self, rgb, state):
-        return rgb
+
+def processor_steps(processor) -> list:
+    """The processor's ``(name, fn)`` steps, one thread each (see the module
+    docstring); a processor with only ``analyse``/``render`` gets two."""
+    steps = getattr(processor, "steps", None)
+    if steps is not None:
+        return list(steps)
+    return [
+        ("analyse", lambda rgba, index, state: processor.analyse(rgba, index)),
+        ("composite", lambda rgba, index, state: processor.render(rgba, state)),
+    ]
 
 
 @dataclass
@@ -171,18 +183,19 @@ def run(
     info = reader.info
     if progress is None:
         progress = sys.stderr.isatty()
-    stats = RunStats(stages={n: StageClock(n) for n in ("decode", "analyse", "composite", "encode")})
+    steps = processor_steps(processor)
+    names = ["decode", *(n for n, _ in steps), "encode"]
+    stats = RunStats(stages={n: StageClock(n) for n in names})
     stop = threading.Event()
     errors: list[BaseException] = []
-    q_dec: queue.Queue = queue.Queue(maxsize=queue_size)
-    q_ana: queue.Queue = queue.Queue(maxsize=queue_size)
-    q_out: queue.Queue = queue.Queue(maxsize=queue_size)
-    # the writer is made once the first frame shows the rotation; create it
-    # here already when possible so bad codec names fail before any work
+    # one bounded queue between each pair of neighbouring threads
+    queues = [queue.Queue(maxsize=queue_size) for _ in range(len(steps) + 1)]
     writer_box: dict = {}
     bar = Progress(info.frames, progress)
+    check_encoder(codec, output_format)  # a bad codec name fails before any work
 
     def make_writer(rotation: float) -> Writer:
+        # made at the first frame, which carries the rotation to keep
         return Writer(
             dst,
             info,
@@ -202,64 +215,59 @@ def run(
 
     def decode():
         clock = stats.stages["decode"]
+        q_out = queues[0]
         index = 0
         try:
             t = time.perf_counter()
             for kind, obj in reader.items():
                 if kind == "video":
-                    rgb = frame_to_rgba(obj)
+                    rgba = frame_to_rgba(obj)
                     clock.add(time.perf_counter() - t)
-                    if not _put(q_dec, ("video", index, obj, rgb), stop):
+                    if not _put(q_out, ("video", index, obj, rgba, _START), stop):
                         return
                     index += 1
-                elif not _put(q_dec, ("packet", obj), stop):
+                elif not _put(q_out, ("packet", obj), stop):
                     return
                 t = time.perf_counter()
         except BaseException as e:  # noqa: BLE001 - forwarded to the main thread
             # frames before the damage are still processed: the error travels
             # behind them in the queue
-            _put(q_dec, ("error", e), stop)
+            _put(q_out, ("error", e), stop)
             return
-        _put(q_dec, _END, stop)
+        _put(q_out, _END, stop)
 
-    def analyse():
-        clock = stats.stages["analyse"]
-        try:
-            while True:
-                item = _get(q_dec, stop)
-                if item is _END or item[0] != "video":
-                    if not _put(q_ana, item, stop) or item is _END or item[0] == "error":
-                        return
-                    continue
-                _, index, frame, rgb = item
-                t = time.perf_counter()
-                state = processor.analyse(rgb, index)
-                clock.add(time.perf_counter() - t)
-                if not _put(q_ana, ("video", index, frame, rgb, state), stop):
-                    return
-        except BaseException as e:  # noqa: BLE001
-            fail(e)
+    def stage(k: int):
+        name, fn = steps[k]
+        clock = stats.stages[name]
+        q_in, q_out = queues[k], queues[k + 1]
+        last = k == len(steps) - 1
 
-    def composite():
-        clock = stats.stages["composite"]
-        try:
-            while True:
-                item = _get(q_ana, stop)
-                if item is _END or item[0] != "video":
-                    if not _put(q_out, item, stop) or item is _END or item[0] == "error":
+        def work():
+            try:
+                while True:
+                    item = _get(q_in, stop)
+                    if item is _END or item[0] != "video":
+                        if not _put(q_out, item, stop) or item is _END or item[0] == "error":
+                            return
+                        continue
+                    _, index, frame, rgba, state = item
+                    if state is not None:  # None: no face in this frame, it passes through
+                        t = time.perf_counter()
+                        state = fn(rgba, index, None if state is _START else state)
+                        clock.add(time.perf_counter() - t)
+                        if last and state is not None:
+                            rgba, state = state, None
+                    if not _put(q_out, ("video", index, frame, rgba, state), stop):
                         return
-                    continue
-                _, index, frame, rgb, state = item
-                t = time.perf_counter()
-                out = processor.render(rgb, state) if state is not None else rgb
-                clock.add(time.perf_counter() - t)
-                if not _put(q_out, ("video", index, frame, out), stop):
-                    return
-        except BaseException as e:  # noqa: BLE001
-            fail(e)
+            except BaseException as e:  # noqa: BLE001
+                fail(e)
+
+        work.__name__ = name
+        return work
 
     threads = [
-        threading.Thread(target=f, name=f"pyengine-{f.__name__}", daemon=True) for f in (decode, analyse, composite)
+        threading.Thread(target=f, name=f"pyengine-{f.__name__}", daemon=True)
+        for f in [decode, *(stage(k) for k in range(len(steps)))]
     ]
     t0 = time.perf_counter()
     for th in threads:
@@ -269,7 +277,7 @@ def run(
     tracked_fn = getattr(processor, "tracked_count", None)
     try:
         while True:
-            item = _get(q_out, stop)
+            item = _get(queues[-1], stop)
             if item is _END:
                 break
             kind = item[0]
@@ -283,7 +291,7 @@ def run(
                     w.write_packet(item[1])
                     stats.packets_copied += 1
                 continue
-            _, index, frame, out = item
+            _, index, frame, out, _ = item
             w = writer_box.get("w")
             if w is None:
                 w = writer_box["w"] = make_writer(getattr(frame, "rotation", 0) or 0)
@@ -423,11 +431,13 @@ class Engine:
         self.redetected = 0
         self.failures: dict[str, int] = {}
 
-    # ---- the two pipeline steps
-    def analyse(self, rgb, index=None):
-        """Track the face and transfer it: the layers to draw, or ``None``
-        when no face is tracked in this frame."""
-        r = self.tracker.step(rgb)
+    # ---- the pipeline steps (one thread each in `run`)
+    @property
+    def steps(self) -> list:
+        return [("track", self._track), ("transfer", self._transfer), ("composite", self._composite)]
+
+    def _track(self, rgba, index, state):
+        r = self.tracker.step(rgba)
         self.frames += 1
         if not r.tracked:
             why = re.sub(r"[-+]?\d+(\.\d+)?", "N", r.reason)  # "quality 0.71 > 0.6" -> "quality N > N"
@@ -436,7 +446,19 @@ class Engine:
         self.tracked += 1
         if r.source == "detect":
             self.redetected += 1
-        return self.avatar.layers(rgb, r.shape)
+        return r.shape
+
+    def _transfer(self, rgba, index, shape):
+        return self.avatar.layers(rgba, shape)
+
+    def _composite(self, rgba, index, layers):
+        return self.render(rgba, layers)
+
+    def analyse(self, rgb, index=None):
+        """Track the face and transfer it: the layers to draw, or ``None``
+        when no face is tracked in this frame."""
+        shape = self._track(rgb, index, None)
+        return None if shape is None else self._transfer(rgb, index, shape)
 
     def render(self, frame, layers):
         """Composite ``layers`` into ``frame``: an RGBA (H, W, 4) uint8

@@ -12,7 +12,7 @@ def test_bench_stream_reports_its_figures(tmp_path, capsys):
         assert k in out
     assert out["fps_codec_only"] > 0 and out["fps_end_to_end"] > 0
     assert out["ratio_to_ceiling"] == round(out["fps_end_to_end"] / out["fps_codec_only"], 4)
-    assert set(out["stages_ms"]) == {"decode", "analyse", "composite", "encode"}
+    assert set(out["stages_ms"]) == {"decode", "track", "transfer", "composite", "encode"}
     assert out["long"]["frames"] == 20 and out["peak_rss_mb"] > 0
 
 

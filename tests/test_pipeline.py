@@ -63,7 +63,7 @@ def test_transfer_file_to_file_keeps_frames_timestamps_audio(assets, tmp_path):
 
     s = json.loads(stats.read_text())
     assert s["frames_out"] == 24 and s["frames_tracked"] >= 20
-    assert set(s["stages_ms"]) == {"decode", "analyse", "composite", "encode"}
+    assert set(s["stages_ms"]) == {"decode", "track", "transfer", "composite", "encode"}
     # the avatar really is drawn: tracked frames differ from the input around the face
     with av.open(str(video)) as a, av.open(str(out)) as b:
         fa = next(a.decode(video=0)).to_ndarray(format="rgb24").astype(int)
