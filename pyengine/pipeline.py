@@ -346,29 +346,6 @@ def run(
 # The engine: source model + avatar -> avatar replacement, frame by frame
 
 
-def stream_backend(backend: str = "auto", device: str | None = None) -> str:
-    """The fitting backend for tracking one stream.
-
-    ``auto`` picks OpenCL when the chosen OpenCL device is a GPU and numpy
-    otherwise: tracking fits one face per frame, each started from the last,
-    so nothing can be batched, and on a CPU device (PoCL) the per-launch
-    overhead makes one fit slower than numpy (measured here: 7.0 vs 3.7 ms
-    per tracked frame, ``pyengine bench fit``). ``--backend opencl`` forces
-    OpenCL.
-    """
-    if backend != "auto":
-        return backend
-    from .opencl import get_context
-
-    got = get_context(device)
-    if got is None:
-        return "numpy"
-    import pyopencl as cl
-
-    dev = got[0].devices[0]
-    return "opencl" if dev.type & cl.device_type.GPU else "numpy"
-
-
 class Engine:
     """Puts an avatar's face on the person in each frame.
 
@@ -425,7 +402,7 @@ class Engine:
         self.compositor = compositor
         self.compositor_threads = compositor_threads
         self._compose = compose.composite
-        self.tracker = Tracker(source, backend=stream_backend(backend, device), device=device, smoothing=smoothing)
+        self.tracker = Tracker(source, backend=backend, device=device, smoothing=smoothing)
         self.frames = 0
         self.tracked = 0
         self.redetected = 0
