@@ -499,7 +499,7 @@ def bench_stream(args) -> dict:
         "backend": args.backend,
     }  # fmt: skip
     out = {"frames": args.frames, "size": [640, 480], "codec": args.codec, "preset": args.preset, "crf": args.crf}
-    _log(args, "codec-only ceiling (decode -> RGB -> encode)")
+    _log(args, "codec-only ceiling (decode -> RGBA -> encode, the same conversions as the engine)")
     codec = _run_child({**base, "kind": "codec", "input": short, "output": os.path.join(work, "codec.mp4")})
     _log(args, "end to end (track + transfer + composite)")
     e2e = _run_child({**base, "kind": "engine", "input": short, "output": os.path.join(work, "e2e.mp4")})
