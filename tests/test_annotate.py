@@ -265,8 +265,8 @@ def test_clip_model_tracks_the_rest_of_the_clip(clip_annotation, tmp_path):
     ev = A.evaluate_tracking(m, CLIP, clip_annotation.scan, clip_annotation.frames, backend="auto")
     print("tracking the rest of the clip:", json.dumps(ev))
     assert ev["frames"] == 472 and ev["frames_not_used"] == 456
-    # measured 0.57-0.59 (0.84 without the fold test on the two brow triangles, see README)
-    assert ev["fraction_tracked"] >= 0.4
+    # measured 0.93 (0.57 before the fold test left out the template's brow-top slivers)
+    assert ev["fraction_tracked"] >= 0.8
     # tracked AAM landmarks vs dlib on the frames not used for training (by the eye-corner distance)
     assert ev["compared"] >= 80
     assert ev["mean_disagreement"] < 0.035
