@@ -75,7 +75,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .landmarks import canonical_template
-from .model import FitLevel, Model, from_level, to_grey, to_level
+from .model import FitLevel, Model, from_level, level_image, to_grey, to_level
 
 BACKENDS = ("numpy", "opencl")
 COMPOSITIONS = ("similarity", "first_order")
@@ -818,20 +818,6 @@ def _grey(img: np.ndarray) -> np.ndarray:
     return to_grey(a).astype(np.float32)
 
 
-def _level_image32(grey: np.ndarray, image_scale: float, blur_sigma: float = 0.0) -> np.ndarray:
-    """:func:`pyengine.model.level_image` in float32 (``cv2.INTER_AREA`` resize, then the blur)."""
-    import cv2
-
-    g = np.asarray(grey, dtype=np.float32)
-    if image_scale != 1.0:
-        h, w = g.shape[:2]
-        size = (max(int(round(w * image_scale)), 1), max(int(round(h * image_scale)), 1))
-        g = cv2.resize(g, size, interpolation=cv2.INTER_AREA)
-    if blur_sigma > 0:
-        g = cv2.GaussianBlur(g, (0, 0), blur_sigma, borderType=cv2.BORDER_REPLICATE)
-    return g
-
-
 def _at_least_2x2(img: np.ndarray) -> np.ndarray:
     """float32, C-contiguous, edge-padded to 2x2 at least (the bilinear cell needs two pixels)."""
     h, w = img.shape
@@ -935,7 +921,9 @@ class Fitter:
             x0, y0, x1, y1 = _crop_box(s, h, w, self.crop_margin, f)
             grey = _grey(img[y0:y1, x0:x1])
             origins[i] = (x0, y0)
-            out.append([_at_least_2x2(_level_image32(grey, lv.image_scale, lv.blur_sigma)) for lv in self.levels])
+            out.append(
+                [_at_least_2x2(level_image(grey, lv.image_scale, lv.blur_sigma, np.float32)) for lv in self.levels]
+            )
         return out, origins
 
     # ------------------------------------------------------------------ fitting

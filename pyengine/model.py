@@ -154,12 +154,13 @@ def to_grey(rgb: np.ndarray) -> np.ndarray:
     return a[..., 0] * 0.299 + a[..., 1] * 0.587 + a[..., 2] * 0.114
 
 
-def level_image(grey: np.ndarray, image_scale: float, blur_sigma: float = 0.0) -> np.ndarray:
+def level_image(grey: np.ndarray, image_scale: float, blur_sigma: float = 0.0, dtype=np.float64) -> np.ndarray:
     """The image a pyramid level looks at: ``grey`` resized by ``image_scale``
-    (``cv2.INTER_AREA``), then blurred by ``blur_sigma`` level pixels."""
+    (``cv2.INTER_AREA``), then blurred by ``blur_sigma`` level pixels, in
+    ``dtype`` (training uses float64; the fitter float32)."""
     import cv2
 
-    g = np.asarray(grey, dtype=np.float64)
+    g = np.asarray(grey, dtype=dtype)
     if image_scale != 1.0:
         h, w = g.shape[:2]
         size = (max(int(round(w * image_scale)), 1), max(int(round(h * image_scale)), 1))
