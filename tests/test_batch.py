@@ -313,7 +313,9 @@ def test_killed_worker_is_survived(assets, local_ray, tmp_path):
     deadline = time.monotonic() + 60
     while killed is None and th.is_alive() and time.monotonic() < deadline:
         for pid in _segment_task_pids():
-            time.sleep(0.5)  # let it get into its frames
+            time.sleep(0.2)  # let it get into its frames
+            if pid not in _segment_task_pids():
+                continue  # it finished (Ray retitles an idle worker): killing it now would test nothing
             try:
                 os.kill(pid, signal.SIGKILL)
                 killed = pid
