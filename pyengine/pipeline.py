@@ -102,9 +102,10 @@ class RunStats:
 class Progress:
     """A one-line progress bar on stderr (frames, fps, ETA, tracked %)."""
 
-    def __init__(self, total: int, enabled: bool):
+    def __init__(self, total: int, enabled: bool, label: str = ""):
         self.total = total
         self.enabled = enabled
+        self.label = f"{label}: " if label else ""
         self.t0 = time.perf_counter()
         self.last = 0.0
 
@@ -126,7 +127,7 @@ class Progress:
         if self.total:
             n = int(30 * min(done / self.total, 1.0))
             bar = "[" + "#" * n + "." * (30 - n) + "] "
-        sys.stderr.write("\r" + bar + "  ".join(parts) + "  ")
+        sys.stderr.write("\r" + self.label + bar + "  ".join(parts) + "  ")
         sys.stderr.flush()
 
     def close(self) -> None:

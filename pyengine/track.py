@@ -34,7 +34,6 @@ from __future__ import annotations
 
 import json
 import os
-import sys
 import time
 from dataclasses import dataclass
 
@@ -167,39 +166,6 @@ class Tracker:
 # the `pyengine track` loop
 
 
-class Progress:
-    """``frames, fps, ETA`` on stderr, redrawn at most ~10 times a second."""
-
-    def __init__(self, total: int, enabled: bool = True, label: str = "track"):
-        self.total = int(total or 0)
-        self.enabled = enabled
-        self.label = label
-        self.t0 = time.perf_counter()
-        self._last = 0.0
-        self.n = 0
-
-    def update(self, n: int = 1, note: str = "") -> None:
-        self.n += n
-        now = time.perf_counter()
-        if self.enabled and (now - self._last > 0.1 or self.n == self.total):
-            self._last = now
-            el = now - self.t0
-            fps = self.n / el if el > 0 else 0.0
-            if self.total:
-                eta = (self.total - self.n) / fps if fps > 0 else 0.0
-                pct = 100.0 * self.n / self.total
-                msg = f"{self.label}: {self.n}/{self.total} frames ({pct:3.0f}%) {fps:5.1f} fps ETA {eta:4.0f}s {note}"
-            else:
-                msg = f"{self.label}: {self.n} frames {fps:5.1f} fps {note}"
-            sys.stderr.write("\r" + msg.ljust(78))
-            sys.stderr.flush()
-
-    def close(self) -> None:
-        if self.enabled:
-            sys.stderr.write("\n")
-            sys.stderr.flush()
-
-
 def track_frames(tracker: Tracker, frames):
     """Yield ``(i, TrackResult)`` for an iterable of RGB frames."""
     for i, img in enumerate(frames):
@@ -230,13 +196,14 @@ def track_video(
     """Track every frame of ``video`` and write ``output`` as JSON lines (to a
     temporary name renamed on success). Returns a summary dict."""
     from .io import Reader, frame_to_rgb
+    from .pipeline import Progress
 
     tracker = Tracker(model, backend=backend, device=device, smoothing=smoothing, max_quality=max_quality)
     reader = Reader(video)
     output = os.fspath(output)
     tmp = os.path.join(os.path.dirname(output) or ".", f".{os.path.basename(output)}.partial")
     total = reader.info.frames if max_frames is None else min(reader.info.frames or max_frames, max_frames)
-    prog = Progress(total, enabled=not quiet)
+    prog = Progress(total, enabled=not quiet, label="track")
     n = tracked = 0
     t0 = time.perf_counter()
     ok = False
@@ -251,10 +218,11 @@ def track_video(
                 f.write(json.dumps(record(n, r)) + "\n")
                 n += 1
                 tracked += int(r.tracked)
-                prog.update(1, f"tracked {tracked}/{n}")
+                prog.update(n, tracked)
         ok = True
     finally:
         reader.close()
+        prog.update(n, tracked, force=True)
         prog.close()
         if ok:
             os.replace(tmp, output)
