@@ -156,6 +156,12 @@ class Reader:
                 self.label,
             )
 
+    def frames(self):
+        """Yield only the decoded video frames (``items`` without the packets)."""
+        for kind, obj in self.items():
+            if kind == "video":
+                yield obj
+
     def close(self):
         self.container.close()
 

@@ -96,14 +96,10 @@ def track_landmarks(source: Model, video) -> dict[int, np.ndarray]:
     out: dict[int, np.ndarray] = {}
     r = Reader(video)
     try:
-        i = 0
-        for kind, item in r.items():
-            if kind != "video":
-                continue
+        for i, item in enumerate(r.frames()):
             res = tracker.step(frame_to_rgb(item))
             if res.tracked:
                 out[i] = np.asarray(res.shape, dtype=np.float64)
-            i += 1
     finally:
         r.close()
     if not out:
@@ -120,14 +116,11 @@ def read_video_frames(video, indices: list[int]) -> dict[int, np.ndarray]:
     r = Reader(video)
     try:
         i = 0
-        for kind, item in r.items():
-            if kind != "video":
-                continue
-            if i in want:
-                got[i] = frame_to_rgb(item)
+        for i, item in enumerate(r.frames(), start=1):
+            if i - 1 in want:
+                got[i - 1] = frame_to_rgb(item)
                 if len(got) == len(want):
                     break
-            i += 1
     finally:
         r.close()
     missing = sorted(want - set(got))

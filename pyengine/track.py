@@ -209,9 +209,7 @@ def track_video(
     ok = False
     try:
         with open(tmp, "w", encoding="utf-8") as f:
-            for kind, item in reader.items():
-                if kind != "video":
-                    continue
+            for item in reader.frames():
                 if max_frames is not None and n >= max_frames:
                     break
                 r = tracker.step(frame_to_rgb(item))
