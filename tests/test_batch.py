@@ -295,15 +295,14 @@ def _segment_task_pids():
     return out
 
 
-def test_killed_worker_is_survived(assets, local_ray, tmp_path):
-    """SIGKILL a worker in the middle of a segment task: Ray retries the
-    task and the output is complete."""
-    m = _manifest(assets / "m_kill.jsonl", [_job("long.mp4", f"{tmp_path.name}/killed.mp4")])
+def _run_and_kill(m, outdir, summary):
+    """Run the batch in a thread and SIGKILL one worker while it runs a
+    segment task; returns (killed pid or None, batch summary or exception)."""
     box = {}
 
     def go():
         try:
-            box["s"] = run_batch(m, tmp_path.parent, segment_seconds=0.8, summary_path=tmp_path / "s.json")
+            box["s"] = run_batch(m, outdir, segment_seconds=0.8, summary_path=summary, force=True)
         except BaseException as e:  # noqa: BLE001
             box["e"] = e
 
@@ -324,14 +323,30 @@ def test_killed_worker_is_survived(assets, local_ray, tmp_path):
             break
         time.sleep(0.02)
     th.join(timeout=120)
-    assert killed is not None, "no segment task was seen running"
-    assert "e" not in box, box.get("e")
-    s = box["s"]
-    assert s["done"] == 1, s
-    r = s["results"][0]
-    assert r["frames"] == 75 and r["task_attempts"] > r["segments"] == 3, r
-    fr, _ = _frames(tmp_path / "killed.mp4")
-    assert [t for t, _ in fr] == _input_pts(assets / "long.mp4")
+    return killed, box
+
+
+def test_killed_worker_is_survived(assets, local_ray, tmp_path):
+    """SIGKILL a worker in the middle of a segment task: Ray retries the
+    task and the output is complete. The kill can land just as a task ends
+    (then nothing is retried): such a run must still be complete, and the
+    batch is run again, up to three times, until a kill interrupts a task."""
+    m = _manifest(assets / "m_kill.jsonl", [_job("long.mp4", f"{tmp_path.name}/killed.mp4")])
+    retried = False
+    for _ in range(3):
+        killed, box = _run_and_kill(m, tmp_path.parent, tmp_path / "s.json")
+        assert killed is not None, "no segment task was seen running"
+        assert "e" not in box, box.get("e")
+        s = box["s"]
+        assert s["done"] == 1, s
+        r = s["results"][0]
+        assert r["frames"] == 75 and r["segments"] == 3, r
+        fr, _ = _frames(tmp_path / "killed.mp4")
+        assert [t for t, _ in fr] == _input_pts(assets / "long.mp4")
+        if r["task_attempts"] > r["segments"]:
+            retried = True
+            break
+    assert retried, "no kill interrupted a running segment task in three runs"
 
 
 def test_two_node_cluster(assets, tmp_path, monkeypatch):
