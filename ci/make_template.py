@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 import triangle  # dev-only: constrained Delaunay (pip install triangle)
 
-from pyengine.landmarks import COMPONENTS, HOLES, INNER_COMPONENTS, PARTS
-from pyengine.synth import face_shape
+from pyengine.aam.landmarks import COMPONENTS, HOLES, INNER_COMPONENTS, PARTS
+from pyengine.tools.synth import face_shape
 
 FACE_WIDTH_PX = 256.0  # jaw width on the canonical synthesis grid
 MARGIN = 8

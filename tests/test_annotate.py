@@ -16,12 +16,12 @@ import av
 import numpy as np
 import pytest
 
-from pyengine import annotate as A
-from pyengine import synth
-from pyengine.cli import main
+from pyengine.aam.landmarks import canonical_template, folded_triangles, normalisation_distance, read_pts, write_pts
+from pyengine.aam.model import TrainingConfig, load_model, save_model, similarity_fit, train
 from pyengine.errors import MissingExtraError, TrainingError
-from pyengine.landmarks import canonical_template, folded_triangles, normalisation_distance, read_pts, write_pts
-from pyengine.model import TrainingConfig, load_model, save_model, similarity_fit, train
+from pyengine.tools import annotate as A
+from pyengine.tools import synth
+from pyengine.tools.cli import main
 
 CLIP = Path(__file__).parent / "data" / "face_clip.mp4"
 HAVE_DETECTOR = A.detector_available("dlib")

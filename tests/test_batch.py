@@ -22,8 +22,10 @@ import av  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-from pyengine import synth  # noqa: E402
-from pyengine.batch import (  # noqa: E402
+from pyengine.aam.model import TrainingConfig, save_model, train  # noqa: E402
+from pyengine.errors import ManifestError  # noqa: E402
+from pyengine.tools import synth  # noqa: E402
+from pyengine.tools.batch import (  # noqa: E402
     Segment,
     VideoIndex,
     parse_manifest,
@@ -32,8 +34,6 @@ from pyengine.batch import (  # noqa: E402
     scan,
     split_segments,
 )
-from pyengine.errors import ManifestError  # noqa: E402
-from pyengine.model import TrainingConfig, save_model, train  # noqa: E402
 
 SIZE = (240, 320)
 GOP = 15
@@ -178,7 +178,7 @@ def test_scan_and_split_real_video(assets, tmp_path):
 
 
 def test_cli_manifest_error_exit_code(tmp_path, capsys):
-    from pyengine.cli import main
+    from pyengine.tools.cli import main
 
     m = tmp_path / "m.jsonl"
     m.write_text(json.dumps(_job("a.mp4", "a.mp4")) + "\n{oops\n")
@@ -265,8 +265,8 @@ def test_local_ray_segmented_matches_unsegmented(assets, local_ray, tmp_path):
 
 
 def test_cli_batch_reports_failed_jobs(assets, local_ray, tmp_path, capsys):
-    from pyengine.cli import main
     from pyengine.errors import BatchError
+    from pyengine.tools.cli import main
 
     m = _manifest(assets / "m_cli.jsonl", [_job("short.mp4", "ok.mp4"), _job("short.mp4", "bad.mp4", avatar="nobody")])
     rc = main(["batch", str(m), "-o", str(tmp_path), "--json"])

@@ -1,6 +1,6 @@
 import json
 
-from pyengine.cli import main
+from pyengine.tools.cli import main
 
 
 def test_bench_stream_reports_its_figures(tmp_path, capsys):

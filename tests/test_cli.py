@@ -4,7 +4,7 @@ import sys
 import pytest
 
 from pyengine import __version__
-from pyengine.cli import main
+from pyengine.tools.cli import main
 
 
 def test_version(capsys):

@@ -6,8 +6,8 @@ import cv2
 import numpy as np
 import pytest
 
-from pyengine import colour
-from pyengine.colour import ColourDistribution
+from pyengine.avatar import colour
+from pyengine.avatar.colour import ColourDistribution
 from pyengine.errors import ColourReferenceError, InputFileError
 
 

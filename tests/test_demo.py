@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from pyengine.cli import main
+from pyengine.tools.cli import main
 
 from .videos import probe
 

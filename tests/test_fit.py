@@ -1,4 +1,4 @@
-"""Project-out IC fitting (pyengine.fit): numpy references, precompute maths,
+"""Project-out IC fitting (pyengine.aam.fit): numpy references, precompute maths,
 convergence from perturbed starts, quality score, batching."""
 
 from __future__ import annotations
@@ -8,8 +8,9 @@ from functools import lru_cache
 import numpy as np
 import pytest
 
-from pyengine import fit, landmarks, synth, warp
-from pyengine import model as M
+from pyengine.aam import fit, landmarks, warp
+from pyengine.aam import model as M
+from pyengine.tools import synth
 
 # ---------------------------------------------------------------------------
 # a small synthetic subject: a textured face mesh drawn at known landmarks

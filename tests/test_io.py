@@ -2,7 +2,6 @@ import os
 
 import pytest
 
-from pyengine import pipeline
 from pyengine.errors import (
     CodecError,
     CorruptVideoError,
@@ -12,6 +11,7 @@ from pyengine.errors import (
     NoVideoStreamError,
     UnsupportedVideoError,
 )
+from pyengine.video import pipeline
 
 from .videos import probe, write_video
 

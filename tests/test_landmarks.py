@@ -3,7 +3,7 @@ import json
 import numpy as np
 import pytest
 
-from pyengine import landmarks as lm
+from pyengine.aam import landmarks as lm
 from pyengine.errors import InputFileError, LandmarkFileError
 
 

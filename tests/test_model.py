@@ -10,10 +10,8 @@ import cv2
 import numpy as np
 import pytest
 
-from pyengine import synth
-from pyengine.errors import InputFileError, LandmarkFileError, ModelFileError, TrainingError
-from pyengine.landmarks import COMPONENT_NAMES, COMPONENTS, canonical_template, write_pts
-from pyengine.model import (
+from pyengine.aam.landmarks import COMPONENT_NAMES, COMPONENTS, canonical_template, write_pts
+from pyengine.aam.model import (
     FORMAT_VERSION,
     Model,
     TrainingConfig,
@@ -31,7 +29,9 @@ from pyengine.model import (
     to_level,
     train,
 )
-from pyengine.warp import rasterize, sample, warp_to_frame
+from pyengine.aam.warp import rasterize, sample, warp_to_frame
+from pyengine.errors import InputFileError, LandmarkFileError, ModelFileError, TrainingError
+from pyengine.tools import synth
 
 # ----------------------------------------------------------------- fixtures
 
@@ -384,7 +384,7 @@ def test_train_rejects_bad_arrays(dataset):
 
 
 def _arrays(model: Model) -> dict:
-    from pyengine.model import _model_arrays
+    from pyengine.aam.model import _model_arrays
 
     return _model_arrays(model)
 
@@ -723,7 +723,7 @@ def train_dir(tmp_path_factory):
 
 
 def test_cli_train_and_inspect(train_dir, tmp_path, capsys):
-    from pyengine.cli import main
+    from pyengine.tools.cli import main
 
     out = tmp_path / "carol.npz"
     assert main(["train", os.fspath(train_dir), "-o", os.fspath(out), "--quiet"]) == 0
@@ -747,7 +747,7 @@ def test_cli_train_and_inspect(train_dir, tmp_path, capsys):
 
 
 def test_cli_errors_are_one_line(tmp_path, capsys):
-    from pyengine.cli import main
+    from pyengine.tools.cli import main
 
     bad = tmp_path / "bad.npz"
     bad.write_bytes(b"PK\x03\x04 definitely not a model")
@@ -763,7 +763,7 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
 
 
 def test_cli_bad_variance(train_dir, tmp_path, capsys):
-    from pyengine.cli import main
+    from pyengine.tools.cli import main
 
     rc = main(["train", os.fspath(train_dir), "-o", os.fspath(tmp_path / "o.npz"), "--variance", "1.5", "--quiet"])
     assert rc == TrainingError.exit_code

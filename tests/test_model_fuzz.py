@@ -12,11 +12,11 @@ import cv2
 import numpy as np
 import pytest
 
-from pyengine import synth
+from pyengine.aam.landmarks import canonical_template, read_ljson, read_pts, write_pts
+from pyengine.aam.model import Model, TrainingConfig, load_model, save_model, train
+from pyengine.aam.warp import warp_to_frame
 from pyengine.errors import InputFileError, LandmarkFileError, ModelFileError
-from pyengine.landmarks import canonical_template, read_ljson, read_pts, write_pts
-from pyengine.model import Model, TrainingConfig, load_model, save_model, train
-from pyengine.warp import warp_to_frame
+from pyengine.tools import synth
 
 ALLOWED_MODEL = (ModelFileError, InputFileError)
 ALLOWED_LANDMARK = (LandmarkFileError, InputFileError)

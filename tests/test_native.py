@@ -1,5 +1,5 @@
 """The Rust compositor (``pyengine._native``) against the numpy reference
-(``pyengine.render.composite_reference``), and its argument checking."""
+(``pyengine.avatar.render.composite_reference``), and its argument checking."""
 
 from __future__ import annotations
 
@@ -8,8 +8,9 @@ import pytest
 from scipy.ndimage import binary_erosion
 from scipy.spatial import Delaunay
 
-from pyengine import compose
-from pyengine.render import Layer, composite_reference
+from pyengine.avatar import compose
+from pyengine.avatar.render import Layer, composite_reference
+from pyengine.tools import bench
 
 _native = pytest.importorskip("pyengine._native", reason="the native extension is not built (pip install -e .)")
 
@@ -105,7 +106,7 @@ def test_parity_random_meshes(backend, seed):
 @pytest.mark.parametrize("backend", CPU_BACKENDS)
 def test_parity_face_scene(backend):
     """The benchmark's face: bare face, four coloured components, holes from the frame."""
-    frame, layers = compose.bench_scene(seed=1)
+    frame, layers = bench.bench_scene(seed=1)
     diff, far = parity(frame, layers, backend)
     assert diff.mean() <= 1.0
     assert diff[far].max() <= 4
@@ -116,10 +117,10 @@ def test_parity_face_scene(backend):
 @pytest.fixture(scope="module")
 def demo_avatar_frames():
     """A hybrid avatar of two synthetic demo subjects and the layers
-    (pyengine.transfer) of two frames of a performance."""
-    from pyengine import synth
-    from pyengine.model import TrainingConfig, train
-    from pyengine.transfer import Avatar
+    (pyengine.avatar.transfer) of two frames of a performance."""
+    from pyengine.aam.model import TrainingConfig, train
+    from pyengine.avatar.transfer import Avatar
+    from pyengine.tools import synth
 
     cfg = TrainingConfig(n_levels=1, target_pixels=2000)
     ms = {}
@@ -328,7 +329,7 @@ def test_bad_layer_list_and_backend():
 def test_wrapper_defaults_to_native_and_offers_reference():
     assert _native.DEFAULT_BACKEND in _native.backends()
     assert compose.backends()[0] == "native" and compose.backends()[-1] == "reference"
-    frame, layers = compose.bench_scene(seed=2)
+    frame, layers = bench.bench_scene(seed=2)
     a, b = frame.copy(), frame.copy()
     compose.composite(a, layers)
     compose.composite(b, layers, backend="reference")
@@ -337,7 +338,7 @@ def test_wrapper_defaults_to_native_and_offers_reference():
 
 
 def test_bench_compose_reports_every_backend():
-    res = compose.bench_compose(repeats=1, reference_repeats=1)
+    res = bench.compose_timings(repeats=1, reference_repeats=1)
     names = set(res["backends"])
     assert names == set(_native.backends()) | {"reference"}
     assert res["default_backend"] == _native.DEFAULT_BACKEND
@@ -347,7 +348,7 @@ def test_bench_compose_reports_every_backend():
     assert d["speedup_vs_reference"] == res["speedup_vs_reference"] > 0
     assert d["mean_abs_diff_vs_reference"] <= 1.0
     assert res["face_triangles"] >= 100 and res["layers"] >= 3
-    assert "ms/face" in compose.format_bench(res)
+    assert "ms/face" in bench.format_compose(res)
 
 
 # -------------------------------------------------------------------- wgpu
@@ -391,7 +392,7 @@ def test_wgpu_parity_with_tolerance(seed):
 
 def test_wgpu_face_scene_and_seams():
     wgpu_or_skip()
-    frame, layers = compose.bench_scene(seed=3)
+    frame, layers = bench.bench_scene(seed=3)
     diff, far = parity(frame, layers, "wgpu")
     assert diff.mean() <= 1.0 and diff[far].max() <= 4
     rng = np.random.default_rng(5)

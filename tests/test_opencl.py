@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pyengine import fit, landmarks, opencl
-from pyengine import model as M
+from pyengine.aam import fit, landmarks, opencl
+from pyengine.aam import model as M
 from pyengine.errors import KernelBuildError, OpenCLDeviceError
 
 from .test_fit import held_out, perturb, trained

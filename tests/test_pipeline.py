@@ -13,9 +13,9 @@ import av
 import numpy as np
 import pytest
 
-from pyengine import synth
-from pyengine.model import TrainingConfig, save_model, train
-from pyengine.pipeline import Engine
+from pyengine.aam.model import TrainingConfig, save_model, train
+from pyengine.engine import Engine
+from pyengine.tools import synth
 
 from .videos import probe, write_video
 

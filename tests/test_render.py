@@ -4,10 +4,10 @@ import cv2
 import numpy as np
 import pytest
 
-from pyengine import colour
-from pyengine.landmarks import canonical_template
-from pyengine.render import Layer, composite_reference, premultiply, triangle_pixels, unpremultiply
-from pyengine.warp import rasterize
+from pyengine.aam.landmarks import canonical_template
+from pyengine.aam.warp import rasterize
+from pyengine.avatar import colour
+from pyengine.avatar.render import Layer, composite_reference, premultiply, triangle_pixels, unpremultiply
 
 
 def _opaque(h, w, rgb=(10, 20, 30)):

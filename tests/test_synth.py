@@ -11,10 +11,10 @@ import cv2
 import numpy as np
 import pytest
 
-from pyengine import synth
-from pyengine.cli import main
-from pyengine.landmarks import canonical_template, folded_triangles, read_pts
-from pyengine.synth import (
+from pyengine.aam.landmarks import canonical_template, folded_triangles, read_pts
+from pyengine.tools import synth
+from pyengine.tools.cli import main
+from pyengine.tools.synth import (
     NEUTRAL,
     SUBJECTS,
     Expression,

@@ -10,9 +10,10 @@ from functools import lru_cache
 import numpy as np
 import pytest
 
-from pyengine import detect, landmarks, synth, track
-from pyengine import model as M
-from pyengine.cli import main
+from pyengine.aam import detect, landmarks, track
+from pyengine.aam import model as M
+from pyengine.tools import synth
+from pyengine.tools.cli import main
 
 SIZE = (240, 320)
 

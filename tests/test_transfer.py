@@ -6,11 +6,11 @@ import cv2
 import numpy as np
 import pytest
 
-from pyengine import colour, synth
-from pyengine.errors import AvatarSpecError
-from pyengine.landmarks import COMPONENTS, INNER_COMPONENTS, canonical_template, folded_triangles
-from pyengine.model import ComponentModel, TrainingConfig, pca, save_model, train
-from pyengine.transfer import (
+from pyengine.aam.landmarks import COMPONENTS, INNER_COMPONENTS, canonical_template, folded_triangles
+from pyengine.aam.model import ComponentModel, TrainingConfig, pca, save_model, train
+from pyengine.aam.warp import rasterize
+from pyengine.avatar import colour
+from pyengine.avatar.transfer import (
     Avatar,
     component_shape_params,
     component_transfer,
@@ -21,7 +21,8 @@ from pyengine.transfer import (
     scaling_factor,
     unfold,
 )
-from pyengine.warp import rasterize
+from pyengine.errors import AvatarSpecError
+from pyengine.tools import synth
 
 SUBJECTS = ("alice", "ogre", "joker")
 
@@ -332,8 +333,8 @@ def video(tmp_path_factory):
 
 
 def test_sheet_command(subject_dir, video, tmp_path, capsys):
-    from pyengine.cli import main
-    from pyengine.sheet import read_landmarks_jsonl
+    from pyengine.tools.cli import main
+    from pyengine.tools.sheet import read_landmarks_jsonl
 
     out = tmp_path / "sheet.png"
     rc = main([

@@ -4,11 +4,13 @@ plain float64 reference (Avatar.analyse_reference): composited frames agree."""
 import numpy as np
 import pytest
 
-from pyengine import colour, synth
-from pyengine.landmarks import COMPONENT_NAMES, INNER_COMPONENTS
-from pyengine.model import TrainingConfig, train
-from pyengine.render import composite_reference
-from pyengine.transfer import Avatar, _grid, _part, bench_transfer
+from pyengine.aam.landmarks import COMPONENT_NAMES, INNER_COMPONENTS
+from pyengine.aam.model import TrainingConfig, train
+from pyengine.avatar import colour
+from pyengine.avatar.render import composite_reference
+from pyengine.avatar.transfer import Avatar, _grid, _part
+from pyengine.tools import synth
+from pyengine.tools.bench import transfer_timings
 
 SUBJECTS = ("alice", "ogre", "joker", "goblin")
 
@@ -118,7 +120,7 @@ def test_layer_boxes_hold_every_visible_texel():
 def test_bench_transfer_reports_both_paths(models, frames):
     pts = [p for _, p in frames]
     rgb = [f for f, _ in frames]
-    out = bench_transfer(rgb, pts, models["alice"], _hybrid(models).models, reference_frames=1)
+    out = transfer_timings(rgb, pts, models["alice"], _hybrid(models).models, reference_frames=1)
     for mode in ("clone", "reshape"):
         r = out["modes"][mode]
         assert r["ms_median"] > 0 and r["reference_ms_median"] > 0 and r["frames"] == len(frames)

@@ -1,7 +1,7 @@
 import numpy as np
 
-from pyengine.landmarks import canonical_template
-from pyengine.warp import bilinear, rasterize, sample, warp_to_frame
+from pyengine.aam.landmarks import canonical_template
+from pyengine.aam.warp import bilinear, rasterize, sample, warp_to_frame
 
 
 def test_rasterize_square_two_triangles_covers_each_pixel_once():

@@ -16,7 +16,7 @@ from importlib import resources
 
 import numpy as np
 
-from .errors import InputFileError, LandmarkFileError
+from ..errors import InputFileError, LandmarkFileError
 
 N_POINTS = 68
 

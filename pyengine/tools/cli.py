@@ -16,8 +16,8 @@ import sys
 # load (set before numpy is first imported; the user's own setting wins).
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-from . import __version__
-from .errors import PyengineError
+from .. import __version__
+from ..errors import PyengineError
 
 COMMANDS: dict = {}
 
@@ -97,8 +97,8 @@ def _annotate_common_args(p, prefix=""):
 
 @command("train", "train a person-specific AAM from annotated images (or from a video clip: --from-video)", _train_args)
 def cmd_train(args):
-    from .errors import UsageError
-    from .model import TrainingConfig, save_model, train
+    from ..aam.model import TrainingConfig, save_model, train
+    from ..errors import UsageError
 
     if (args.directory is None) == (args.from_video is None):
         raise UsageError("give either a training DIRECTORY or --from-video VIDEO (exactly one)")
@@ -165,7 +165,7 @@ def _inspect_args(p):
 
 @command("inspect", "describe a model file: components, modes, variance kept, frame sizes", _inspect_args)
 def cmd_inspect(args):
-    from .model import describe, load_model
+    from ..aam.model import describe, load_model
 
     m = load_model(args.model)
     print(describe(m, as_json=args.json))
@@ -206,9 +206,9 @@ def _sheet_args(p):
 def cmd_sheet(args):
     import os
 
-    from .colour import load_reference
-    from .errors import UsageError
-    from .model import load_model
+    from ..aam.model import load_model
+    from ..avatar.colour import load_reference
+    from ..errors import UsageError
     from .sheet import make_sheet, read_landmarks_jsonl, write_sheet
 
     source = load_model(args.source)
@@ -258,11 +258,11 @@ def cmd_fit(args):
     import os
     import time
 
-    from .detect import detect, initial_shape
-    from .errors import NoFaceError, UsageError
-    from .fit import Fitter
-    from .landmarks import read_landmarks, write_pts
-    from .model import load_model, read_image
+    from ..aam.detect import detect, initial_shape
+    from ..aam.fit import Fitter
+    from ..aam.landmarks import read_landmarks, write_pts
+    from ..aam.model import load_model, read_image
+    from ..errors import NoFaceError, UsageError
 
     if args.init and len(args.init) != len(args.images):
         raise UsageError(f"--init gives {len(args.init)} shapes for {len(args.images)} images (one per image)")
@@ -317,9 +317,10 @@ def _track_args(p):
 
 @command("track", "track the face through a video, write landmarks per frame as JSON lines", _track_args)
 def cmd_track(args):
-    from .errors import UsageError
-    from .model import load_model
-    from .track import DEFAULT_MAX_QUALITY, track_video
+    from ..aam.model import load_model
+    from ..aam.track import DEFAULT_MAX_QUALITY
+    from ..engine import track_video
+    from ..errors import UsageError
 
     if not 0.0 <= args.smooth <= 0.95:
         raise UsageError(f"--smooth must be in [0, 0.95], got {args.smooth}")
@@ -364,9 +365,10 @@ def _transfer_args(p):
 
 @command("transfer", "put an avatar on the person in a video (same timing, same audio)", _transfer_args)
 def cmd_transfer(args):
-    from . import compose
-    from .errors import UsageError
-    from .pipeline import Engine, run
+    from ..avatar import compose
+    from ..engine import Engine
+    from ..errors import UsageError
+    from ..video.pipeline import run
 
     if args.compositor not in compose.backends():
         raise UsageError(f"unknown --compositor {args.compositor!r} (choose from {', '.join(compose.backends())})")
@@ -415,8 +417,8 @@ def _batch_args(p):
 def cmd_batch(args):
     import json
 
+    from ..errors import BatchError, UsageError
     from .batch import run_batch
-    from .errors import BatchError, UsageError
 
     if args.segment_seconds < 0:
         raise UsageError(f"--segment-seconds must be >= 0, got {args.segment_seconds}")

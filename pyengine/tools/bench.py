@@ -54,7 +54,7 @@ def configure_parser(p) -> None:
 def run(args) -> int:
     fn = getattr(args, "_bench", None)
     if fn is None:
-        from .errors import UsageError
+        from ..errors import UsageError
 
         raise UsageError(f"name a benchmark: {', '.join(BENCHES) or '(none registered)'}")
     out = fn(args)
@@ -105,7 +105,7 @@ def _stats(values) -> dict:
 def _perturb(start, truth, rng, scale, rot, shift):
     import numpy as np
 
-    from .model import align_to
+    from ..aam.model import align_to
     from .synth import similarity
 
     init = align_to(start, truth)
@@ -116,7 +116,7 @@ def _perturb(start, truth, rng, scale, rot, shift):
 
 
 def _size(args) -> tuple[int, int]:
-    from .errors import UsageError
+    from ..errors import UsageError
 
     try:
         h, w = (int(v) for v in str(args.size).lower().split("x"))
@@ -130,7 +130,7 @@ def _size(args) -> tuple[int, int]:
 def _training_config(args):
     from dataclasses import replace
 
-    from .model import TrainingConfig
+    from ..aam.model import TrainingConfig
 
     cfg = TrainingConfig()
     changes = {
@@ -153,7 +153,7 @@ def _performance(args, name: str, n: int):
     from . import synth
 
     if args.demo:
-        from .io import Reader, frame_to_rgb
+        from ..video.io import Reader, frame_to_rgb
 
         d = os.path.join(args.demo, name)
         truths = []
@@ -179,22 +179,22 @@ def _performance(args, name: str, n: int):
 def bench_fit(args) -> dict:
     import numpy as np
 
-    from . import fit as fitmod
+    from ..aam import fit as fitmod
+    from ..aam.landmarks import normalised_error
+    from ..aam.model import train
+    from ..aam.track import Tracker
     from . import synth
-    from .landmarks import normalised_error
-    from .model import train
-    from .track import Tracker
 
     names = list(synth.SUBJECTS) if args.subjects == "all" else [s.strip() for s in args.subjects.split(",")]
     for n in names:
         if n not in synth.SUBJECTS:
-            from .errors import UsageError
+            from ..errors import UsageError
 
             raise UsageError(f"unknown subject {n!r} (known: {', '.join(synth.SUBJECTS)})")
     backends = [b.strip() for b in args.backends.split(",") if b.strip()]
     for b in backends:
         if b not in fitmod.BACKENDS:
-            from .errors import UsageError
+            from ..errors import UsageError
 
             raise UsageError(f"unknown backend {b!r} (numpy, opencl)")
     options = {"composition": args.composition}
@@ -346,12 +346,10 @@ def _compose_args(p):
 
 @bench("compose", "compositor ms per face (native backends vs the numpy reference, one run)", _compose_args)
 def bench_compose(args) -> dict:
-    from .compose import bench_compose as run_compose
-    from .compose import format_bench
 
-    out = run_compose()
+    out = compose_timings()
     if not args.json:
-        print(format_bench(out))
+        print(format_compose(out))
     return out
 
 
@@ -376,8 +374,9 @@ def _stream_args(p):
 
 def _stream_child(spec: dict) -> dict:
     """One measured run, in its own process so its peak RSS is its own."""
-    from .pipeline import Engine, IdentityProcessor
-    from .pipeline import run as run_pipeline
+    from ..engine import Engine
+    from ..video.pipeline import IdentityProcessor
+    from ..video.pipeline import run as run_pipeline
 
     if spec["kind"] == "codec":
         proc = IdentityProcessor()
@@ -417,12 +416,12 @@ def _run_child(spec: dict) -> dict:
     import subprocess
 
     code = (
-        "import json, sys; from pyengine.bench import _stream_child; "
+        "import json, sys; from pyengine.tools.bench import _stream_child; "
         "print(json.dumps(_stream_child(json.loads(sys.argv[1]))))"
     )
     r = subprocess.run([sys.executable, "-c", code, json.dumps(spec)], capture_output=True, text=True)
     if r.returncode != 0:
-        from .errors import PyengineError
+        from ..errors import PyengineError
 
         raise PyengineError(f"bench stream: {spec['kind']} run failed: {r.stderr.strip().splitlines()[-1:]}")
     return json.loads(r.stdout.strip().splitlines()[-1])
@@ -460,9 +459,9 @@ def _synthetic_models(args, work: str) -> str:
     ``args.source`` and ``args.avatar`` name; returns the models directory."""
     import os
 
-    from .model import TrainingConfig, save_model, train
+    from ..aam.model import TrainingConfig, save_model, train
+    from ..avatar.spec import parse_avatar_spec
     from .synth import training_set
-    from .transfer import parse_avatar_spec
 
     models = os.path.join(work, "models")
     os.makedirs(models, exist_ok=True)
@@ -540,15 +539,14 @@ def bench_transfer(args) -> dict:
     import os
     import tempfile
 
-    from .model import load_model
+    from ..aam.model import load_model
     from .synth import performance
-    from .transfer import bench_transfer as run_transfer
 
     work = args.workdir or tempfile.mkdtemp(prefix="pyengine-bench-transfer-")
     models = _synthetic_models(args, work)
     frames, points = zip(*performance(args.source, n_frames=args.frames, seed=1))
     source = load_model(os.path.join(models, f"{args.source}.npz"))
-    out = run_transfer(frames, points, source, args.avatar, subject_dir=models)
+    out = transfer_timings(frames, points, source, args.avatar, subject_dir=models)
     if not args.json:
         print(json.dumps(out, indent=2))
     return out
@@ -577,19 +575,19 @@ def bench_batch(args) -> dict:
     """The same ``--videos`` demo videos (each subject's performance, its own
     model as the source, one avatar) through ``pyengine transfer``'s
     streaming engine one after another in this process, then through
-    :func:`pyengine.batch.run_batch` on a local Ray with ``--cpus`` CPUs. Ray's
+    :func:`pyengine.tools.batch.run_batch` on a local Ray with ``--cpus`` CPUs. Ray's
     start is timed separately; the ratio is of frames per second, batch
     (without the start) over sequential."""
     import os
     import tempfile
 
+    from ..aam.model import TrainingConfig, save_model, train
+    from ..avatar.spec import parse_avatar_spec
+    from ..engine import Engine
+    from ..errors import UsageError
+    from ..video.pipeline import run as run_pipeline
     from .batch import run_batch
-    from .errors import UsageError
-    from .model import TrainingConfig, save_model, train
-    from .pipeline import Engine
-    from .pipeline import run as run_pipeline
     from .synth import SUBJECTS, training_set, write_performance
-    from .transfer import parse_avatar_spec
 
     try:
         h, w = (int(x) for x in args.size.lower().split("x"))
@@ -652,7 +650,7 @@ def bench_batch(args) -> dict:
     finally:
         ray.shutdown()
     if summary["failed"]:
-        from .errors import PyengineError
+        from ..errors import PyengineError
 
         raise PyengineError(f"bench batch: {summary['failed']} jobs failed: {summary['results']}")
     out = {
@@ -668,4 +666,280 @@ def bench_batch(args) -> dict:
     }  # fmt: skip
     if not args.json:
         print(json.dumps(out, indent=2))
+    return out
+
+
+# --------------------------------------------------------------------------
+# stage timings: the compositor on a synthetic face, the per-frame transfer
+# (imported lazily like the rest of this module: `pyengine --help` builds this
+# module's parser and should not load OpenCV, the models or the compositor)
+
+
+def _smooth_texture(h: int, w: int, rng):
+    """(h, w, 3) float RGB: gradients plus a few sinusoids (bilinear matters)."""
+    import numpy as np
+
+    y, x = np.mgrid[0:h, 0:w].astype(np.float64)
+    rgb = np.empty((h, w, 3))
+    for c in range(3):
+        f = rng.uniform(0.02, 0.15, size=2)
+        ph = rng.uniform(0, 2 * np.pi, size=2)
+        rgb[..., c] = 128 + 60 * np.sin(f[0] * x + ph[0]) * np.cos(f[1] * y + ph[1]) + 40 * (x / w - y / h)
+    return np.clip(rgb, 0, 255)
+
+
+def _premul(rgb, alpha):
+    import numpy as np
+
+    out = np.empty(alpha.shape + (4,), dtype=np.uint8)
+    out[..., :3] = np.rint(rgb * alpha[..., None])
+    out[..., 3] = np.rint(alpha * 255)
+    return out
+
+
+def bench_scene(
+    frame_shape: tuple[int, int] = (480, 640), face_size: tuple[int, int] = (220, 320), seed: int = 0
+) -> tuple:
+    """A synthetic frame and the layers of one face composite (DESIGN §6):
+    the bare face on the canonical grid (the template's 111 triangles,
+    feathered alpha), the four inner components (their own textures, a
+    colour matrix each, alpha = a soft component mask), and the
+    missing-texture layer (mouth and eye holes, sampled from the frame
+    itself). The face's destination mesh spans ``face_size = (w, h)`` pixels,
+    slightly rotated and deformed, in a ``frame_shape = (H, W)`` frame.
+    """
+    import math
+
+    import numpy as np
+
+    from ..aam.landmarks import canonical_template
+    from ..avatar.render import Layer
+
+    rng = np.random.default_rng(seed)
+    t = canonical_template()
+    gh, gw = t.grid_shape
+    pts = t.points.astype(np.float64)
+    H, W = frame_shape
+    frame_rgb = _smooth_texture(H, W, rng)
+    frame = np.empty((H, W, 4), dtype=np.uint8)
+    frame[..., :3] = np.rint(frame_rgb)
+    frame[..., 3] = 255
+
+    # destination: template scaled to face_size, rotated 6 degrees, jittered
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    unit = (pts - (lo + hi) / 2) / (hi - lo)
+    p = unit * np.asarray(face_size, dtype=np.float64)
+    a = math.radians(6.0)
+    rot = np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+    p = p @ rot.T + np.array([W / 2 + 10.3, H / 2 - 3.7]) + rng.normal(0, 1.5, size=p.shape)
+    dst = p.astype(np.float32)
+    src = pts.astype(np.float32)
+
+    # bare face: opaque inside, feathered silhouette towards the jaw line
+    yy, xx = np.mgrid[0:gh, 0:gw].astype(np.float64)
+    centre = pts.mean(axis=0)
+    r = np.hypot((xx - centre[0]) / (gw / 2), (yy - centre[1]) / (gh / 2))
+    face_alpha = np.clip((1.05 - r) / 0.25, 0, 1)
+    layers = [Layer(_premul(_smooth_texture(gh, gw, rng), face_alpha), src, dst, t.triangles)]
+
+    comps = [c for c in ("right_eye", "left_eye", "nose", "mouth") if c in t.component_triangles]
+    for c in comps:
+        tris = t.component_triangles[c]
+        used = np.unique(tris)
+        cx, cy = pts[used].mean(axis=0)
+        ext = np.ptp(pts[used], axis=0) / 2 + 4
+        soft = np.clip(1.2 - np.hypot((xx - cx) / ext[0], (yy - cy) / ext[1]), 0, 1)
+        m = np.hstack([np.eye(3) * rng.uniform(0.9, 1.1, 3), rng.uniform(-0.05, 0.05, (3, 1))])
+        m[0, 1] = 0.03
+        layers.append(Layer(_premul(_smooth_texture(gh, gw, rng), soft), src, dst, tris, color=m.astype(np.float32)))
+
+    # missing texture: copied from the source frame around the same landmarks
+    holes = [v for v in t.hole_triangles.values()]
+    if holes:
+        src_frame = (dst + rng.normal(0, 0.7, size=dst.shape)).astype(np.float32)
+        layers.append(Layer(frame.copy(), src_frame, dst, np.concatenate(holes)))
+    return frame, layers
+
+
+def _time_ms(fn, repeats: int, min_seconds: float) -> float:
+    """Median milliseconds of ``fn()`` over at least ``repeats`` calls and ``min_seconds``."""
+    import numpy as np
+
+    fn()  # warm-up
+    times = []
+    start = time.perf_counter()
+    while len(times) < repeats or time.perf_counter() - start < min_seconds:
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+        if len(times) >= 100 * max(repeats, 1):
+            break
+    return float(np.median(times) * 1e3)
+
+
+def compose_timings(
+    repeats: int = 50,
+    reference_repeats: int = 3,
+    threads: int = 0,
+    frame_shape: tuple[int, int] = (480, 640),
+    face_size: tuple[int, int] = (220, 320),
+    seed: int = 0,
+) -> dict:
+    """Milliseconds per face composite for every native backend and the
+    numpy reference, on :func:`bench_scene`, in one run.
+
+    Returns one JSON-able object: ``backends[name] = {"ms_per_face",
+    "mean_abs_diff_vs_reference", "max_abs_diff_vs_reference"}`` plus, for
+    the default native backend, ``speedup_vs_reference`` (also at top level).
+    """
+    import numpy as np
+
+    from ..avatar.compose import REFERENCE, _native, default_native_backend, native_backends, native_layers
+    from ..avatar.render import composite_reference
+
+    frame0, layers = bench_scene(frame_shape, face_size, seed)
+    ref = frame0.copy()
+    composite_reference(ref, layers)
+
+    def runner(name, n_threads=threads):
+        work = frame0.copy()
+        if name == REFERENCE:
+            return lambda: composite_reference(work, layers)
+        tuples = native_layers(layers)
+        mod = _native()
+        return lambda: mod.composite(work, tuples, name, n_threads)
+
+    out: dict = {
+        "frame": [int(frame_shape[0]), int(frame_shape[1])],
+        "face_px": [int(face_size[0]), int(face_size[1])],
+        "layers": len(layers),
+        "triangles": int(sum(len(ly.triangles) for ly in layers)),
+        "face_triangles": int(len(layers[0].triangles)),
+        "threads": int(threads) if threads else _cpu_count(),
+        "backends": {},
+    }
+    names = native_backends()
+    for name in names:
+        res = frame0.copy()
+        _native().composite(res, native_layers(layers), name, threads)
+        diff = np.abs(res.astype(np.int16) - ref.astype(np.int16))
+        out["backends"][name] = {
+            "ms_per_face": round(_time_ms(runner(name), repeats, 0.5), 4),
+            "mean_abs_diff_vs_reference": round(float(diff.mean()), 4),
+            "max_abs_diff_vs_reference": int(diff.max()),
+        }
+        if name != "wgpu" and out["threads"] > 1:  # the GPU backend has no CPU threads
+            out["backends"][name]["ms_per_face_1_thread"] = round(_time_ms(runner(name, 1), repeats, 0.5), 4)
+    out["backends"][REFERENCE] = {"ms_per_face": round(_time_ms(runner(REFERENCE), reference_repeats, 0.0), 3)}
+    ref_ms = out["backends"][REFERENCE]["ms_per_face"]
+    if names:
+        default = default_native_backend()
+        out["default_backend"] = default
+        speedup = ref_ms / out["backends"][default]["ms_per_face"]
+        out["backends"][default]["speedup_vs_reference"] = round(speedup, 1)
+        out["speedup_vs_reference"] = round(speedup, 1)
+    return out
+
+
+def _cpu_count() -> int:
+    import os
+
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+def format_compose(result: dict) -> str:
+    """Human-readable lines for :func:`compose_timings`'s result."""
+    lines = [
+        f"compose: {result['face_px'][0]}x{result['face_px'][1]} px face, {result['layers']} layers, "
+        f"{result['triangles']} triangles ({result['face_triangles']} in the face mesh), "
+        f"{result['frame'][1]}x{result['frame'][0]} frame, {result['threads']} thread(s)"
+    ]
+    for name, r in result["backends"].items():
+        extra = ""
+        if "speedup_vs_reference" in r:
+            extra += f"  {r['speedup_vs_reference']:.1f}x the reference (default)"
+        if "max_abs_diff_vs_reference" in r:
+            extra += f"  |diff| mean {r['mean_abs_diff_vs_reference']:.3f} max {r['max_abs_diff_vs_reference']}"
+        if "ms_per_face_1_thread" in r:
+            extra = f" ({r['ms_per_face_1_thread']:.3f} on 1 thread)" + extra
+        lines.append(f"  {name:10s} {r['ms_per_face']:9.3f} ms/face{extra}")
+    return "\n".join(lines)
+
+
+def transfer_timings(
+    frames,
+    points,
+    source,
+    avatar,
+    subject_dir=None,
+    modes=("clone", "reshape"),
+    colour_method: str = "pca",
+    reference_frames: int = 5,
+    warmup: int = 2,
+    cv_threads: int | None = 1,
+) -> dict:
+    """Milliseconds per frame of :meth:`Avatar.layers` (the streaming
+    engine's per-frame transfer) for each mode, median over ``frames``
+    (RGB uint8) driven by ``points`` ((68, 2) each), and of the float64
+    reference path (:meth:`Avatar.analyse_reference`) on the first
+    ``reference_frames`` of them, in the same run.
+
+    ``avatar``: a spec (``face=ogre,eyes=joker``, names resolved in
+    ``subject_dir``) or ``{component: Model}``. ``cv_threads``: OpenCV's
+    thread count while timing (1: one core; None: leave it). The fast path's
+    BLAS calls stay single-threaded by construction; for a one-core
+    reference figure run with ``OPENBLAS_NUM_THREADS=1``.
+    """
+    import cv2
+    import numpy as np
+
+    from ..avatar.spec import SOURCE, load_avatar_models, parse_avatar_spec, spec_label
+    from ..avatar.transfer import Avatar
+
+    frames = list(frames)
+    points = [np.asarray(p, dtype=np.float64) for p in points]
+    if not frames or len(frames) != len(points):
+        raise ValueError(f"need as many landmark sets as frames, got {len(frames)} and {len(points)}")
+    if isinstance(avatar, str):
+        parts = parse_avatar_spec(avatar)
+        models = load_avatar_models(parts, subject_dir, source=source)
+        label = spec_label({c: (source.name if v == SOURCE else v) for c, v in parts.items()})
+    else:
+        models, label = dict(avatar), None
+    old_threads = cv2.getNumThreads()
+    if cv_threads is not None:
+        cv2.setNumThreads(int(cv_threads))
+    out = {
+        "avatar": label or spec_label({c: m.name for c, m in models.items()}),
+        "size": list(np.asarray(frames[0]).shape[:2]),
+        "colour": colour_method,
+        "cv_threads": cv2.getNumThreads(),
+        "modes": {},
+    }
+    try:
+        for mode in modes:
+            av = Avatar(source, models, mode=mode, colour_method=colour_method)
+            for k in range(min(warmup, len(frames))):  # builds the per-avatar tables
+                av.layers(frames[k], points[k])
+            fast = []
+            for rgb, pts in zip(frames, points):
+                t = time.perf_counter()
+                av.layers(rgb, pts)
+                fast.append(time.perf_counter() - t)
+            slow = []
+            for rgb, pts in list(zip(frames, points))[: max(0, int(reference_frames))]:
+                t = time.perf_counter()
+                av.analyse_reference(rgb, pts)
+                slow.append(time.perf_counter() - t)
+            ms = np.asarray(fast) * 1e3
+            r = {"frames": len(fast), "ms_median": float(np.median(ms)), "ms_p90": float(np.percentile(ms, 90))}
+            if slow:
+                r["reference_ms_median"] = float(np.median(slow) * 1e3)
+                r["speedup"] = r["reference_ms_median"] / r["ms_median"]
+            out["modes"][mode] = r
+    finally:
+        cv2.setNumThreads(old_threads)
     return out

@@ -22,7 +22,7 @@ import sys
 import threading
 from importlib import resources
 
-from .errors import KernelBuildError, OpenCLDeviceError
+from ..errors import KernelBuildError, OpenCLDeviceError
 
 ENV_DEVICE = "PYENGINE_OPENCL"
 

@@ -46,7 +46,7 @@ bring the fine one in), when it stalls, or after ``max_iters`` iterations per
 level. :func:`fit_level_ref` is one level (both stages, and at the fine level
 the final pass for ``λ`` and the quality), the reference of ``fit_level``.
 
-Coarse to fine: each level looks at :func:`pyengine.model.level_image` (in float32) of a
+Coarse to fine: each level looks at :func:`pyengine.aam.model.level_image` (in float32) of a
 crop around the start shape (``crop_margin`` × the face size each side;
 origin and size aligned to the pyramid factors, so inside the crop it is the
 whole image's pyramid up to the blur at the crop border); shapes
@@ -189,7 +189,7 @@ def warp_error_ref(images, face_of, params, x0, J, A0) -> np.ndarray:
 
     ``images`` is a list of 2-D level images, ``params`` (F, K), ``x0``
     (2, P), ``J`` (K, 2, P). Bilinear, edge-clamped, pixel centres at
-    integer coordinates (``pyengine.warp.bilinear``).
+    integer coordinates (``pyengine.aam.warp.bilinear``).
     """
     params = np.asarray(params, dtype=np.float64)
     K, _, P = J.shape
@@ -253,7 +253,7 @@ class LevelResult:
 @dataclass
 class LevelTransfer:
     """Parameters of one level to the next: ``c' = T c + t`` (the shape ``s0 + B c`` carried
-    through image coordinates, :func:`pyengine.model.from_level` then ``to_level``, and
+    through image coordinates, :func:`pyengine.aam.model.from_level` then ``to_level``, and
     projected on the next basis; the crop origin cancels)."""
 
     T: np.ndarray  # (K', K)
@@ -808,7 +808,7 @@ _GREY = np.array([[0.299, 0.587, 0.114]], dtype=np.float32)
 
 
 def _grey(img: np.ndarray) -> np.ndarray:
-    """:func:`pyengine.model.to_grey` (Rec. 601 weights), float32, fast for uint8 RGB."""
+    """:func:`pyengine.aam.model.to_grey` (Rec. 601 weights), float32, fast for uint8 RGB."""
     a = np.asarray(img)
     if a.ndim == 3 and a.shape[2] >= 3 and a.dtype == np.uint8:
         import cv2
@@ -831,7 +831,7 @@ class Fitter:
 
     ``backend``: ``"opencl"``, ``"numpy"`` or ``"auto"`` (OpenCL when a
     platform exists, else numpy after saying so once). ``device`` names the
-    OpenCL device (see :func:`pyengine.opencl.get_context`).
+    OpenCL device (see :func:`pyengine.aam.opencl.get_context`).
     """
 
     def __init__(

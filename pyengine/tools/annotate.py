@@ -42,8 +42,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .errors import AnnotateError, InputFileError, MissingExtraError, TrainingError, UsageError
-from .landmarks import (
+from ..aam.landmarks import (
     PARTS,
     canonical_template,
     fold_test_triangles,
@@ -51,6 +50,7 @@ from .landmarks import (
     normalisation_distance,
     normalised_error,
 )
+from ..errors import AnnotateError, InputFileError, MissingExtraError, TrainingError, UsageError
 
 INSTALL_HINT = "pip install 'pyengine[annotate]'  (dlib-bin + face-recognition-models)"
 DEFAULT_FRAMES = 16
@@ -243,7 +243,7 @@ def _progress(enabled: bool, msg: str, end: str = "\n") -> None:
 def scan_video(video, detector, step: int | None = None, progress: bool = False, max_frames: int | None = None) -> Scan:
     """Run ``detector`` on every ``step``-th frame of ``video`` (default: every frame up to
     :data:`MAX_SCAN`, then the step that keeps the scan near that) and mark the candidates."""
-    from .io import Reader, frame_to_rgb
+    from ..video.io import Reader, frame_to_rgb
 
     if os.fspath(video) == "-":
         raise UsageError("annotation reads the clip twice: give a file, not stdin")
@@ -346,7 +346,7 @@ def uncross(shape: np.ndarray) -> tuple[np.ndarray, int]:
     """``shape`` with every crossed or touching eyelid / inner-lip pair of :data:`LID_PAIRS` opened
     to :data:`MIN_OPENING` about its midpoint (in the face's upright frame). Returns ``(shape, pairs
     changed)``."""
-    from .model import similarity_fit
+    from ..aam.model import similarity_fit
 
     s = np.asarray(shape, dtype=np.float64)
     m, t = similarity_fit(s, canonical_template().points)
@@ -369,7 +369,7 @@ def uncross(shape: np.ndarray) -> tuple[np.ndarray, int]:
 def shape_features(shapes: np.ndarray) -> np.ndarray:
     """Pose-free shape features: each shape Procrustes-aligned to the canonical template,
     minus the aligned mean, in units of the template's outer-eye-corner distance; (N, 136)."""
-    from .model import generalised_procrustes
+    from ..aam.model import generalised_procrustes
 
     t = canonical_template().points
     aligned, mean = generalised_procrustes(np.asarray(shapes, dtype=np.float64), t)
@@ -412,7 +412,7 @@ def select_frames(shapes: np.ndarray, n: int, seed: int = 0) -> list[int]:
 
 
 def _read_frames(video, wanted: set[int]) -> dict[int, np.ndarray]:
-    from .io import Reader, frame_to_rgb
+    from ..video.io import Reader, frame_to_rgb
 
     out: dict[int, np.ndarray] = {}
     reader = Reader(video)
@@ -516,7 +516,7 @@ def refine_shapes(model, images, shapes, backend: str = "auto", device: str | No
     landmarks where its residual is lower than the starting shape's (evaluated under the same
     model, no iteration), the fit did not diverge, fold or leave the image, and it moved less
     than :data:`MAX_REFINE_MOVE`; else the starting shape."""
-    from .fit import Fitter
+    from ..aam.fit import Fitter
 
     start = Fitter(model, backend=backend, device=device, max_iters=0).fit_batch(images, shapes)
     fits = Fitter(model, backend=backend, device=device).fit_batch(images, shapes)
@@ -578,7 +578,7 @@ def annotate_video(
 ) -> Annotation:
     """Annotate ``video`` into ``outdir`` (steps 1-4 of the module docstring). With ``refine`` the
     trained model (on the refined landmarks) is in the result's ``model``."""
-    from .model import MIN_IMAGES, TrainingConfig, train
+    from ..aam.model import MIN_IMAGES, TrainingConfig, train
 
     if not isinstance(n_frames, int) or n_frames < MIN_IMAGES:
         raise UsageError(f"--frames must be at least {MIN_IMAGES}, got {n_frames!r}")
@@ -634,7 +634,7 @@ def annotate_video(
 def write_annotations(outdir, video, images, shapes, det_shapes, names, frames, scan, det, refinement,
                       uncrossed=None) -> None:  # fmt: skip
     """``NNN.png`` + ``NNN.pts``, ``annotations.json`` and ``preview.png`` in ``outdir``."""
-    from .landmarks import write_pts
+    from ..aam.landmarks import write_pts
 
     outdir = os.fspath(outdir)
     try:
@@ -688,9 +688,9 @@ def write_annotations(outdir, video, images, shapes, det_shapes, names, frames, 
 
 
 def load_training_dir(directory):
-    """:func:`pyengine.model.load_training_set`, except that annotate's ``preview.png`` (an image
+    """:func:`pyengine.aam.model.load_training_set`, except that annotate's ``preview.png`` (an image
     with no landmarks beside it) is not taken for a training image."""
-    from .model import load_training_set
+    from ..aam.model import load_training_set
 
     directory = os.fspath(directory)
     prev = os.path.join(directory, PREVIEW_NAME)
@@ -734,8 +734,8 @@ def evaluate_tracking(model, video, scan: Scan, used_frames, backend: str = "aut
     fraction tracked, and the mean / median normalised disagreement (``landmarks.normalised_error``,
     by the detector's eye-corner distance) between the tracked landmarks and the detector's, on
     the scanned frames where both exist."""
-    from .io import Reader, frame_to_rgb
-    from .track import Tracker
+    from ..aam.track import Tracker
+    from ..video.io import Reader, frame_to_rgb
 
     used = set(int(i) for i in used_frames)
     det_at = {i: d.shape for i, d in zip(scan.indices, scan.detections) if d is not None}

@@ -30,8 +30,9 @@ def _say(quiet: bool, msg: str) -> None:
 def run_demo(outdir: str = "demo_out", n_frames: int = 150, quiet: bool = False) -> dict:
     """Run the demo into ``outdir``; returns a summary dict (also written to
     ``OUTDIR/summary.json``)."""
-    from .model import TrainingConfig, describe, load_model, load_training_set, save_model, train
-    from .pipeline import Engine, run
+    from ..aam.model import TrainingConfig, describe, load_model, load_training_set, save_model, train
+    from ..engine import Engine
+    from ..video.pipeline import run
     from .sheet import make_sheet, write_sheet
     from .synth import SUBJECTS, write_demo_data
 

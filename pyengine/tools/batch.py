@@ -21,10 +21,10 @@ module only cuts the work into tasks and puts the results back together:
    own tracker; the ``K`` warm-up frames before its first frame are tracked
    and their output discarded, so the tracking state crosses the cut; its own
    frames go through the engine (track, transfer, composite) and are encoded
-   with the job's encoder settings by :class:`pyengine.io.Writer` (the same
+   with the job's encoder settings by :class:`pyengine.video.io.Writer` (the same
    code as ``pyengine transfer``) into an mp4, the first frame an IDR frame.
    The source and avatar models come from the object store: put there once
-   per batch, fetched once per node, the :class:`~pyengine.transfer.Avatar`
+   per batch, fetched once per node, the :class:`~pyengine.avatar.transfer.Avatar`
    built once per worker process.
 5. **join** (driver): the segments' packets are remuxed one after another
    (no re-encoding; their codec headers — SPS/PPS — must be identical, which
@@ -58,7 +58,7 @@ from dataclasses import asdict, dataclass, field
 from fractions import Fraction
 from pathlib import Path
 
-from .errors import BatchError, ManifestError, MissingExtraError, PyengineError
+from ..errors import BatchError, ManifestError, MissingExtraError, PyengineError
 
 #: Manifest keys: required ones, then the optional ones with their defaults.
 REQUIRED_KEYS = ("input", "output", "source", "avatar")
@@ -125,7 +125,7 @@ def parse_manifest(path, outdir) -> list[Job]:
     the line."""
     path = os.fspath(path)
     if not os.path.isfile(path):
-        from .errors import InputFileError
+        from ..errors import InputFileError
 
         raise InputFileError("no such manifest file", path)
     base = Path(path).resolve().parent
@@ -216,11 +216,11 @@ class VideoIndex:
 
 def scan(src, max_pixels: int | None = None) -> VideoIndex:
     """Index ``src``'s video packets (one demux pass, no decoding except the
-    first frame, for its rotation). User-facing errors as :class:`~pyengine.io.Reader`."""
+    first frame, for its rotation). User-facing errors as :class:`~pyengine.video.io.Reader`."""
     import av.error
 
-    from .errors import CorruptVideoError, EmptyVideoError
-    from .io import Reader
+    from ..errors import CorruptVideoError, EmptyVideoError
+    from ..video.io import Reader
 
     kw = {} if max_pixels is None else {"max_pixels": max_pixels}
     reader = Reader(src, **kw)
@@ -378,15 +378,15 @@ def process_segment(spec: dict, data: bytes, source_model, avatar, report=None) 
     ``spec``: the segment (``start``, ``end``, ``warm``, ``frames``), the
     input's time base (``tb``: ``[num, den]``), frame size and rate, the
     engine and encoder settings. ``data``: the segment's NUT bytes.
-    ``avatar``: a built :class:`~pyengine.transfer.Avatar`. ``report(n)`` is
+    ``avatar``: a built :class:`~pyengine.avatar.transfer.Avatar`. ``report(n)`` is
     called now and then with the frames done. Returns the encoded mp4 bytes
     and counts.
     """
     import av
 
-    from .errors import CorruptVideoError
-    from .io import Reader, VideoInfo, Writer, frame_to_rgb, rgb_to_frame
-    from .pipeline import Engine
+    from ..engine import Engine
+    from ..errors import CorruptVideoError
+    from ..video.io import Reader, VideoInfo, Writer, frame_to_rgb, rgb_to_frame
 
     t0 = time.perf_counter()
     tb = Fraction(*spec["tb"])
@@ -487,7 +487,7 @@ def _ray_segment_task(spec, data, model_refs, reference, board):
         board.start.remote(key)  # first, so that an attempt killed early still counts
     import ray
 
-    from .transfer import Avatar
+    from ..avatar.transfer import Avatar
 
     cache_key = (tuple(sorted((c, r.hex()) for c, r in model_refs.items())), spec["mode"], spec["color"],
                  spec.get("reference_id"))  # fmt: skip
@@ -542,7 +542,7 @@ def join_segments(src, seg_paths: list[str], dst, rotation: float = 0.0, expecte
     when complete). No re-encoding: the segments' codec headers must match."""
     import av
 
-    from .io import _EXT_FORMATS, _adts_config, _restream, _strip_adts
+    from ..video.io import _EXT_FORMATS, _adts_config, _restream, _strip_adts
 
     dst = os.fspath(dst)
     ext = Path(dst).suffix.lower()
@@ -841,9 +841,9 @@ def _drive(ray, todo, outdir, segment_seconds, warmup, retries, progress, max_pi
     finished jobs. Mutates the job states."""
     import shutil
 
-    from .colour import load_reference
-    from .model import load_model
-    from .transfer import SOURCE, parse_avatar_spec, resolve_subject, spec_label
+    from ..aam.model import load_model
+    from ..avatar.colour import load_reference
+    from ..avatar.spec import SOURCE, parse_avatar_spec, resolve_subject, spec_label
 
     cpus = int(ray.cluster_resources().get("CPU", 1)) or 1
     window = cpus + 1  # tasks in flight: every CPU busy, one queued, the object store not flooded

@@ -23,7 +23,7 @@ import av
 import av.error
 import numpy as np
 
-from .errors import (
+from ..errors import (
     CodecError,
     CorruptVideoError,
     EmptyVideoError,

@@ -19,10 +19,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from . import colour
-from .errors import InputFileError, PyengineError, SheetError
-from .model import Model, similarity_fit
-from .transfer import Avatar
+from ..aam.model import Model, similarity_fit
+from ..avatar import colour
+from ..avatar.transfer import Avatar
+from ..errors import InputFileError, PyengineError, SheetError
 
 # --------------------------------------------------------------------------
 # Inputs
@@ -87,10 +87,10 @@ def pick_frames(landmarks: dict[int, np.ndarray], n: int, reference: np.ndarray)
 
 
 def track_landmarks(source: Model, video) -> dict[int, np.ndarray]:
-    """Track the source's face through the video (:mod:`pyengine.track`):
+    """Track the source's face through the video (:mod:`pyengine.aam.track`):
     ``{frame: (68, 2)}`` for the frames where it was tracked."""
-    from .io import Reader, frame_to_rgb
-    from .track import Tracker
+    from ..aam.track import Tracker
+    from ..video.io import Reader, frame_to_rgb
 
     tracker = Tracker(source)
     out: dict[int, np.ndarray] = {}
@@ -109,7 +109,7 @@ def track_landmarks(source: Model, video) -> dict[int, np.ndarray]:
 
 def read_video_frames(video, indices: list[int]) -> dict[int, np.ndarray]:
     """Decode ``video`` and keep the RGB frames at ``indices`` (decode order)."""
-    from .io import Reader, frame_to_rgb
+    from ..video.io import Reader, frame_to_rgb
 
     want = set(indices)
     got: dict[int, np.ndarray] = {}
@@ -135,11 +135,11 @@ def read_video_frames(video, indices: list[int]) -> dict[int, np.ndarray]:
 
 def _composite(frame_rgba: np.ndarray, layers) -> None:
     try:
-        from .compose import composite
+        from ..avatar.compose import composite
 
         composite(frame_rgba, layers)
     except (ImportError, PyengineError):
-        from .render import composite_reference
+        from ..avatar.render import composite_reference
 
         composite_reference(frame_rgba, layers)
 

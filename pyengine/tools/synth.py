@@ -22,8 +22,8 @@ from functools import lru_cache
 import cv2
 import numpy as np
 
-from .landmarks import canonical_template, write_pts
-from .warp import bilinear, rasterize
+from ..aam.landmarks import canonical_template, write_pts
+from ..aam.warp import bilinear, rasterize
 
 
 @dataclass(frozen=True)

@@ -60,7 +60,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from .errors import InputFileError, ModelFileError, TrainingError
+from ..errors import InputFileError, ModelFileError, TrainingError
 from .landmarks import COMPONENT_NAMES, COMPONENTS, N_POINTS, canonical_template, read_landmarks, signed_areas
 from .warp import rasterize, sample
 
@@ -652,7 +652,7 @@ def train(
             texture_variance_kept=tkept,
         )
         prog.step(f"component {c}")
-    from . import __version__
+    from .. import __version__
 
     name = _subject_name(name_hint)
     settings = {

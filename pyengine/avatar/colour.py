@@ -35,9 +35,9 @@ from functools import lru_cache
 import cv2
 import numpy as np
 
-from .errors import ColourReferenceError, InputFileError
-from .landmarks import INNER_COMPONENTS, canonical_template
-from .warp import rasterize
+from ..aam.landmarks import INNER_COMPONENTS, canonical_template
+from ..aam.warp import rasterize
+from ..errors import ColourReferenceError, InputFileError
 
 METHODS = ("none", "pca", "mk")
 

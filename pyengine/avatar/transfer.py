@@ -3,7 +3,7 @@
 Per frame, from the source person's fitted landmarks and the frame itself,
 this module synthesises the avatar — possibly a *hybrid* whose components
 (``right_eye``, ``left_eye``, ``nose``, ``mouth``, ``face``) come from
-different subjects — and returns it as compositor :class:`~pyengine.render.Layer` s:
+different subjects — and returns it as compositor :class:`~pyengine.avatar.render.Layer` s:
 the bare face (alpha = feathered silhouette), the inner components (alpha =
 Eq. 17's ``W_c``, colour-corrected by Eq. 16 through the layer's colour
 matrix), and the missing textures (inner mouth and eye openings, copied from
@@ -23,132 +23,21 @@ subject directory, or are paths to model files.
 
 from __future__ import annotations
 
-import os
 from collections import OrderedDict
 from dataclasses import dataclass, field
 from functools import lru_cache
-from pathlib import Path
 
 import numpy as np
 
+from ..aam.landmarks import COMPONENT_NAMES, COMPONENTS, INNER_COMPONENTS, canonical_template, signed_areas
+from ..aam.model import ComponentModel, Model, component_triangles, similarity_fit
+from ..aam.warp import Raster, rasterize, sample
+from ..errors import AvatarSpecError
 from . import colour
-from .errors import AvatarSpecError, InputFileError
-from .landmarks import COMPONENT_NAMES, COMPONENTS, INNER_COMPONENTS, canonical_template, signed_areas
-from .model import ComponentModel, Model, component_triangles, load_model, similarity_fit
 from .render import Layer, composite_reference, premultiply
-from .warp import Raster, rasterize, sample
+from .spec import SOURCE, load_avatar_models, parse_avatar_spec, spec_label
 
-SPEC_KEYS: tuple[str, ...] = COMPONENT_NAMES + ("eyes",)
-SOURCE = "source"  # the avatar-spec name of the source person's own model
 MODES = ("clone", "reshape")
-
-
-# --------------------------------------------------------------------------
-# Avatar specs
-
-
-def parse_avatar_spec(text: str) -> dict[str, str]:
-    """Parse ``face=ogre,mouth=goblin,eyes=joker`` into ``{component: name}``
-    for all five components (see the module docstring for the defaults).
-
-    Raises :class:`AvatarSpecError` for an unknown component, an empty name
-    or contradicting assignments, listing what exists.
-    """
-    s = (text or "").strip()
-    if not s:
-        raise AvatarSpecError("empty avatar spec; write e.g. 'ogre' or 'face=ogre,mouth=goblin,eyes=joker'")
-    if "=" not in s and "," not in s:
-        return {c: s for c in COMPONENT_NAMES}
-    given: dict[str, str] = {}
-    for item in s.split(","):
-        item = item.strip()
-        if not item:
-            continue
-        if "=" not in item:
-            raise AvatarSpecError(
-                f"avatar spec {text!r}: {item!r} is not COMPONENT=NAME (components: {', '.join(SPEC_KEYS)})"
-            )
-        key, name = (v.strip() for v in item.split("=", 1))
-        if key not in SPEC_KEYS:
-            raise AvatarSpecError(
-                f"avatar spec {text!r}: unknown component {key!r}; components are {', '.join(SPEC_KEYS)}"
-            )
-        if not name:
-            raise AvatarSpecError(f"avatar spec {text!r}: component {key!r} names no subject")
-        for c in ("right_eye", "left_eye") if key == "eyes" else (key,):
-            if c in given and given[c] != name:
-                raise AvatarSpecError(f"avatar spec {text!r}: {c} is given twice ({given[c]!r} and {name!r})")
-            given[c] = name
-    if not given:
-        raise AvatarSpecError(f"avatar spec {text!r} names no component")
-    face = given.get("face", SOURCE)
-    return {c: given.get(c, face) for c in COMPONENT_NAMES}
-
-
-def available_subjects(subject_dir) -> list[str]:
-    """Names of the model files (``NAME.npz``) in ``subject_dir``."""
-    if subject_dir is None or not os.path.isdir(subject_dir):
-        return []
-    return sorted(p.stem for p in Path(subject_dir).glob("*.npz"))
-
-
-def resolve_subject(name: str, subject_dir) -> Path:
-    """The model file a spec name stands for: an existing path, or
-    ``subject_dir/NAME.npz``. Unknown names raise :class:`AvatarSpecError`
-    listing the subjects that exist."""
-    p = Path(name)
-    looks_like_path = p.suffix.lower() == ".npz" or os.sep in name or (os.altsep and os.altsep in name)
-    if p.is_file():
-        return p
-    if looks_like_path:
-        raise InputFileError("no such model file", p)
-    if subject_dir is not None:
-        cand = Path(subject_dir) / f"{name}.npz"
-        if cand.is_file():
-            return cand
-    have = available_subjects(subject_dir)
-    where = f" in {subject_dir}" if subject_dir is not None else " (no subject directory given)"
-    listing = ", ".join(have) if have else "none"
-    raise AvatarSpecError(f"unknown subject {name!r}{where}; subjects: {listing} (or '{SOURCE}', or a model path)")
-
-
-def load_avatar_models(spec, subject_dir, source: Model | None = None, cache: dict | None = None) -> dict[str, Model]:
-    """``{component: Model}`` for a spec (text or parsed dict). ``source``
-    stands for the name ``source``; ``cache`` (path → Model) avoids loading a
-    subject twice."""
-    parts = parse_avatar_spec(spec) if isinstance(spec, str) else dict(spec)
-    cache = {} if cache is None else cache
-    out: dict[str, Model] = {}
-    for c in COMPONENT_NAMES:
-        name = parts[c]
-        if name == SOURCE:
-            if source is None:
-                raise AvatarSpecError(f"{c}={SOURCE} needs a source model")
-            out[c] = source
-            continue
-        path = os.path.realpath(resolve_subject(name, subject_dir))
-        if path not in cache:
-            cache[path] = load_model(path)
-        out[c] = cache[path]
-    return out
-
-
-def spec_label(parts: dict[str, str]) -> str:
-    """A short human label: ``ogre`` or ``face=ogre,eyes=joker,nose=ogre,mouth=goblin``."""
-    names = {Path(v).stem if v.lower().endswith(".npz") else v for v in parts.values()}
-    if len(names) == 1:
-        return names.pop()
-
-    def short(v):
-        return Path(v).stem if v.lower().endswith(".npz") else v
-
-    bits = [f"face={short(parts['face'])}"]
-    if parts["right_eye"] == parts["left_eye"]:
-        bits.append(f"eyes={short(parts['right_eye'])}")
-    else:
-        bits += [f"right_eye={short(parts['right_eye'])}", f"left_eye={short(parts['left_eye'])}"]
-    bits += [f"nose={short(parts['nose'])}", f"mouth={short(parts['mouth'])}"]
-    return ",".join(bits)
 
 
 # --------------------------------------------------------------------------
@@ -285,7 +174,7 @@ _FOLD_REF: dict = {}
 
 
 def _folded(points: np.ndarray, tris: np.ndarray) -> np.ndarray:
-    """:func:`~pyengine.landmarks.folded_triangles` with the template's
+    """:func:`~pyengine.aam.landmarks.folded_triangles` with the template's
     orientations remembered per mesh."""
     key = (tris.shape, tris.dtype.str, tris.tobytes())
     ref = _FOLD_REF.get(key)
@@ -1148,81 +1037,3 @@ def _band_triangles(n: int) -> np.ndarray:
     for k in range(n - 1):
         tris += [(k, k + 1, n + k), (k + 1, n + k + 1, n + k)]
     return _readonly(np.array(tris, dtype=np.int32))
-
-
-# --------------------------------------------------------------------------
-# Benchmark
-
-
-def bench_transfer(
-    frames,
-    points,
-    source: Model,
-    avatar,
-    subject_dir=None,
-    modes=MODES,
-    colour_method: str = "pca",
-    reference_frames: int = 5,
-    warmup: int = 2,
-    cv_threads: int | None = 1,
-) -> dict:
-    """Milliseconds per frame of :meth:`Avatar.layers` (the streaming
-    engine's per-frame transfer) for each mode, median over ``frames``
-    (RGB uint8) driven by ``points`` ((68, 2) each), and of the float64
-    reference path (:meth:`Avatar.analyse_reference`) on the first
-    ``reference_frames`` of them, in the same run.
-
-    ``avatar``: a spec (``face=ogre,eyes=joker``, names resolved in
-    ``subject_dir``) or ``{component: Model}``. ``cv_threads``: OpenCV's
-    thread count while timing (1: one core; None: leave it). The fast path's
-    BLAS calls stay single-threaded by construction; for a one-core
-    reference figure run with ``OPENBLAS_NUM_THREADS=1``.
-    """
-    import time
-
-    import cv2
-
-    frames = list(frames)
-    points = [np.asarray(p, dtype=np.float64) for p in points]
-    if not frames or len(frames) != len(points):
-        raise ValueError(f"need as many landmark sets as frames, got {len(frames)} and {len(points)}")
-    if isinstance(avatar, str):
-        parts = parse_avatar_spec(avatar)
-        models = load_avatar_models(parts, subject_dir, source=source)
-        label = spec_label({c: (source.name if v == SOURCE else v) for c, v in parts.items()})
-    else:
-        models, label = dict(avatar), None
-    old_threads = cv2.getNumThreads()
-    if cv_threads is not None:
-        cv2.setNumThreads(int(cv_threads))
-    out = {
-        "avatar": label or spec_label({c: m.name for c, m in models.items()}),
-        "size": list(np.asarray(frames[0]).shape[:2]),
-        "colour": colour_method,
-        "cv_threads": cv2.getNumThreads(),
-        "modes": {},
-    }
-    try:
-        for mode in modes:
-            av = Avatar(source, models, mode=mode, colour_method=colour_method)
-            for k in range(min(warmup, len(frames))):  # builds the per-avatar tables
-                av.layers(frames[k], points[k])
-            fast = []
-            for rgb, pts in zip(frames, points):
-                t = time.perf_counter()
-                av.layers(rgb, pts)
-                fast.append(time.perf_counter() - t)
-            slow = []
-            for rgb, pts in list(zip(frames, points))[: max(0, int(reference_frames))]:
-                t = time.perf_counter()
-                av.analyse_reference(rgb, pts)
-                slow.append(time.perf_counter() - t)
-            ms = np.asarray(fast) * 1e3
-            r = {"frames": len(fast), "ms_median": float(np.median(ms)), "ms_p90": float(np.percentile(ms, 90))}
-            if slow:
-                r["reference_ms_median"] = float(np.median(slow) * 1e3)
-                r["speedup"] = r["reference_ms_median"] / r["ms_median"]
-            out["modes"][mode] = r
-    finally:
-        cv2.setNumThreads(old_threads)
-    return out

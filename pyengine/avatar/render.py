@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .warp import bilinear
+from ..aam.warp import bilinear
 
 
 @dataclass

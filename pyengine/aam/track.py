@@ -1,18 +1,18 @@
 """Face tracking with a person-specific AAM (paper §3.2, DESIGN §4).
 
 The first frame (and any frame after a lost one) starts from the Haar
-cascade's detection mapped to a starting shape (:mod:`pyengine.detect`);
+cascade's detection mapped to a starting shape (:mod:`pyengine.aam.detect`);
 every later frame starts from the previous frame's fit. A fit **fails** when
 
 * the parameters diverged, or the shape left the image,
-* its quality score (the normalised residual, :mod:`pyengine.fit`) is above
+* its quality score (the normalised residual, :mod:`pyengine.aam.fit`) is above
   ``max_quality``,
 * a similarity-free shape parameter lies beyond ``±max_sigma`` standard
   deviations of the training set (unless the refit from a new detection
   lands on the same shape: standard deviations from ~16 training images
   understate how far a performance goes, measured on the demo videos), or
 * a triangle of the mesh folded over (hole triangles and the template's
-  brow-top slivers excluded: :func:`~pyengine.landmarks.fold_test_triangles`).
+  brow-top slivers excluded: :func:`~pyengine.aam.landmarks.fold_test_triangles`).
 
 On a failure the tracker detects the face again and refits; if that fails
 too, the frame is skipped (``tracked: false``) and the next frame starts
@@ -32,9 +32,6 @@ where no face was tracked).
 
 from __future__ import annotations
 
-import json
-import os
-import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -179,59 +176,4 @@ def record(i: int, r: TrackResult) -> dict:
         "tracked": bool(r.tracked),
         "pts": None if r.shape is None else np.round(r.shape, 3).tolist(),
         "quality": None if r.quality is None else round(float(r.quality), 5),
-    }
-
-
-def track_video(
-    model,
-    video,
-    output,
-    backend: str = "auto",
-    device: str | None = None,
-    smoothing: float = 0.0,
-    max_quality: float = DEFAULT_MAX_QUALITY,
-    quiet: bool = False,
-    max_frames: int | None = None,
-) -> dict:
-    """Track every frame of ``video`` and write ``output`` as JSON lines (to a
-    temporary name renamed on success). Returns a summary dict."""
-    from .io import Reader, frame_to_rgb
-    from .pipeline import Progress
-
-    tracker = Tracker(model, backend=backend, device=device, smoothing=smoothing, max_quality=max_quality)
-    reader = Reader(video)
-    output = os.fspath(output)
-    tmp = os.path.join(os.path.dirname(output) or ".", f".{os.path.basename(output)}.partial")
-    total = reader.info.frames if max_frames is None else min(reader.info.frames or max_frames, max_frames)
-    prog = Progress(total, enabled=not quiet, label="track")
-    n = tracked = 0
-    t0 = time.perf_counter()
-    ok = False
-    try:
-        with open(tmp, "w", encoding="utf-8") as f:
-            for item in reader.frames():
-                if max_frames is not None and n >= max_frames:
-                    break
-                r = tracker.step(frame_to_rgb(item))
-                f.write(json.dumps(record(n, r)) + "\n")
-                n += 1
-                tracked += int(r.tracked)
-                prog.update(n, tracked)
-        ok = True
-    finally:
-        reader.close()
-        prog.update(n, tracked, force=True)
-        prog.close()
-        if ok:
-            os.replace(tmp, output)
-        elif os.path.exists(tmp):
-            os.remove(tmp)
-    el = time.perf_counter() - t0
-    return {
-        "frames": n,
-        "tracked": tracked,
-        "detections": tracker.detections,
-        "seconds": round(el, 3),
-        "fps": round(n / el, 2) if el > 0 else None,
-        "backend": tracker.backend,
     }
