@@ -10,14 +10,12 @@ from pyengine.aam.landmarks import COMPONENTS, INNER_COMPONENTS, canonical_templ
 from pyengine.aam.model import ComponentModel, TrainingConfig, pca, save_model, train
 from pyengine.aam.warp import rasterize
 from pyengine.avatar import colour
+from pyengine.avatar.spec import load_avatar_models, parse_avatar_spec, resolve_subject
 from pyengine.avatar.transfer import (
     Avatar,
     component_shape_params,
     component_transfer,
     grid_image,
-    load_avatar_models,
-    parse_avatar_spec,
-    resolve_subject,
     scaling_factor,
     unfold,
 )
