@@ -15,8 +15,8 @@ cargo clippy --workspace --all-targets -- -D warnings
 cargo clippy --workspace --all-targets --features engine_rs/python -- -D warnings
 echo "== cargo test"
 cargo test --workspace
-echo "== cargo test --features wgpu (GPU backend on Mesa lavapipe; skipped with the reason when no adapter)"
-cargo test --workspace --features engine_rs/wgpu --test compose wgpu -- --nocapture
+echo "== cargo test --features wgpu (GPU backend on Mesa lavapipe from ci/apt.sh; no adapter fails the step unless PYENGINE_REQUIRE_WGPU=0)"
+PYENGINE_REQUIRE_WGPU="${PYENGINE_REQUIRE_WGPU:-1}" cargo test --workspace --features engine_rs/wgpu --test compose wgpu -- --nocapture
 echo "== ruff"
 ruff check pyengine tests ci
 echo "== pytest"

@@ -13,7 +13,7 @@
 
 use std::sync::{Mutex, OnceLock};
 
-use crate::compose::{ComposeError, Frame, Layer};
+use crate::layer::{ComposeError, Frame, Layer};
 
 const SHADER: &str = r#"
 struct Params {

@@ -3,16 +3,30 @@
 //! Plain Rust lives in the modules below; `python` (behind the `python`
 //! feature, which maturin enables) is the thin pyo3 layer that exposes them
 //! as `pyengine._native`.
+//!
+//! Module graph (no cycles): [`layer`] is the contract every backend
+//! implements (layers, frame, validation, triangle set-up); the backends
+//! `raster` (fused, the default), `skia` (tiny-skia) and `gpu` (wgpu, cargo
+//! feature `wgpu`) are private and depend on [`layer`] only; [`compose`]
+//! dispatches to them ([`composite`], [`Backend`]).
 
 pub mod compose;
+pub mod layer;
 pub mod pixels;
-pub mod raster;
-pub mod skia;
+
+mod raster;
+mod skia;
 
 #[cfg(feature = "wgpu")]
-pub mod gpu;
+mod gpu;
 
-pub use compose::{composite, Backend, ComposeError, Frame, Layer};
+pub use compose::{composite, composite_fused, Backend};
+pub use layer::{ComposeError, Frame, Layer};
+
+/// A description of the GPU adapter the wgpu backend renders on, or why
+/// there is none (no Vulkan driver); the device is created on first use.
+#[cfg(feature = "wgpu")]
+pub use gpu::adapter_info as wgpu_adapter_info;
 
 #[cfg(feature = "python")]
 mod python;

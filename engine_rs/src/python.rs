@@ -8,7 +8,7 @@ use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 use pyo3::types::{PySequence, PyTuple};
 
-use crate::compose::{Backend, Frame, Layer};
+use crate::{Backend, Frame, Layer};
 
 /// Premultiply an `(H, W, 4) uint8` C-contiguous RGBA array in place.
 #[pyfunction]
@@ -231,7 +231,7 @@ fn composite(
         width: shape[1],
         height: shape[0],
     };
-    py.detach(|| crate::compose::composite(&mut fr, &views, backend, threads))
+    py.detach(|| crate::composite(&mut fr, &views, backend, threads))
         .map_err(|e| value_error(e.0))
 }
 
@@ -247,7 +247,7 @@ fn backends() -> Vec<&'static str> {
 fn wgpu_adapter(py: Python<'_>) -> PyResult<String> {
     #[cfg(feature = "wgpu")]
     {
-        py.detach(crate::gpu::adapter_info)
+        py.detach(crate::wgpu_adapter_info)
             .map_err(pyo3::exceptions::PyRuntimeError::new_err)
     }
     #[cfg(not(feature = "wgpu"))]

@@ -4,7 +4,7 @@
 //! split into bands, one thread each; every band draws all layers in order,
 //! so no pixel is touched by two threads.
 
-use crate::compose::{bands, covered_rows, setup_layers, Frame, Layer, Tri};
+use crate::layer::{apply_color, bands, covered_rows, setup_layers, Frame, Layer, Tri};
 
 /// Rows per band below which another thread is not worth starting.
 const MIN_BAND_ROWS: usize = 16;
@@ -79,18 +79,6 @@ impl<'a> Tex<'a> {
         }
         out
     }
-}
-
-/// `c' = M[:, :3]·c + M[:, 3]·a`, clamped to `[0, a]`; alpha unchanged.
-#[inline(always)]
-pub fn apply_color(m: &[f32; 12], s: [f32; 4]) -> [f32; 4] {
-    let a = s[3];
-    let mut out = [0.0, 0.0, 0.0, a];
-    for (i, o) in out.iter_mut().take(3).enumerate() {
-        let v = m[4 * i] * s[0] + m[4 * i + 1] * s[1] + m[4 * i + 2] * s[2] + m[4 * i + 3] * a;
-        *o = v.clamp(0.0, a);
-    }
-    out
 }
 
 /// Source-over of premultiplied `s` (0..255) onto `d`, rounded to nearest.

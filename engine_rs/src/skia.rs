@@ -17,8 +17,9 @@ use tiny_skia::{
     Transform,
 };
 
-use crate::compose::{bands, covered_rows, setup_layers, ComposeError, Frame, Layer, Tri};
-use crate::raster::apply_color;
+use crate::layer::{
+    apply_color, bands, covered_rows, setup_layers, ComposeError, Frame, Layer, Tri,
+};
 
 const MIN_BAND_ROWS: usize = 16;
 

@@ -1,8 +1,8 @@
 //! Core compositor tests (no Python): coverage, the top-left rule, bilinear
 //! values, the colour matrix, source-over, threading and argument checks.
 
-use engine_rs::compose::{setup_triangle, to_fixed, SUBPIXEL};
-use engine_rs::{composite, Backend, Frame, Layer};
+use engine_rs::layer::{setup_triangle, to_fixed, SUBPIXEL};
+use engine_rs::{composite, composite_fused, Backend, Frame, Layer};
 
 /// xorshift64*: deterministic test randomness without a crate.
 struct Rng(u64);
@@ -633,22 +633,42 @@ fn simd_kernel_matches_portable_bit_for_bit() {
                 width: 120,
                 height: 100,
             };
-            engine_rs::raster::composite_with(&mut f, &layers, 2, portable);
+            composite_fused(&mut f, &layers, 2, portable).unwrap();
         }
         assert!(a == b, "kernels differ (color {color:?})");
     }
 }
 
+/// Whether the environment says a wgpu adapter must exist
+/// (`PYENGINE_REQUIRE_WGPU` set to anything but empty or `0`; CI sets it
+/// where it installs Mesa lavapipe).
+#[cfg(feature = "wgpu")]
+fn wgpu_required() -> bool {
+    std::env::var("PYENGINE_REQUIRE_WGPU").is_ok_and(|v| !matches!(v.trim(), "" | "0"))
+}
+
 /// wgpu against the fused rasteriser, where a Vulkan driver (e.g. Mesa
-/// lavapipe) is present; otherwise says why and checks nothing else.
+/// lavapipe) is present. Without one, libtest has no runtime skip: the test
+/// prints a `SKIPPED: no wgpu adapter (...)` line (run with `--nocapture` to
+/// see it) and checks nothing, unless [`wgpu_required`], when it fails.
 #[cfg(feature = "wgpu")]
 #[test]
 fn wgpu_matches_fused_within_tolerance() {
-    if let Err(why) = engine_rs::gpu::adapter_info() {
-        eprintln!("SKIPPED wgpu_matches_fused_within_tolerance: {why}");
-        return;
-    }
-    eprintln!("wgpu adapter: {}", engine_rs::gpu::adapter_info().unwrap());
+    let adapter = match engine_rs::wgpu_adapter_info() {
+        Ok(info) => info,
+        Err(why) => {
+            assert!(
+                !wgpu_required(),
+                "no wgpu adapter ({why}), but PYENGINE_REQUIRE_WGPU says one must exist"
+            );
+            eprintln!(
+                "SKIPPED: no wgpu adapter ({why}); wgpu_matches_fused_within_tolerance \
+                 checked nothing (PYENGINE_REQUIRE_WGPU=1 makes this a failure)"
+            );
+            return;
+        }
+    };
+    eprintln!("wgpu adapter: {adapter}");
     let mut rng = Rng(33);
     let (tw, th) = (64, 48);
     let tex: Vec<u8> = (0..tw * th)
