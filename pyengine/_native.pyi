@@ -1,0 +1,60 @@
+"""Type stub for ``pyengine._native``, the Rust compositor (crate ``engine_rs``,
+pyo3 layer in ``engine_rs/src/python.rs``; keep the two in step).
+
+Conventions: images are C-contiguous ``(H, W, 4) uint8`` RGBA; pixel
+``(row r, col c)`` has its centre at ``(x, y) = (c, r)``. Bad arguments raise
+``ValueError`` with a message naming the argument.
+"""
+
+from collections.abc import Sequence
+from typing import TypeAlias
+
+import numpy as np
+from numpy.typing import NDArray
+
+__version__: str
+"""Version of the native core (the crate version)."""
+
+DEFAULT_BACKEND: str
+"""Backend ``composite`` uses when ``backend`` is None (``"fused"``)."""
+
+_Layer: TypeAlias = tuple[
+    NDArray[np.uint8],
+    NDArray[np.float32],
+    NDArray[np.float32],
+    NDArray[np.int32],
+    NDArray[np.float32] | None,
+]
+"""``(texture, src, dst, triangles, color)``: texture ``(h, w, 4) uint8``
+premultiplied RGBA; src and dst ``(n, 2) float32`` vertex positions (texture /
+frame pixels); triangles ``(T, 3) int32`` vertex indices; color ``(3, 4)
+float32`` colour matrix or None. A name of this stub only (the module has no
+``_Layer``)."""
+
+def premultiply(image: NDArray[np.uint8]) -> None:
+    """Premultiply an ``(H, W, 4) uint8`` C-contiguous RGBA array in place:
+    ``c' = round(c * a / 255)``."""
+
+def composite(
+    frame: NDArray[np.uint8],
+    layers: Sequence[_Layer],
+    backend: str | None = None,
+    threads: int = 0,
+) -> None:
+    """Composite ``layers`` onto ``frame`` in place.
+
+    ``frame``: C-contiguous, writeable ``(H, W, 4) uint8`` RGBA. ``layers``: a
+    sequence of ``(texture, src, dst, triangles, color)`` tuples (see
+    ``_Layer``), drawn in order with source-over. ``backend``: one of
+    ``backends()`` (None: ``DEFAULT_BACKEND``). ``threads``: 0 = one per core.
+    The GIL is released while drawing.
+    """
+
+def backends() -> list[str]:
+    """Names of the compositor backends compiled into this build
+    (``"fused"``, ``"tiny-skia"``, and ``"wgpu"`` with that cargo feature)."""
+
+def wgpu_adapter() -> str:
+    """The GPU adapter the ``wgpu`` backend renders on; raises
+    ``RuntimeError`` saying why when there is none (no Vulkan driver, or a
+    build without the ``wgpu`` feature)."""
