@@ -13,6 +13,7 @@ import json
 import os
 import re
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -22,6 +23,7 @@ from .aam.track import DEFAULT_MAX_QUALITY, Tracker, record
 from .avatar import compose
 from .avatar.colour import load_reference
 from .avatar.transfer import Avatar
+from .options import TransferOptions, option_names
 from .progress import Progress
 from .video.io import Reader, frame_to_rgb, frame_to_rgba, rgba_to_frame
 
@@ -38,6 +40,12 @@ class Engine:
     :class:`~pyengine.avatar.transfer.Avatar`; spec names resolve to ``NAME.npz`` in
     ``subject_dir`` (default: the source model's directory).
 
+    How the avatar is put on the person is a
+    :class:`~pyengine.options.TransferOptions` (``options=``), or its fields
+    as keywords (``mode="reshape", color="mk", smoothing=0.5,
+    scaling=False, ...``), which override ``options``'; the same options the
+    command line and the batch manifest take, checked in one place.
+
     Use :meth:`process` on single frames (RGB or RGBA arrays, returned in
     the same layout), :meth:`process_frames` on a stream of
     ``av.VideoFrame`` (timestamps kept), or pass the engine to :func:`run`.
@@ -51,15 +59,18 @@ class Engine:
         avatar,
         *,
         subject_dir=None,
-        mode: str = "clone",
-        color: str = "pca",
-        reference=None,
+        options: TransferOptions | None = None,
         compositor: str = "native",
         backend: str = "auto",
         device: str | None = None,
-        smoothing: float = 0.3,
         compositor_threads: int = 1,
+        **option_fields,
     ):
+        unknown = sorted(set(option_fields) - set(option_names()))
+        if unknown:
+            raise TypeError(f"Engine() got unknown option {unknown[0]!r} (options: {', '.join(option_names())})")
+        opts = options if options is not None else TransferOptions()
+        self.options = replace(opts, **option_fields) if option_fields else opts
         if not isinstance(source, Model):
             if subject_dir is None:
                 subject_dir = Path(source).resolve().parent
@@ -68,16 +79,17 @@ class Engine:
         if isinstance(avatar, Avatar):
             self.avatar = avatar
         else:
-            ref = load_reference(reference) if isinstance(reference, (str, os.PathLike)) else reference
+            ref = self.options.color_reference
             self.avatar = Avatar.from_spec(
-                avatar, source, subject_dir=subject_dir, mode=mode, colour_method=color, reference=ref
-            )
+                avatar, source, subject_dir=subject_dir, reference=None if ref is None else load_reference(ref),
+                **self.options.avatar_kwargs(),
+            )  # fmt: skip
         if compositor not in compose.backends():
             raise ValueError(f"unknown compositor {compositor!r} (choose from {', '.join(compose.backends())})")
         self.compositor = compositor
         self.compositor_threads = compositor_threads
         self._compose = compose.composite
-        self.tracker = Tracker(source, backend=backend, device=device, smoothing=smoothing)
+        self.tracker = Tracker(source, backend=backend, device=device, smoothing=self.options.smoothing)
         self.frames = 0
         self.tracked = 0
         self.redetected = 0
@@ -156,6 +168,7 @@ class Engine:
             "fit_backend": self.tracker.backend,
             "compositor": self.compositor,
             "avatar": self.avatar.label,
+            "options": self.options.as_dict(),
         }
 
 

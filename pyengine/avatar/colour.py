@@ -38,8 +38,9 @@ import numpy as np
 from ..aam.landmarks import INNER_COMPONENTS, canonical_template
 from ..aam.warp import rasterize
 from ..errors import ColourReferenceError, InputFileError
+from ..options import COLOR_METHODS
 
-METHODS = ("none", "pca", "mk")
+METHODS = COLOR_METHODS  # one list of the colour methods: pyengine.options
 
 
 # --------------------------------------------------------------------------

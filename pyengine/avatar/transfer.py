@@ -24,7 +24,7 @@ subject directory, or are paths to model files.
 from __future__ import annotations
 
 from collections import OrderedDict
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import lru_cache
 
 import numpy as np
@@ -33,12 +33,10 @@ from ..aam.landmarks import COMPONENT_NAMES, COMPONENTS, INNER_COMPONENTS, canon
 from ..aam.model import ComponentModel, Model, component_triangles, similarity_fit
 from ..aam.warp import Raster, rasterize, sample
 from ..errors import AvatarSpecError
+from ..options import MODES
 from . import colour
 from .render import Layer, composite_reference, premultiply
 from .spec import SOURCE, load_avatar_models, parse_avatar_spec, spec_label
-
-MODES = ("clone", "reshape")
-
 
 # --------------------------------------------------------------------------
 # Eq. 9, 12–15 for one component
@@ -585,6 +583,7 @@ class Avatar:
         blend: bool = True,
         forehead: bool = True,
         skin: str = "global",
+        scaling: bool = True,
     ):
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
@@ -606,7 +605,10 @@ class Avatar:
             raise ValueError(f"skin must be 'local' or 'global', got {skin!r}")
         self.skin = skin
         self.label = label or spec_label({c: m.name for c, m in models.items()})
+        self.scaling = bool(scaling)
         self.pairs = {c: component_transfer(source.components[c], models[c].components[c]) for c in COMPONENT_NAMES}
+        if not self.scaling:  # Eq. 9 off: alpha = 1 (Theobald et al.'s transfer, the paper's Fig. 10 comparison)
+            self.pairs = {c: replace(pair, alpha=1.0) for c, pair in self.pairs.items()}
         self.layout = hybrid_layout(self.models)
         self._triangles = mesh_triangles()
         self._indices = {c: np.asarray(COMPONENTS[c], dtype=np.intp) for c in COMPONENT_NAMES}

@@ -16,7 +16,7 @@ import sys
 # load (set before numpy is first imported; the user's own setting wins).
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-from .. import __version__
+from .. import __version__, options
 from ..errors import PyengineError
 
 COMMANDS: dict = {}
@@ -192,12 +192,7 @@ def _sheet_args(p):
         "(default: performance.jsonl beside the video, else track the video)",
     )
     p.add_argument("--frames", type=int, default=5, help="source frames (columns), picked for variety (default 5)")
-    p.add_argument("--color", choices=("none", "pca", "mk"), default="pca", help="colour correction (default pca)")
-    p.add_argument(
-        "--reference",
-        default="skin",
-        help="colour reference: skin (the bare face's, default), a mean+covariance .json, or a sample image",
-    )
+    options.add_arguments(p, only=("color", "color_reference"))
     p.add_argument("--cell-height", type=int, default=200, help="height of each cell in pixels (default 200)")
     p.add_argument("--quiet", action="store_true", help="no progress output")
 
@@ -213,7 +208,8 @@ def cmd_sheet(args):
 
     source = load_model(args.source)
     subjects = args.subjects if args.subjects is not None else os.path.dirname(os.path.abspath(args.source))
-    reference = None if args.reference == "skin" else load_reference(args.reference)
+    opts = options.TransferOptions.from_args(args)
+    reference = None if opts.color_reference is None else load_reference(opts.color_reference)
     marks = read_landmarks_jsonl(args.landmarks) if args.landmarks else None
     if not 16 <= args.cell_height <= 2000:
         raise UsageError(f"--cell-height must be 16..2000, got {args.cell_height}")
@@ -224,7 +220,7 @@ def cmd_sheet(args):
         subject_dir=subjects,
         landmarks=marks,
         n_frames=args.frames,
-        colour_method=args.color,
+        colour_method=opts.color,
         reference=reference,
         cell_height=args.cell_height,
     )
@@ -308,7 +304,8 @@ def _track_args(p):
     p.add_argument("model", help="model file")
     p.add_argument("video", help="video file (or - for stdin)")
     p.add_argument("-o", "--output", required=True, help="landmarks to write, one JSON line per frame (.jsonl)")
-    p.add_argument("--smooth", type=float, default=0.0, help="temporal smoothing of the shape, 0..0.95 (default 0)")
+    options.add_arguments(p, only=("smoothing",))
+    p.set_defaults(smoothing=0.0)  # tracking alone: raw fits unless asked
     p.add_argument("--max-quality", type=float, default=None, help="fits with a larger residual fail (default 0.6)")
     p.add_argument("--max-frames", type=int, default=None, help="stop after this many frames")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -320,14 +317,12 @@ def cmd_track(args):
     from ..aam.model import load_model
     from ..aam.track import DEFAULT_MAX_QUALITY
     from ..engine import track_video
-    from ..errors import UsageError
 
-    if not 0.0 <= args.smooth <= 0.95:
-        raise UsageError(f"--smooth must be in [0, 0.95], got {args.smooth}")
+    smoothing = options.TransferOptions.from_args(args).smoothing
     model = load_model(args.model)
     mq = DEFAULT_MAX_QUALITY if args.max_quality is None else args.max_quality
     summary = track_video(
-        model, args.video, args.output, backend=args.backend, device=args.device, smoothing=args.smooth,
+        model, args.video, args.output, backend=args.backend, device=args.device, smoothing=smoothing,
         max_quality=mq, quiet=args.quiet, max_frames=args.max_frames,
     )  # fmt: skip
     if not args.quiet:
@@ -345,17 +340,13 @@ def _transfer_args(p):
     p.add_argument("--source", required=True, help="the source person's model file")
     p.add_argument("--avatar", required=True, help="avatar spec: ogre, or face=ogre,mouth=goblin,nose=ogre,eyes=joker")
     p.add_argument("--subjects", default=None, help="directory of subject models NAME.npz (default: the source's)")
-    p.add_argument("--mode", choices=["clone", "reshape"], default="clone", help="clone (avatar textures, default) "
-                   "or reshape (the source's own texture on the avatar's shape)")  # fmt: skip
-    p.add_argument("--color", choices=["pca", "mk", "none"], default="pca", help="colour correction (default pca)")
-    p.add_argument("--color-reference", default=None, help="reference colour distribution: JSON mean+cov or an image")
+    options.add_arguments(p)
     p.add_argument("--codec", default="libx264", help="video encoder (default libx264)")
     p.add_argument("--crf", type=int, default=None, help="encoder quality (libx264: 0-51)")
     p.add_argument("--preset", default=None, help="encoder preset (libx264: ultrafast ... veryslow)")
     p.add_argument("--format", default=None, help="output container for -o -: mpegts (default), matroska or mp4")
     p.add_argument("--input-format", default=None, help="force the input container format (e.g. for a pipe)")
     p.add_argument("--compositor", default="native", help="native (default), a native backend name, or reference")
-    p.add_argument("--smooth", type=float, default=0.3, help="temporal smoothing of the tracked shape (default 0.3)")
     p.add_argument("--max-pixels", type=int, default=None, help="largest frame accepted, in pixels (default 1920*1080)")
     p.add_argument("--keep-partial", action="store_true", help="on error keep a valid file up to the last frame")
     p.add_argument("--stats", default=None, metavar="FILE.json", help="write per-stage timings and tracking counts")
@@ -372,14 +363,12 @@ def cmd_transfer(args):
 
     if args.compositor not in compose.backends():
         raise UsageError(f"unknown --compositor {args.compositor!r} (choose from {', '.join(compose.backends())})")
-    if not 0.0 <= args.smooth <= 0.95:
-        raise UsageError(f"--smooth must be in [0, 0.95], got {args.smooth}")
+    opts = options.TransferOptions.from_args(args)
     if args.output != "-" and args.input != "-" and os.path.abspath(args.output) == os.path.abspath(args.input):
         raise UsageError("the output would overwrite the input")
     engine = Engine(
-        args.source, args.avatar, subject_dir=args.subjects, mode=args.mode, color=args.color,
-        reference=args.color_reference, compositor=args.compositor, backend=args.backend, device=args.device,
-        smoothing=args.smooth,
+        args.source, args.avatar, subject_dir=args.subjects, options=opts, compositor=args.compositor,
+        backend=args.backend, device=args.device,
     )  # fmt: skip
     stats = run(
         args.input, args.output, engine, input_format=args.input_format, output_format=args.format,
