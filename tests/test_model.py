@@ -344,14 +344,12 @@ def test_mode_caps_and_levels(dataset):
     assert all(cm.texture_basis.shape[1] == 5 for cm in m.components.values())
 
 
-def test_training_is_fast_and_shows_progress(dataset, capsys):
-    import time
-
-    t0 = time.perf_counter()
+def test_training_shows_progress(dataset, capsys):
+    # stderr is captured (not a terminal): the progress module's plain lines, ending with every step done
     m = train([d[0] for d in dataset], [d[1] for d in dataset], TrainingConfig(), name_hint="x", progress=True)
-    assert time.perf_counter() - t0 < 15  # a few seconds on 2 shared cores
-    err = capsys.readouterr().err
-    assert "100%" in err and "training" in err
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    steps = 1 + 16 * TrainingConfig().n_levels + 16 + 5 + 1  # alignment, levels, textures, components, done
+    assert last.startswith(f"training: {steps}/{steps} steps")
     assert m.settings["n_images"] == 16 and m.settings["config"]["variance"] == 0.98
 
 

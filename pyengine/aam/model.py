@@ -53,7 +53,6 @@ import io
 import json
 import math
 import os
-import sys
 import time
 import zipfile
 from dataclasses import asdict, dataclass, field
@@ -61,6 +60,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from ..errors import InputFileError, ModelFileError, TrainingError
+from ..progress import Progress
 from .landmarks import COMPONENT_NAMES, COMPONENTS, N_POINTS, canonical_template, read_landmarks, signed_areas
 from .warp import rasterize, sample
 
@@ -425,40 +425,6 @@ def pca(
 # Training
 
 
-class _Progress:
-    """A small text progress bar on stderr."""
-
-    def __init__(self, total: int, enabled: bool, label: str = "training", width: int = 30):
-        self.total = max(int(total), 1)
-        self.done = 0
-        self.enabled = enabled
-        self.label = label
-        self.width = width
-        self.t0 = time.perf_counter()
-        self._draw("")
-
-    def _draw(self, what: str) -> None:
-        if not self.enabled:
-            return
-        frac = min(self.done / self.total, 1.0)
-        n = int(round(frac * self.width))
-        bar = "#" * n + "." * (self.width - n)
-        el = time.perf_counter() - self.t0
-        sys.stderr.write(f"\r{self.label} [{bar}] {100 * frac:3.0f}% {el:5.1f}s {what:<28.28}")
-        sys.stderr.flush()
-
-    def step(self, what: str = "", n: int = 1) -> None:
-        self.done += n
-        self._draw(what)
-
-    def close(self) -> None:
-        if self.enabled:
-            self.done = self.total
-            self._draw("done")
-            sys.stderr.write("\n")
-            sys.stderr.flush()
-
-
 def similarity_basis(s0: np.ndarray) -> np.ndarray:
     """The 4 orthonormalised similarity vectors of Matthews & Baker §4.2.2
     for the mean shape ``s0`` (68, 2): ``(136, 4)``, laid out ``[x0, y0, ...]``."""
@@ -521,7 +487,7 @@ def _train_level(
     fine_scale: float,
     cfg: TrainingConfig,
     template,
-    prog: _Progress,
+    prog: Progress,
 ) -> FitLevel:
     image_scale = 0.5**k
     blur = cfg.coarse_blur_sigma if k > 0 else 0.0
@@ -600,7 +566,7 @@ def train(
     shapes_arr = np.stack(shp)
     template = canonical_template()
     n = len(images)
-    prog = _Progress(1 + n * cfg.n_levels + n + len(COMPONENT_NAMES) + 1, progress)
+    prog = Progress(1 + n * cfg.n_levels + n + len(COMPONENT_NAMES) + 1, progress, label="training", unit="steps")
 
     aligned, mean_aligned = generalised_procrustes(shapes_arr, template.points)
     prog.step("Procrustes alignment")
@@ -663,6 +629,7 @@ def train(
         "pyengine_version": __version__,
         "train_seconds": round(time.perf_counter() - t_start, 3),
     }
+    prog.step("done")
     prog.close()
     from .detect import calibrate  # Haar box -> shape mapping (detect.py)
 

@@ -36,7 +36,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import sys
 import time
 from dataclasses import dataclass, field
 
@@ -51,6 +50,7 @@ from ..aam.landmarks import (
     normalised_error,
 )
 from ..errors import AnnotateError, InputFileError, MissingExtraError, TrainingError, UsageError
+from ..progress import Progress, say
 
 INSTALL_HINT = "pip install 'pyengine[annotate]'  (dlib-bin + face-recognition-models)"
 DEFAULT_FRAMES = 16
@@ -234,12 +234,6 @@ class Scan:
         return None if d is None else d.shape
 
 
-def _progress(enabled: bool, msg: str, end: str = "\n") -> None:
-    if enabled:
-        sys.stderr.write(msg + end)
-        sys.stderr.flush()
-
-
 def scan_video(video, detector, step: int | None = None, progress: bool = False, max_frames: int | None = None) -> Scan:
     """Run ``detector`` on every ``step``-th frame of ``video`` (default: every frame up to
     :data:`MAX_SCAN`, then the step that keeps the scan near that) and mark the candidates."""
@@ -258,8 +252,10 @@ def scan_video(video, detector, step: int | None = None, progress: bool = False,
     dets: list[Detection | None] = []
     turns = None
     size = (reader.info.height, reader.info.width)
-    n = 0
+    n = found = 0
     prev = None
+    bar = Progress(declared if max_frames is None else min(declared or max_frames, max_frames), progress,
+                   label="annotate: scan")  # fmt: skip
     try:
         for kind, item in reader.items():
             if kind != "video":
@@ -292,13 +288,11 @@ def scan_video(video, detector, step: int | None = None, progress: bool = False,
             indices.append(i)
             dets.append(d)
             prev = d.shape if d is not None else prev
-            if progress and len(indices) % 10 == 0:
-                found = sum(x is not None for x in dets)
-                _progress(True, f"\rannotate: scanned {len(indices)} frames, face in {found}".ljust(60), end="")
+            found += d is not None
+            bar.update(n, status=f"{len(indices)} scanned, face in {found}")
     finally:
         reader.close()
-    if progress:
-        _progress(True, "")
+        bar.close()
     scan = Scan(indices, dets, [], n if max_frames is None else min(n, max_frames), size, 90 * (turns or 0), step,
                 time.perf_counter() - t0)  # fmt: skip
     _mark_candidates(scan)
@@ -594,7 +588,7 @@ def annotate_video(
             f"a usable face in only {len(cand)} of {len(scan.indices)} scanned frames ({why}); "
             f"need at least {MIN_IMAGES}", label,
         )  # fmt: skip
-    _progress(progress, f"annotate: {len(cand)} of {len(scan.indices)} scanned frames usable "
+    say(progress, f"annotate: {len(cand)} of {len(scan.indices)} scanned frames usable "
                         f"({scan.seconds:.1f} s{', ' if scan.reasons else ''}"
                         f"{', '.join(f'{v} {k}' for k, v in scan.reasons.items())})")  # fmt: skip
     t = time.perf_counter()
@@ -618,7 +612,7 @@ def annotate_video(
         first = train(images, det_shapes, cfg, name_hint=name, progress=False)
         shapes, refinement = refine_shapes(first, images, det_shapes, backend=backend, device=device)
         times["refine"] = round(time.perf_counter() - t, 3)
-        _progress(progress, f"annotate: refined {sum(refinement.kept)} of {len(images)} frames with the AAM "
+        say(progress, f"annotate: refined {sum(refinement.kept)} of {len(images)} frames with the AAM "
                             f"(residual {np.mean(refinement.detector_quality):.3f} -> "
                             f"{np.mean([min(a, b) for a, b in zip(refinement.aam_quality, refinement.detector_quality)]):.3f})")  # noqa: E501 # fmt: skip
         t = time.perf_counter()
@@ -626,7 +620,7 @@ def annotate_video(
         times["train"] = round(time.perf_counter() - t, 3)
     names = [f"{k:03d}" for k in range(len(images))]
     write_annotations(outdir, video, images, shapes, det_shapes, names, chosen, scan, det, refinement, uncrossed)
-    _progress(progress, f"annotate: wrote {len(images)} frames + {PREVIEW_NAME} to {outdir}")
+    say(progress, f"annotate: wrote {len(images)} frames + {PREVIEW_NAME} to {outdir}")
     return Annotation(os.fspath(outdir), name, chosen, names, images, shapes, det_shapes, scan, refinement, model,
                       times)  # fmt: skip
 
@@ -745,6 +739,8 @@ def evaluate_tracking(model, video, scan: Scan, used_frames, backend: str = "aut
     errs = []
     reader = Reader(video)
     n = 0
+    total = reader.info.frames if max_frames is None else min(reader.info.frames or max_frames, max_frames)
+    bar = Progress(total, progress, label="annotate: track")
     try:
         for kind, item in reader.items():
             if kind != "video":
@@ -758,13 +754,10 @@ def evaluate_tracking(model, video, scan: Scan, used_frames, backend: str = "aut
                 if r.tracked and n in det_at:
                     errs.append(normalised_error(r.shape, det_at[n]))
             n += 1
-            if progress and n % 20 == 0:
-                _progress(True, f"\rtrack: {n} frames, tracked {tracked}/{rest} not used for training".ljust(60),
-                          end="")  # fmt: skip
+            bar.update(n, status=f"tracked {tracked}/{rest} not used for training")
     finally:
         reader.close()
-    if progress:
-        _progress(True, "")
+        bar.close()
     el = time.perf_counter() - t0
     return {
         "frames": n,

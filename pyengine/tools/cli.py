@@ -373,7 +373,7 @@ def cmd_transfer(args):
     stats = run(
         args.input, args.output, engine, input_format=args.input_format, output_format=args.format,
         codec=args.codec, crf=args.crf, preset=args.preset, keep_partial=args.keep_partial,
-        max_pixels=args.max_pixels, progress=(not args.quiet) and sys.stderr.isatty(), stats_path=args.stats,
+        max_pixels=args.max_pixels, progress=not args.quiet, stats_path=args.stats,
     )  # fmt: skip
     if not args.quiet:
         d = stats.as_dict()

@@ -57,7 +57,7 @@ def run_demo(outdir: str = "demo_out", n_frames: int = 150, quiet: bool = False)
     result = out / "demo.mp4"
     _say(quiet, f"demo: {DEMO_SOURCE}'s performance -> avatar {DEMO_AVATAR} -> {result}")
     engine = Engine(models_dir / f"{DEMO_SOURCE}.npz", DEMO_AVATAR, subject_dir=models_dir)
-    stats = run(video, result, engine, progress=not quiet and sys.stderr.isatty(), stats_path=str(out / "stats.json"))
+    stats = run(video, result, engine, progress=not quiet, stats_path=str(out / "stats.json"))
     st = stats.as_dict()
     summary["video"] = {
         "input": str(video),
