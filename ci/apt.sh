@@ -10,7 +10,7 @@ for p in "${PKGS[@]}"; do
 done
 [ ${#missing[@]} -eq 0 ] && exit 0
 if [ "$(id -u)" != 0 ] || ! command -v apt-get >/dev/null 2>&1; then
-    echo "apt: not root or no apt-get; missing ${missing[*]} (wgpu tests will be skipped)" >&2
+    echo "apt: not root or no apt-get; missing ${missing[*]} (the wgpu test then fails: run ci/test.sh with PYENGINE_REQUIRE_WGPU=0 to let it skip)" >&2
     exit 0
 fi
 export DEBIAN_FRONTEND=noninteractive
