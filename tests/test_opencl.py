@@ -1,5 +1,5 @@
 """OpenCL kernels against their numpy references, device selection, build errors,
-the numpy fallback without any platform."""
+no usable device: ``auto`` falls back to numpy (saying so once), ``opencl`` fails (exit 17)."""
 
 from __future__ import annotations
 
@@ -247,24 +247,139 @@ def test_build_errors_carry_the_compiler_log():
     assert opencl.build_program(ctx, fit.KERNEL_FILE) is opencl.build_program(ctx, fit.KERNEL_FILE)
 
 
-def test_no_platform_falls_back_to_numpy_and_says_so_once(monkeypatch, capsys):
-    class NoPlatforms:
-        class Error(Exception):
-            pass
+class _NoPlatforms:
+    """A pyopencl with no platform at all."""
+
+    class Error(Exception):
+        pass
+
+    @staticmethod
+    def get_platforms():
+        return []
+
+
+class _NoDevices(_NoPlatforms):
+    """A pyopencl whose one platform has no device."""
+
+    class _Platform:
+        name = "Empty Platform"
 
         @staticmethod
-        def get_platforms():
+        def get_devices():
             return []
 
-    monkeypatch.setattr(opencl, "_cl", lambda: NoPlatforms)
+    @staticmethod
+    def get_platforms():
+        return [_NoDevices._Platform()]
+
+
+@pytest.fixture
+def no_opencl(monkeypatch):
+    """No usable OpenCL device (no platform), and get_context's caches and warning reset."""
+    monkeypatch.setattr(opencl, "_cl", lambda: _NoPlatforms)
     monkeypatch.setattr(opencl, "_contexts", {})
+    monkeypatch.setattr(opencl, "_unusable", {})
     monkeypatch.setattr(opencl, "_warned", False)
+    return monkeypatch
+
+
+def test_no_platform_auto_falls_back_to_numpy_and_says_so_once(no_opencl, capsys):
     lv = trained().levels[1]
     assert fit.Fitter(lv, backend="auto").backend == "numpy"
-    assert fit.Fitter(lv, backend="opencl", device="whatever").backend == "numpy"
+    assert fit.Fitter(lv, backend="auto", device="whatever").backend == "numpy"
+    assert fit.Fitter(lv, backend="auto").backend == "numpy"
+    assert opencl.get_context() is None
     assert opencl.list_devices() == []
     err = capsys.readouterr().err
     assert err.count("no OpenCL platform found") == 1 and "numpy backend" in err
+
+
+@pytest.mark.parametrize("device", [None, "whatever"])
+def test_no_platform_opencl_raises_the_device_error_every_time(no_opencl, capsys, device):
+    lv = trained().levels[1]
+    for _ in range(2):  # also once get_context has cached that there is no device
+        with pytest.raises(OpenCLDeviceError, match="opencl backend needs an OpenCL device: no OpenCL platform found"):
+            fit.Fitter(lv, backend="opencl", device=device)
+    with pytest.raises(OpenCLDeviceError) as ei:
+        opencl.get_context(device, required=True)
+    assert ei.value.exit_code == 17 and "\n" not in str(ei.value)
+    assert "--backend auto or numpy" in str(ei.value)
+    assert (f"--device='{device}'" in str(ei.value)) == (device is not None)
+    assert "numpy backend" not in capsys.readouterr().err  # no fallback, so no fallback message
+    # auto after a refused opencl still falls back (and says so, once)
+    assert fit.Fitter(lv, backend="auto", device=device).backend == "numpy"
+    assert fit.Fitter(lv, backend="auto", device=device).backend == "numpy"
+    assert capsys.readouterr().err.count("using the numpy backend") == 1
+
+
+def test_without_pyopencl_or_devices_opencl_raises_and_auto_falls_back(no_opencl, capsys):
+    lv = trained().levels[1]
+    no_opencl.setattr(opencl, "_cl", lambda: None)
+    with pytest.raises(OpenCLDeviceError, match="pyopencl is not installed"):
+        fit.Fitter(lv, backend="opencl")
+    assert fit.Fitter(lv, backend="auto").backend == "numpy"
+    assert "pyopencl is not installed; using the numpy backend" in capsys.readouterr().err
+    no_opencl.setattr(opencl, "_cl", lambda: _NoDevices)
+    no_opencl.setattr(opencl, "_contexts", {})
+    with pytest.raises(OpenCLDeviceError, match="no device on any OpenCL platform"):
+        fit.Fitter(lv, backend="opencl")
+    assert fit.Fitter(lv, backend="auto").backend == "numpy"
+
+
+def _fit_files(tmp_path):
+    """A model file, one image and its starting shape, for ``pyengine fit``."""
+    import cv2
+
+    from pyengine.aam.landmarks import write_pts
+
+    M.save_model(trained(), tmp_path / "m.npz")
+    img, truth = held_out()[0][0], held_out()[1][0]
+    cv2.imwrite(str(tmp_path / "face.png"), np.ascontiguousarray(img[..., ::-1]))
+    write_pts(tmp_path / "face.pts", truth)
+    return [str(tmp_path / "m.npz"), str(tmp_path / "face.png"), "--init", str(tmp_path / "face.pts")]
+
+
+def test_cli_fit_backend_opencl_with_no_device_exits_17(tmp_path):
+    """End to end, in a fresh process: ``PYENGINE_OPENCL=nosuch pyengine fit ... --backend opencl``
+    exits 17 with one line (a device that matches nothing where PoCL is installed, no platform at
+    all where it is not); ``--backend numpy`` runs and says so."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    args = _fit_files(tmp_path) + ["-o", str(tmp_path / "out")]
+    env = {**os.environ, opencl.ENV_DEVICE: "nosuch"}
+    cmd = [sys.executable, "-m", "pyengine.tools.cli", "fit", *args]
+    r = subprocess.run(cmd + ["--backend", "opencl"], env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 17, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("pyengine fit: error: ") and "Traceback" not in r.stderr
+    assert "nosuch" in lines[0]
+    assert not (tmp_path / "out" / "face.pts").exists()
+    r = subprocess.run(cmd + ["--backend", "numpy", "--json"], env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout.splitlines()[-1])["backend"] == "numpy"
+
+
+def test_cli_fit_with_no_platform_opencl_exits_17_auto_runs_numpy(no_opencl, tmp_path, capsys):
+    import json
+
+    from pyengine.tools.cli import main
+
+    args = _fit_files(tmp_path) + ["-o", str(tmp_path / "out")]
+    assert main(["fit", *args, "--backend", "opencl"]) == 17
+    io = capsys.readouterr()
+    assert io.err.strip().splitlines() == [
+        "pyengine fit: error: the opencl backend needs an OpenCL device: no OpenCL platform found; install an "
+        "OpenCL driver (PoCL for CPUs: pip install 'pyopencl[pocl]') or use --backend auto or numpy"
+    ]
+    assert not (tmp_path / "out" / "face.pts").exists()
+    assert main(["fit", *args, "--backend", "auto", "--json"]) == 0
+    io = capsys.readouterr()
+    assert json.loads(io.out)["backend"] == "numpy"
+    assert io.err.strip().splitlines() == ["pyengine: no OpenCL platform found; using the numpy backend"]
+    assert (tmp_path / "out" / "face.pts").exists()
 
 
 def test_cache_dirs(monkeypatch, tmp_path):

@@ -830,8 +830,11 @@ class Fitter:
     """Coarse-to-fine project-out IC fitting of one model (or one level).
 
     ``backend``: ``"opencl"``, ``"numpy"`` or ``"auto"`` (OpenCL when a
-    platform exists, else numpy after saying so once). ``device`` names the
-    OpenCL device (see :func:`pyengine.aam.opencl.get_context`).
+    usable device exists, else numpy after saying so once). ``"opencl"``
+    never falls back: with no usable device it raises
+    :class:`~pyengine.errors.OpenCLDeviceError` (exit 17). ``device`` names
+    the OpenCL device (see :func:`pyengine.aam.opencl.get_context`).
+    :attr:`backend` is the backend that runs.
     """
 
     def __init__(
@@ -863,8 +866,8 @@ class Fitter:
         if backend in ("auto", "opencl"):
             from .opencl import get_context
 
-            cq = get_context(device)
-            if cq is not None:  # else get_context said once that numpy it is
+            cq = get_context(device, required=backend == "opencl")
+            if cq is not None:  # else (auto) get_context said once that numpy it is
                 self.kernels = _shared_kernels(*cq)
         self.backend = "opencl" if self.kernels is not None else "numpy"
         self.data = [precompute(lv, self.kernels) for lv in self.levels]

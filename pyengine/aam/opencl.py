@@ -3,10 +3,13 @@
 * :func:`get_context` picks a platform/device by name (``--device`` or the
   ``PYENGINE_OPENCL`` environment variable; case-insensitive substrings of the
   platform or device name, ``PLATFORM:DEVICE`` to name both, or indices such
-  as ``0:1``). With no OpenCL platform at all it says so once on stderr and
-  returns ``None``: callers then use their numpy backend. A name that matches
-  nothing raises :class:`~pyengine.errors.OpenCLDeviceError` listing what is
-  available.
+  as ``0:1``). With no usable OpenCL device at all (pyopencl missing, no
+  platform, platforms without devices, a context that cannot be created) it
+  says so once on stderr and returns ``None`` (``--backend auto``: callers
+  then use their numpy backend), or, with ``required=True`` (``--backend
+  opencl``), raises :class:`~pyengine.errors.OpenCLDeviceError` (exit 17). A
+  name that matches none of the devices that exist raises it either way,
+  listing what is available.
 * :func:`build_program` builds a kernel source (``kernels/*.cl`` shipped in
   the package) once per context and caches it; a build failure raises
   :class:`~pyengine.errors.KernelBuildError` carrying the compiler log.
@@ -49,6 +52,7 @@ def _set_pocl_cache() -> None:
 _lock = threading.RLock()
 _warned = False
 _contexts: dict[str, object] = {}  # spec -> (context, queue) or None
+_unusable: dict[str, str] = {}  # spec -> why there is no usable device
 _programs: dict[tuple, object] = {}
 
 
@@ -100,30 +104,32 @@ def _say_once(msg: str) -> None:
         print(f"pyengine: {msg}", file=sys.stderr)
 
 
-def get_context(device: str | None = None):
+def get_context(device: str | None = None, required: bool = False):
     """``(context, queue)`` for the device named by ``device`` / ``$PYENGINE_OPENCL``.
 
-    Returns ``None`` when no OpenCL platform exists (after saying so once on
-    stderr). Raises :class:`OpenCLDeviceError` when a name matches no device.
-    Contexts are created once per name and reused.
+    With no usable OpenCL device (pyopencl not installed, no platform, no
+    device on any platform, or the context cannot be created): returns
+    ``None`` after saying so once on stderr, or raises
+    :class:`OpenCLDeviceError` when ``required`` (an explicit ``opencl``
+    backend: no silent fallback). Raises :class:`OpenCLDeviceError` when a
+    name matches none of the devices that exist. Contexts are created once
+    per name and reused.
     """
     spec = device if device else os.environ.get(ENV_DEVICE, "")
     with _lock:
         if spec in _contexts:
-            return _contexts[spec]
+            cq = _contexts[spec]
+            if cq is None:
+                _no_device(_unusable.get(spec, "no usable OpenCL device"), spec, device, required)
+            return cq
         cl = _cl()
         plats = []
+        why = "pyopencl is not installed" if cl is None else "no OpenCL platform found"
         if cl is not None:
             try:
                 plats = cl.get_platforms()
             except cl.Error:
                 plats = []
-        if not plats:
-            why = "pyopencl is not installed" if cl is None else "no OpenCL platform found"
-            asked = f" (asked for {spec!r})" if spec else ""
-            _say_once(f"{why}{asked}; using the numpy backend")
-            _contexts[spec] = None
-            return None
         found = []
         for pi, p in enumerate(plats):
             try:
@@ -132,19 +138,46 @@ def get_context(device: str | None = None):
                 devs = []
             for di, d in enumerate(devs):
                 found.append((pi, di, p, d))
+        if plats and not found:
+            why = "no device on any OpenCL platform"
         chosen = None
-        for pi, di, p, d in found:
-            if not spec or _matches(spec, pi, di, p.name, d.name):
-                chosen = d
-                break
-        if chosen is None:
-            avail = "; ".join(f"{pi}:{di} {p.name.strip()} / {d.name.strip()}" for pi, di, p, d in found) or "none"
-            source = "--device" if device else ENV_DEVICE
-            raise OpenCLDeviceError(f"no OpenCL device matches {spec!r} ({source}); available: {avail}")
-        ctx = cl.Context([chosen])
-        queue = cl.CommandQueue(ctx)
-        _contexts[spec] = (ctx, queue)
-        return ctx, queue
+        if found:
+            for pi, di, p, d in found:
+                if not spec or _matches(spec, pi, di, p.name, d.name):
+                    chosen = d
+                    break
+            if chosen is None:
+                avail = "; ".join(f"{pi}:{di} {p.name.strip()} / {d.name.strip()}" for pi, di, p, d in found)
+                source = "--device" if device else ENV_DEVICE
+                raise OpenCLDeviceError(f"no OpenCL device matches {spec!r} ({source}); available: {avail}")
+            try:
+                ctx = cl.Context([chosen])
+                queue = cl.CommandQueue(ctx)
+            except cl.Error as e:
+                if spec:  # the device the user named exists but does not work
+                    raise OpenCLDeviceError(
+                        f"cannot open OpenCL device {chosen.name.strip()!r}: {' '.join(str(e).split())}"
+                    ) from None
+                why = f"cannot open OpenCL device {chosen.name.strip()!r} ({' '.join(str(e).split())})"
+            else:
+                _contexts[spec] = (ctx, queue)
+                return ctx, queue
+        _contexts[spec] = None
+        _unusable[spec] = why
+        _no_device(why, spec, device, required)
+        return None
+
+
+def _no_device(why: str, spec: str, device: str | None, required: bool) -> None:
+    """No usable device: raise (``required``) or say once that numpy it is."""
+    if required:
+        asked = f" ({'--device' if device else ENV_DEVICE}={spec!r})" if spec else ""
+        raise OpenCLDeviceError(
+            f"the opencl backend needs an OpenCL device: {why}{asked}; install an OpenCL driver "
+            "(PoCL for CPUs: pip install 'pyopencl[pocl]') or use --backend auto or numpy"
+        )
+    asked = f" (asked for {spec!r})" if spec else ""
+    _say_once(f"{why}{asked}; using the numpy backend")
 
 
 def kernel_source(name: str) -> str:
