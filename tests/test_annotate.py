@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from pyengine.aam.landmarks import canonical_template, folded_triangles, normalisation_distance, read_pts, write_pts
-from pyengine.aam.model import TrainingConfig, load_model, save_model, similarity_fit, train
+from pyengine.aam.model import load_model, save_model, similarity_fit
 from pyengine.errors import MissingExtraError, TrainingError
 from pyengine.tools import annotate as A
 from pyengine.tools import synth
@@ -291,7 +291,7 @@ def _sub_clip(path, first, n):
 
 
 @needs_detector
-def test_cli_annotate_train_and_transfer(tmp_path):
+def test_cli_annotate_train_and_transfer(tmp_path, subject_models):
     d = tmp_path / "frames"
     r = main(["annotate", str(CLIP), "-o", str(d), "--frames", "6", "--step", "12", "--no-refine", "--quiet"])
     assert r == 0
@@ -315,10 +315,7 @@ def test_cli_annotate_train_and_transfer(tmp_path):
     # pyengine transfer with it drives a (synthetic) demo avatar on a stretch of the clip
     subjects = tmp_path / "subjects"
     subjects.mkdir()
-    data = synth.training_set("ogre", n=8, seed=0)
-    ogre = train([x[0] for x in data], [x[1] for x in data], TrainingConfig(n_levels=1, target_pixels=2000),
-                 name_hint="ogre", progress=False)  # fmt: skip
-    save_model(ogre, subjects / "ogre.npz")
+    save_model(subject_models["ogre"], subjects / "ogre.npz")
     part = tmp_path / "part.mp4"
     _sub_clip(part, 380, 24)
     out = tmp_path / "out.mp4"

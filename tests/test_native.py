@@ -115,22 +115,16 @@ def test_parity_face_scene(backend):
 
 
 @pytest.fixture(scope="module")
-def demo_avatar_frames():
+def demo_avatar_frames(subject_models, alice_performance):
     """A hybrid avatar of two synthetic demo subjects and the layers
     (pyengine.avatar.transfer) of two frames of a performance."""
-    from pyengine.aam.model import TrainingConfig, train
     from pyengine.avatar.transfer import Avatar
-    from pyengine.tools import synth
 
-    cfg = TrainingConfig(n_levels=1, target_pixels=2000)
-    ms = {}
-    for name in ("alice", "ogre"):
-        data = synth.training_set(name, n=8, seed=0)
-        ms[name] = train([d[0] for d in data], [d[1] for d in data], cfg, name_hint=name, progress=False)
+    ms = subject_models
     av = Avatar(ms["alice"], {"face": ms["ogre"], "right_eye": ms["alice"], "left_eye": ms["ogre"],
                               "nose": ms["ogre"], "mouth": ms["alice"]})
     out = []
-    for rgb, pts in list(synth.performance("alice", n_frames=12, seed=1))[::6]:
+    for rgb, pts in alice_performance[0:12:6]:
         frame = np.empty(rgb.shape[:2] + (4,), np.uint8)
         frame[..., :3] = rgb
         frame[..., 3] = 255

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from pyengine.aam.landmarks import COMPONENTS, INNER_COMPONENTS, canonical_template, folded_triangles
-from pyengine.aam.model import ComponentModel, TrainingConfig, pca, save_model, train
+from pyengine.aam.model import ComponentModel, pca, save_model
 from pyengine.aam.warp import rasterize
 from pyengine.avatar import colour
 from pyengine.avatar.spec import load_avatar_models, parse_avatar_spec, resolve_subject
@@ -26,13 +26,8 @@ SUBJECTS = ("alice", "ogre", "joker")
 
 
 @pytest.fixture(scope="module")
-def models():
-    cfg = TrainingConfig(n_levels=1, target_pixels=2000)
-    out = {}
-    for name in SUBJECTS:
-        data = synth.training_set(name, n=8, seed=0)
-        out[name] = train([d[0] for d in data], [d[1] for d in data], cfg, name_hint=name, progress=False)
-    return out
+def models(subject_models):
+    return {name: subject_models[name] for name in SUBJECTS}  # (shared: read-only)
 
 
 @pytest.fixture(scope="module")
@@ -44,8 +39,8 @@ def subject_dir(models, tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def frames():
-    return list(synth.performance("alice", n_frames=24, seed=1))[::6]
+def frames(alice_performance):
+    return alice_performance[0:24:6]
 
 
 # ----------------------------------------------------------------- specs

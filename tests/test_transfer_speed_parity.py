@@ -5,29 +5,22 @@ import numpy as np
 import pytest
 
 from pyengine.aam.landmarks import COMPONENT_NAMES, INNER_COMPONENTS
-from pyengine.aam.model import TrainingConfig, train
 from pyengine.avatar import colour
 from pyengine.avatar.render import composite_reference
 from pyengine.avatar.transfer import Avatar, _grid, _part
-from pyengine.tools import synth
 from pyengine.tools.bench import transfer_timings
 
 SUBJECTS = ("alice", "ogre", "joker", "goblin")
 
 
 @pytest.fixture(scope="module")
-def models():
-    cfg = TrainingConfig(n_levels=1, target_pixels=2000)
-    out = {}
-    for name in SUBJECTS:
-        data = synth.training_set(name, n=8, seed=0)
-        out[name] = train([d[0] for d in data], [d[1] for d in data], cfg, name_hint=name, progress=False)
-    return out
+def models(subject_models):
+    return {name: subject_models[name] for name in SUBJECTS}  # (shared: read-only)
 
 
 @pytest.fixture(scope="module")
-def frames():
-    return list(synth.performance("alice", n_frames=30, seed=1))[::10]
+def frames(alice_performance):
+    return alice_performance[0:30:10]
 
 
 def _hybrid(models, **kw):
