@@ -1,10 +1,46 @@
 import json
+import os
+import subprocess
+import sys
 
+import pytest
+
+import pyengine
+from pyengine.aam import opencl
+from pyengine.tools import bench
 from pyengine.tools.cli import main
 
 
-def test_bench_stream_reports_its_figures(tmp_path, capsys):
-    rc = main(["bench", "stream", "--frames", "10", "--long-factor", "2", "--workdir", str(tmp_path), "--json",
+@pytest.fixture(scope="module")
+def work(tmp_path_factory):
+    """The bench's work directory (models and videos cached between the tests here)."""
+    return tmp_path_factory.mktemp("bench-stream")
+
+
+@pytest.fixture
+def checkout_cwd(tmp_path, monkeypatch):
+    """The current directory is like a checkout's root after a non-editable ``pip install .``: it holds
+    a ``pyengine/`` package that must not be imported (there, the unbuilt one without ``_native``)."""
+    fake = tmp_path / "checkout" / "pyengine"
+    fake.mkdir(parents=True)
+    (fake / "__init__.py").write_text("raise ImportError('imported the pyengine/ of the current directory')\n")
+    monkeypatch.chdir(fake.parent)
+    return fake.parent
+
+
+def test_bench_children_import_this_pyengine_not_the_current_directorys(checkout_cwd):
+    code = "import pyengine, pyengine.tools.bench; print(pyengine.__file__)"
+    r = bench._python_child(code)
+    assert r.returncode == 0, r.stderr
+    assert os.path.samefile(r.stdout.strip(), pyengine.__file__)
+    # what the child launch did before: python -c puts the current directory first on sys.path
+    bare = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert bare.returncode != 0 and "imported the pyengine/ of the current directory" in bare.stderr
+
+
+def test_bench_stream_reports_its_figures(work, checkout_cwd, capsys):
+    # run from a directory with a stray pyengine/ package: the measured children must not import it
+    rc = main(["bench", "stream", "--frames", "10", "--long-factor", "2", "--workdir", str(work), "--json",
                "--quiet"])  # fmt: skip
     assert rc == 0
     out = json.loads(capsys.readouterr().out)
@@ -14,6 +50,22 @@ def test_bench_stream_reports_its_figures(tmp_path, capsys):
     assert out["ratio_to_ceiling"] == round(out["fps_end_to_end"] / out["fps_codec_only"], 4)
     assert set(out["stages_ms"]) == {"decode", "track", "transfer", "composite", "encode"}
     assert out["long"]["frames"] == 20 and out["peak_rss_mb"] > 0
+    # the synthetic performance keeps the face in view: every frame is tracked, in both videos
+    assert out["frames_tracked"] == out["frames"] == 10
+    assert out["long"]["frames_tracked"] == 20
+    assert out["fit_backend"] in ("numpy", "opencl")
+    assert out["fit_backend"] == ("opencl" if opencl.list_devices() else "numpy")
+
+
+def test_bench_stream_child_errors_keep_their_exit_code(work, monkeypatch, capsys):
+    """``--backend opencl`` where no OpenCL device matches: the measured child's OpenCLDeviceError
+    reaches the command line as exit 17 with its message."""
+    monkeypatch.setenv(opencl.ENV_DEVICE, "nosuch")
+    rc = main(["bench", "stream", "--frames", "10", "--long-factor", "1", "--workdir", str(work), "--backend",
+               "opencl", "--json", "--quiet"])  # fmt: skip
+    err = capsys.readouterr().err
+    assert rc == 17, err
+    assert "bench stream: engine run: " in err and "nosuch" in err and "Traceback" not in err
 
 
 def test_bench_compose_json(capsys):

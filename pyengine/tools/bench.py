@@ -412,19 +412,52 @@ def _peak_rss_mb() -> float:
     return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1)
 
 
-def _run_child(spec: dict) -> dict:
+def _python_child(code: str, *argv: str, cwd: str | None = None):
+    """Run ``code`` in a fresh interpreter (``subprocess.CompletedProcess``, text output captured)
+    that imports the same ``pyengine`` as this process.
+
+    ``-P`` keeps the current directory off the child's ``sys.path``: run from the root of a
+    checkout after a non-editable ``pip install .``, ``python -c`` would otherwise import the
+    checkout's unbuilt ``pyengine/`` (no native module) instead of the installed one. The
+    directory this process's ``pyengine`` came from goes first instead."""
+    import os
     import subprocess
 
-    code = (
-        "import json, sys; from pyengine.tools.bench import _stream_child; "
-        "print(json.dumps(_stream_child(json.loads(sys.argv[1]))))"
-    )
-    r = subprocess.run([sys.executable, "-c", code, json.dumps(spec)], capture_output=True, text=True)
-    if r.returncode != 0:
-        from ..errors import PyengineError
+    import pyengine
 
-        raise PyengineError(f"bench stream: {spec['kind']} run failed: {r.stderr.strip().splitlines()[-1:]}")
-    return json.loads(r.stdout.strip().splitlines()[-1])
+    root = os.path.dirname(os.path.dirname(os.path.abspath(pyengine.__file__)))
+    boot = f"import sys; sys.path.insert(0, {root!r}); "
+    return subprocess.run([sys.executable, "-P", "-c", boot + code, *argv], capture_output=True, text=True, cwd=cwd)
+
+
+def _run_child(spec: dict) -> dict:
+    code = (
+        "import json, sys\n"
+        "from pyengine.errors import PyengineError\n"
+        "from pyengine.tools.bench import _stream_child\n"
+        "try:\n"
+        "    out = _stream_child(json.loads(sys.argv[1]))\n"
+        "except PyengineError as e:\n"
+        "    print(json.dumps({'error': str(e), 'exit_code': e.exit_code}))\n"
+        "    sys.exit(1)\n"
+        "print(json.dumps(out))\n"
+    )
+    r = _python_child(code, json.dumps(spec))
+    from ..errors import PyengineError
+
+    last = (r.stdout.strip().splitlines() or [""])[-1]
+    try:
+        res = json.loads(last)
+    except ValueError:
+        res = None
+    if r.returncode != 0 or not isinstance(res, dict):
+        if isinstance(res, dict) and "error" in res:  # a user error in the child keeps its message and exit code
+            err = PyengineError(f"bench stream: {spec['kind']} run: {res['error']}")
+            err.exit_code = int(res.get("exit_code", 1))
+            raise err
+        tail = r.stderr.strip().splitlines()[-1:] or ["(no output)"]
+        raise PyengineError(f"bench stream: {spec['kind']} run failed (exit {r.returncode}): {tail[0]}")
+    return res
 
 
 def _loop_video(src: str, dst: str, times: int) -> None:
@@ -513,7 +546,10 @@ def bench_stream(args) -> dict:
     if args.long_factor > 1:
         _log(args, f"end to end on the {args.long_factor}x longer video (peak RSS)")
         lg = _run_child({**base, "kind": "engine", "input": long, "output": os.path.join(work, "e2e_long.mp4")})
-        out["long"] = {"frames": lg["frames_out"], "fps_end_to_end": lg["fps"], "peak_rss_mb": lg["peak_rss_mb"]}
+        out["long"] = {
+            "frames": lg["frames_out"], "frames_tracked": lg.get("frames_tracked"), "fps_end_to_end": lg["fps"],
+            "peak_rss_mb": lg["peak_rss_mb"],
+        }  # fmt: skip
         out["peak_rss_ratio_long_to_short"] = round(lg["peak_rss_mb"] / e2e["peak_rss_mb"], 3)
     out["workdir"] = work
     if not args.json:
