@@ -15,13 +15,7 @@ from pyengine.aam import model as M
 from pyengine.tools import synth
 from pyengine.tools.cli import main
 
-SIZE = (240, 320)
-
-
-@lru_cache(maxsize=1)
-def subject_model() -> M.Model:
-    ts = synth.training_set("alice", 16, 0, size=SIZE)
-    return M.train([a for a, _ in ts], [b for _, b in ts], progress=False)
+SIZE = (240, 320)  # the tracking model's frame size (conftest.TRACK_SIZE)
 
 
 @lru_cache(maxsize=1)
@@ -30,14 +24,14 @@ def clip(n: int = 8):
 
 
 @pytest.fixture(scope="module")
-def model_file(tmp_path_factory):
+def model_file(tracking_model, tmp_path_factory):
     p = tmp_path_factory.mktemp("model") / "alice.npz"
-    M.save_model(subject_model(), p)
+    M.save_model(tracking_model, p)
     return p
 
 
-def test_training_calibrates_the_detector():
-    m = subject_model()
+def test_training_calibrates_the_detector(tracking_model):
+    m = tracking_model
     cal = m.detector
     assert cal is not None and cal["n_detected"] >= 12 and cal["n_images"] == 16
     assert 0.2 < cal["radius"] < 0.45 and abs(cal["dx"]) < 0.1
@@ -51,8 +45,8 @@ def test_training_calibrates_the_detector():
     assert len(detect.detect(np.full(SIZE + (3,), 128, np.uint8))) == 0
 
 
-def test_tracker_follows_a_performance():
-    tr = track.Tracker(subject_model(), backend="numpy")
+def test_tracker_follows_a_performance(tracking_model):
+    tr = track.Tracker(tracking_model, backend="numpy")
     frames = clip()
     out = [tr.step(img) for img, _ in frames]
     assert all(r.tracked for r in out)
@@ -63,8 +57,8 @@ def test_tracker_follows_a_performance():
     assert all(0 <= r.quality < track.DEFAULT_MAX_QUALITY for r in out)
 
 
-def test_lost_face_is_skipped_then_redetected():
-    tr = track.Tracker(subject_model(), backend="numpy")
+def test_lost_face_is_skipped_then_redetected(tracking_model):
+    tr = track.Tracker(tracking_model, backend="numpy")
     frames = clip()
     assert tr.step(frames[0][0]).tracked
     blank = np.full(SIZE + (3,), 90, np.uint8)
@@ -76,8 +70,8 @@ def test_lost_face_is_skipped_then_redetected():
     assert landmarks.normalised_error(r.shape, frames[1][1]) < 0.03
 
 
-def test_failure_tests():
-    m = subject_model()
+def test_failure_tests(tracking_model):
+    m = tracking_model
     img, gt = clip()[2]
     # a residual threshold nothing passes: every attempt fails, the frame is skipped
     r = track.Tracker(m, backend="numpy", max_quality=0.0).step(img)
@@ -98,8 +92,8 @@ def test_failure_tests():
     assert tr.failure(away, img.shape) == "left the image"
 
 
-def test_shape_sigma_failures_are_kept_only_when_the_refit_agrees():
-    m = subject_model()
+def test_shape_sigma_failures_are_kept_only_when_the_refit_agrees(tracking_model):
+    m = tracking_model
     frames = clip()
     for agree, kept in ((0.01, True), (0.0, False)):
         tr = track.Tracker(m, backend="numpy")
@@ -117,8 +111,8 @@ def test_shape_sigma_failures_are_kept_only_when_the_refit_agrees():
     assert not tr.step(frames[3][0]).tracked
 
 
-def test_smoothing_blends_parameters_without_drift():
-    m = subject_model()
+def test_smoothing_blends_parameters_without_drift(tracking_model):
+    m = tracking_model
     frames = clip()
     raw = track.Tracker(m, backend="numpy")
     smooth = track.Tracker(m, backend="numpy", smoothing=0.6)
@@ -232,6 +226,9 @@ def test_cli_bench_fit_json(capsys):
         assert r[s]["fits"] == 3
         assert {"median", "p90"} <= set(r[s]["ms"]) and r[s]["ms"]["median"] > 0
         assert set(r[s]["error"]) >= {"mean", "median", "below_0.05"}
-    assert r["tracking"]["frames"] == 3 and 0 <= r["tracking"]["tracked_fraction"] <= 1
+    # measured: every fit within 0.006 of the eye-corner distance, every frame tracked within 0.003
+    assert r["small"]["error"]["median"] < 0.02 and r["large"]["error"]["below_0.05"] >= 2 / 3
+    assert r["tracking"]["frames"] == 3 and r["tracking"]["tracked_fraction"] == 1.0
+    assert r["tracking"]["error_max"] < 0.03
     assert d["config"]["size"] == [240, 320]
     assert main(["bench"]) == 2 and "name a benchmark" in capsys.readouterr().err
