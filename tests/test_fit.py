@@ -163,15 +163,23 @@ def test_fit_converges_from_perturbed_starts(composition):
     inits = [perturb(model, s, rng) for s in truths]
     f = fit.Fitter(model, backend="numpy", composition=composition)
     res = f.fit_batch(imgs, inits)
-    for r, s, s_init in zip(res, truths, inits):
+    from_truth = f.fit_batch(imgs, truths)
+    caps = f.max_iters[::-1]  # level_iterations are coarse first, max_iters fine first
+    for r, t, s, s_init in zip(res, from_truth, truths, inits):
         e0 = landmarks.normalised_error(s_init, s)
         e1 = landmarks.normalised_error(r.shape, s)
         assert e1 < 0.5 * e0  # better than the start ...
         assert e1 < 0.02  # ... and at the subject's noise floor
-        assert r.converged and not r.diverged
+        assert r.converged and not r.diverged and r.stop == "tolerance"
         assert 0.0 <= r.quality < 0.5
         assert r.appearance.shape == (model.levels[0].A.shape[1],)
         assert len(r.level_iterations) == 2 and r.iterations == sum(r.level_iterations)
+        # off the optimum every level iterates, within its cap (measured: 6-11 fine, 2-6 coarse of 30)
+        assert all(0 < n <= cap for n, cap in zip(r.level_iterations, caps)), r.level_iterations
+        # started at the truth, each level converges in a few iterations (measured: 2-3), to the same optimum
+        assert t.converged and all(0 < n <= 4 for n in t.level_iterations), t.level_iterations
+        assert t.iterations < r.iterations
+        assert landmarks.normalised_error(r.shape, t.shape) < 0.005
 
 
 def test_fit_from_large_perturbations_with_a_three_level_pyramid():
@@ -230,7 +238,8 @@ def test_residual_safeguard_and_similarity_first_stage():
     f = fit.Fitter(model, backend="numpy", max_iters=60, tol=1e-9)
     for img, s in zip(imgs[:4], truths[:4]):
         r = f.fit(img, s)
-        assert r.stop in ("stalled", "tolerance") and r.converged and r.iterations < 40  # of up to 180
+        # measured 7-8 iterations (2 coarse, then the fine level stalls at its minimum) of up to 2 × 60
+        assert r.stop in ("stalled", "tolerance") and r.converged and r.iterations < 15
         assert landmarks.normalised_error(r.shape, s) < 0.02
     # the stage can be switched off; both converge from a small perturbation
     rng = np.random.default_rng(8)
@@ -278,8 +287,9 @@ def test_grey_input_and_degenerate_starts():
     assert nan.diverged and not nan.converged
     far = f.fit(imgs[2], truths[2] + 5000.0)  # entirely outside the image: no crash, a bad score
     assert far.quality > 0.5 or far.diverged
-    tiny = f.fit(imgs[2][:3, :5], truths[2])  # an image smaller than the pyramid's cells
-    assert tiny.iterations >= 0 and tiny.shape.shape == (68, 2)
+    tiny = f.fit(imgs[2][:3, :5], truths[2])  # an image smaller than the pyramid's cells: no crash, a bad score
+    assert tiny.quality > 0.5 or tiny.diverged
+    assert tiny.shape.shape == (68, 2) and tiny.iterations <= sum(f.max_iters)
 
 
 def test_fit_level_only_and_cached_fitters():
@@ -287,7 +297,8 @@ def test_fit_level_only_and_cached_fitters():
     imgs, truths = held_out()
     lv = model.levels[0]
     r = fit.fit(lv, imgs[3], perturb(model, truths[3], np.random.default_rng(6), 0.02, 2, 0.01), backend="numpy")
-    assert r.level_iterations and len(r.level_iterations) == 1
+    assert len(r.level_iterations) == 1 and 0 < r.iterations == r.level_iterations[0] <= 30
+    assert r.converged and r.stop == "tolerance"
     assert landmarks.normalised_error(r.shape, truths[3]) < 0.02
     assert fit.get_fitter(model, "numpy") is fit.get_fitter(model, "numpy")
     with pytest.raises(ValueError):
