@@ -5,7 +5,10 @@ import json
 import cv2
 import numpy as np
 import pytest
+from scipy import ndimage
 
+from pyengine.aam.landmarks import INNER_COMPONENTS, canonical_template
+from pyengine.aam.warp import rasterize
 from pyengine.avatar import colour
 from pyengine.avatar.colour import ColourDistribution
 from pyengine.errors import ColourReferenceError, InputFileError
@@ -27,9 +30,11 @@ def test_corrected_distribution_matches_reference(method):
     ref = ColourDistribution(mean=np.array([200.0, 160.0, 130.0]), cov=_random_cov(rng, [14, 6, 2.5]))
     m = colour.correction_matrix(colour.distribution(src_pixels), ref, method)
     assert m.shape == (3, 4) and m.dtype == np.float32
-    out = colour.distribution(colour.apply(m, src_pixels))
-    np.testing.assert_allclose(out.mean, ref.mean, atol=1e-3)
-    np.testing.assert_allclose(out.cov, ref.cov, atol=1e-3 * np.abs(ref.cov).max() + 2e-3)
+    # the definition of the transfer: the mapped pixels' sample mean and covariance are the reference's
+    out = src_pixels @ m[:, :3].T.astype(np.float64) + 255.0 * m[:, 3]  # x' = M x + 255 t on 0..255 colours
+    np.testing.assert_allclose(colour.apply(m, src_pixels), out, atol=1e-9)
+    np.testing.assert_allclose(out.mean(axis=0), ref.mean, atol=1e-3)
+    np.testing.assert_allclose(np.cov(out.T, bias=True), ref.cov, atol=1e-3 * np.abs(ref.cov).max() + 2e-3)
 
 
 def test_pca_matches_paper_composition():
@@ -37,8 +42,8 @@ def test_pca_matches_paper_composition():
     rng = np.random.default_rng(2)
     src = ColourDistribution(np.array([120.0, 80, 60]), _random_cov(rng, [20, 10, 3]))
     ref = ColourDistribution(np.array([190.0, 150, 120]), _random_cov(rng, [12, 7, 2]))
-    li, ei = colour.sorted_eig(src.cov)
-    lj, ej = colour.sorted_eig(ref.cov)
+    li, ei = np.linalg.eigh(src.cov)  # ascending, any signs: the same pairing in both, then e_k(j)·e_k(i) > 0
+    lj, ej = np.linalg.eigh(ref.cov)
     ej = ej * np.sign(np.sum(ej * ei, axis=0))
 
     def h(a=np.eye(3), t=np.zeros(3)):
@@ -158,28 +163,78 @@ def test_reference_errors(tmp_path):
         colour.load_reference(tmp_path / "missing.json")
 
 
-def test_masks_sum_to_one_and_follow_eq17():
+def _coverage(tris):
+    t = canonical_template()
+    return rasterize(t.points, tris, t.grid_shape).mask()
+
+
+def _gaussian7(img):
+    """The 7×7 Gaussian (OpenCV's 7-tap kernel, zero outside the image) by scipy's separable convolution."""
+    k = cv2.getGaussianKernel(7, 0).ravel()
+    g = ndimage.convolve1d(img.astype(np.float64), k, axis=0, mode="constant", cval=0.0)
+    return ndimage.convolve1d(g, k, axis=1, mode="constant", cval=0.0)
+
+
+def test_component_weight_is_the_gaussian_of_the_component_mask():
+    """Eq. 17's W_c recomputed with scipy from the template mesh: the binary
+    mask of the components (the openings and the outside of the face count
+    as component: the ramp is only where a component meets bare face), inset
+    by the kernel's radius, 7×7 Gaussian, normalised to [0, 1], faded with
+    the silhouette, kept inside the components' own coverage."""
+    t = canonical_template()
     m = colour.template_masks()
-    np.testing.assert_array_equal(m.w_b + m.w_c, np.ones_like(m.w_c))
-    assert m.w_c.min() >= 0.0 and m.w_c.max() == pytest.approx(1.0)
-    inner = np.zeros_like(m.holes)
-    for c in m.components.values():
-        inner |= c
-    assert np.all(m.w_c[~inner] == 0.0)  # kept inside the components' own coverage
-    # deep inside a component the component wins; at its boundary the weight has ramped down
-    dist = cv2.distanceTransform(np.pad((inner | m.holes).astype(np.uint8), 1), cv2.DIST_L2, 5)[1:-1, 1:-1]
-    assert np.all(m.w_c[inner & (dist > 8)] > 0.99)
-    assert m.w_c[inner & (dist <= 1.5)].max() < 0.15
+    inner = np.any([_coverage(t.component_triangles[c]) for c in INNER_COMPONENTS], axis=0)
+    holes = np.any([_coverage(tris) for tris in t.hole_triangles.values()], axis=0)
+    face = _coverage(t.triangles)
+    region = inner | holes | ~face
+    ellipse = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (7, 7)).astype(bool)
+    g = _gaussian7(ndimage.binary_erosion(region, structure=ellipse, border_value=1))
+    assert g.min() == 0.0 and g.max() == pytest.approx(1.0)  # bare-face pixels far from any component, and deep inside
+    g = (g - g.min()) / (g.max() - g.min())
+    d = ndimage.distance_transform_edt(np.pad(face, 1))[1:-1, 1:-1]  # to the nearest pixel outside the face
+    u = np.clip((d - 0.5) / 6.0, 0.0, 1.0)
+    fade = u * u * (3 - 2 * u)  # the silhouette: smoothstep over 6 px
+    want = np.where(inner & ~holes, g * fade, 0.0)
+    # exact away from the silhouette; along it, OpenCV's 5×5-mask distance differs a little from the exact one
+    off = fade == 1.0
+    assert off[inner].mean() > 0.8
+    np.testing.assert_allclose(m.w_c[off], want[off], atol=1e-5)
+    np.testing.assert_allclose(m.w_c, want, atol=0.05)
+    assert np.all(m.w_c <= m.silhouette + 1e-6)  # a component fades out with the face at the silhouette
+    # the properties that make it Eq. 17: in [0, 1], zero off the components and in the openings, one deep inside
+    assert m.w_c.dtype == np.float32 and m.w_c.min() == 0.0 and m.w_c.max() == pytest.approx(1.0)
+    assert np.all(m.w_c[~inner | holes] == 0.0)
+    inside = ndimage.distance_transform_edt(inner | holes)  # to the nearest pixel of neither
+    assert np.all(m.w_c[inner & (inside > 8)] > 0.99)
+    assert m.w_c[inner & ~holes & (inside <= 1.5) & off].max() < 0.15  # ramped down where the bare face begins
+    # the bare face's weight W_b is the rest: all of it on the skin, none deep inside a component
+    np.testing.assert_allclose(m.w_b[m.skin], 1.0)
+    assert np.all(m.w_b[inner & (inside > 8)] < 0.01)
     # skin reference excludes the components and is well inside the silhouette
     assert not np.any(m.skin & inner) and np.all(m.silhouette[m.skin] == 1.0)
 
 
 def test_blend_weights_literal_recipe():
+    """inset=0: the Gaussian of the mask itself, normalised, kept inside the
+    mask. On a square the 2-D Gaussian is the product of two 1-D profiles:
+    41/64 at an edge (the centre tap and one side, 9 + 7 + 3.5 + 1 of 32),
+    (41/64)² at a corner, 1 from 3 pixels in."""
     mask = np.zeros((40, 40), bool)
     mask[10:30, 10:30] = True
     w = colour.blend_weights(mask, inset=0)
-    g = cv2.GaussianBlur(mask.astype(np.float32), (7, 7), 0, borderType=cv2.BORDER_CONSTANT)
-    np.testing.assert_allclose(w, np.where(mask, g / g.max(), 0), atol=1e-6)
+    k = np.array([1, 3.5, 7, 9, 7, 3.5, 1]) / 32  # OpenCV's 7-tap Gaussian
+    side = np.convolve(np.r_[np.zeros(10), np.ones(20), np.zeros(10)], k, mode="same")
+    np.testing.assert_allclose(w, np.where(mask, np.outer(side, side), 0.0), atol=1e-6)
+    assert w[20, 10] == pytest.approx(41 / 64, abs=1e-6) and w[10, 10] == pytest.approx((41 / 64) ** 2, abs=1e-6)
+    assert np.all(w[13:27, 13:27] == pytest.approx(1.0, abs=1e-6)) and np.all(w[~mask] == 0)
+    assert w[20, 11] == pytest.approx(1 - 4.5 / 32, abs=1e-6) and w[20, 12] == pytest.approx(1 - 1 / 32, abs=1e-6)
+    # the default inset ends the ramp at the mask's edge: the erosion by the 7×7 ellipse, then the same blur
+    w3 = colour.blend_weights(mask)
+    core = np.zeros_like(mask)
+    core[13:27, 13:27] = True  # a square eroded by the ellipse (its rows and columns reach 3 px) is 3 px smaller
+    g = _gaussian7(core)
+    np.testing.assert_allclose(w3, np.where(mask, g / g.max(), 0.0), atol=1e-6)
+    assert w3[20, 10] == pytest.approx(1 / 32, abs=1e-6) and w3[20, 16] == pytest.approx(1.0, abs=1e-6)
 
 
 def test_silhouette_is_feathered():
