@@ -399,3 +399,44 @@ def test_cli_demo_data_writes_every_subject(tmp_path, capsys):
         assert name in err
     assert main(["demo-data", str(tmp_path / "q"), "--images", "1", "--frames", "0", "--quiet"]) == 0
     assert capsys.readouterr().err == ""
+
+
+# ------------------------------------------------------------ held-out sets
+
+
+@pytest.mark.parametrize("name,seed", [("alice", 0), ("goblin", 3)])
+def test_held_out_set_is_disjoint_from_the_training_set(name, seed):
+    """``bench fit``'s held-out faces: no expression of the training set comes back (the old
+    held-out set, ``training_set(name, 40, seed + 1000)``, repeated its 16 fixed expressions)."""
+    train = synth.training_params(name, 16, seed)
+    held = synth.held_out_params(name, 40, seed)
+    assert len(held) == 40
+    t_exprs = [t.expression for t in train]
+    assert {t.expression for t in train} == set(synth.TRAINING_EXPRESSIONS[:16])
+    dist = np.array([[synth.expression_distance(h.expression, t) for t in t_exprs] for h in held])
+    assert dist.min() >= synth.HELD_OUT_MIN_DISTANCE
+    assert not set(t_exprs) & {h.expression for h in held}
+    assert not {t.seed for t in train} & {h.seed for h in held}  # other backgrounds and noise too
+    # the landmarks differ, not only the parameters: pose-free shapes more than 0.01 face units
+    # (1.1 px at the default face size) apart somewhere
+    g = synth.get_subject(name).geometry
+    t_shapes = np.stack([face_shape(g, e) for e in t_exprs])
+    for h in held:
+        gap = np.abs(t_shapes - face_shape(g, h.expression)).max(axis=(1, 2))
+        assert gap.min() > 0.01
+    # still a spread of expressions and poses, and deterministic
+    assert np.ptp([h.expression.mouth_open for h in held]) > 0.5 and np.ptp([h.pose.angle for h in held]) > 10
+    assert synth.held_out_params(name, 40, seed) == held
+    # the images are those of the samples
+    rgb, pts = synth.held_out_set(name, 2, seed, size=(240, 320))[1]
+    want = synth.render(name, held[1].expression, held[1].pose, size=(240, 320), seed=held[1].seed, light=held[1].light)
+    np.testing.assert_array_equal(rgb, want[0])
+    np.testing.assert_array_equal(pts, want[1])
+
+
+def test_held_out_set_also_avoids_a_larger_training_sets_random_mixes():
+    train = synth.training_params("bob", 24, 1)  # 16 fixed expressions + 8 random mixes
+    held = synth.held_out_params("bob", 30, 1, train_n=24)
+    assert min(synth.expression_distance(h.expression, t.expression) for h in held for t in train) >= 0.1
+    with pytest.raises(ValueError, match="min_distance"):
+        synth.held_out_params("bob", 5, 1, min_distance=5.0)  # nothing is that far: says so, does not hang

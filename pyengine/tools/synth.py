@@ -1309,34 +1309,119 @@ TRAINING_EXPRESSIONS: tuple[Expression, ...] = (
 )
 
 
-def training_set(subject: Subject | str, n: int = 16, seed: int = 0, size=(480, 640)) -> list:
-    """``n`` annotated images ``[(rgb, pts), ...]`` of ``subject``: a spread of
-    expressions, poses (rotation within ±10°, scale ±10 %, shifts, slight yaw)
-    and lights. Deterministic for a seed."""
+@dataclass(frozen=True)
+class Sample:
+    """What one annotated render of a set is made of: :func:`render`'s arguments."""
+
+    expression: Expression
+    pose: Pose
+    light: Light
+    seed: int  # render seed: background and sensor noise
+
+
+def _random_expression(rng: np.random.Generator) -> Expression:
+    """A random mix of the expression controls (training sets beyond the fixed list, held-out sets)."""
+    return Expression(
+        mouth_open=float(rng.uniform(0, 0.8)), smile=float(rng.uniform(0, 1)),
+        brows=float(rng.uniform(-0.7, 1)),
+        eyes_closed=float(rng.choice([0.0, 0.0, 0.5, 1.0])), pucker=float(rng.uniform(0, 0.5)),
+        gaze_x=float(rng.uniform(-0.6, 0.6)),
+    )  # fmt: skip
+
+
+def _random_pose(rng: np.random.Generator) -> Pose:
+    return Pose(
+        angle=float(rng.uniform(-10, 10)),
+        scale=float(rng.uniform(0.9, 1.1)),
+        tx=float(rng.uniform(-40, 40)),
+        ty=float(rng.uniform(-20, 20)),
+        yaw=float(rng.uniform(-0.07, 0.07)),
+    )
+
+
+def training_params(subject: Subject | str, n: int = 16, seed: int = 0) -> list[Sample]:
+    """The expressions, poses, lights and render seeds of :func:`training_set`: the first
+    ``len(TRAINING_EXPRESSIONS)`` expressions from that list, random mixes beyond it."""
     subject = get_subject(subject)
     rng = np.random.default_rng([seed, zlib.crc32(subject.name.encode())])
     out = []
     for i in range(n):
         e = TRAINING_EXPRESSIONS[i % len(TRAINING_EXPRESSIONS)]
         if i >= len(TRAINING_EXPRESSIONS):  # beyond the list: random mixes
-            e = Expression(
-                mouth_open=float(rng.uniform(0, 0.8)), smile=float(rng.uniform(0, 1)),
-                brows=float(rng.uniform(-0.7, 1)),
-                eyes_closed=float(rng.choice([0.0, 0.0, 0.5, 1.0])), pucker=float(rng.uniform(0, 0.5)),
-                gaze_x=float(rng.uniform(-0.6, 0.6)),
-            )
-        pose = Pose(
-            angle=float(rng.uniform(-10, 10)),
-            scale=float(rng.uniform(0.9, 1.1)),
-            tx=float(rng.uniform(-40, 40)),
-            ty=float(rng.uniform(-20, 20)),
-            yaw=float(rng.uniform(-0.07, 0.07)),
-        )
+            e = _random_expression(rng)
+        pose = _random_pose(rng)
         if i == 0:
             pose = Pose(angle=float(rng.uniform(-3, 3)))
         light = random_light(rng)
-        out.append(render(subject, e, pose, size=size, seed=int(rng.integers(1 << 30)), light=light))
+        out.append(Sample(e, pose, light, int(rng.integers(1 << 30))))
     return out
+
+
+def training_set(subject: Subject | str, n: int = 16, seed: int = 0, size=(480, 640)) -> list:
+    """``n`` annotated images ``[(rgb, pts), ...]`` of ``subject``: a spread of
+    expressions, poses (rotation within ±10°, scale ±10 %, shifts, slight yaw)
+    and lights. Deterministic for a seed."""
+    return [
+        render(subject, p.expression, p.pose, size=size, seed=p.seed, light=p.light)
+        for p in training_params(subject, n, seed)
+    ]
+
+
+#: The expression controls that move landmarks (the gaze moves only the irises).
+SHAPE_CONTROLS = ("mouth_open", "smile", "brows", "eyes_closed", "pucker")
+#: Every held-out expression differs from every training expression by at least this much in
+#: one of :data:`SHAPE_CONTROLS` (the controls run over about [0, 1]).
+HELD_OUT_MIN_DISTANCE = 0.1
+
+
+def expression_distance(a: Expression, b: Expression) -> float:
+    """The largest difference between ``a`` and ``b`` over :data:`SHAPE_CONTROLS`."""
+    return max(abs(getattr(a, k) - getattr(b, k)) for k in SHAPE_CONTROLS)
+
+
+def held_out_params(
+    subject: Subject | str,
+    n: int = 40,
+    seed: int = 0,
+    train_n: int = 16,
+    train_seed: int | None = None,
+    min_distance: float = HELD_OUT_MIN_DISTANCE,
+) -> list[Sample]:
+    """``n`` samples for testing a model trained on ``training_set(subject, train_n, train_seed)``
+    (``train_seed`` defaults to ``seed``): random expression mixes, poses and lights from a random
+    stream of their own (not the training set's), and every expression at least ``min_distance``
+    (:func:`expression_distance`) from every training expression; a draw closer than that is
+    thrown away. So no held-out face repeats a training face's expression, whatever the pose."""
+    subject = get_subject(subject)
+    train = training_params(subject, train_n, seed if train_seed is None else train_seed)
+    taken = [t.expression for t in train]
+    rng = np.random.default_rng([seed, zlib.crc32(subject.name.encode()), zlib.crc32(b"held out")])
+    out: list[Sample] = []
+    tries = 0
+    while len(out) < n:
+        tries += 1
+        if tries > 1000 * (n + 1):
+            raise ValueError(f"no expressions {min_distance} away from the training set's: lower min_distance")
+        e = _random_expression(rng)
+        pose = _random_pose(rng)
+        light = random_light(rng)
+        render_seed = int(rng.integers(1 << 30))
+        if min(expression_distance(e, t) for t in taken) < min_distance:
+            continue
+        out.append(Sample(e, pose, light, render_seed))
+    return out
+
+
+def held_out_set(
+    subject: Subject | str, n: int = 40, seed: int = 0, size=(480, 640), train_n: int = 16,
+    train_seed: int | None = None,
+) -> list:  # fmt: skip
+    """``n`` annotated images ``[(rgb, pts), ...]`` of :func:`held_out_params`: faces none of which
+    repeats an expression of ``training_set(subject, train_n, train_seed)``."""
+    return [
+        render(subject, p.expression, p.pose, size=size, seed=p.seed, light=p.light)
+        for p in held_out_params(subject, n, seed, train_n, train_seed)
+    ]
 
 
 def _smooth_series(rng, n, fps, periods, amps):
@@ -1565,7 +1650,14 @@ __all__ = [
     "get_subject",
     "render",
     "TRAINING_EXPRESSIONS",
+    "Sample",
+    "training_params",
     "training_set",
+    "SHAPE_CONTROLS",
+    "HELD_OUT_MIN_DISTANCE",
+    "expression_distance",
+    "held_out_params",
+    "held_out_set",
     "performance_script",
     "performance",
     "write_performance",
