@@ -1,13 +1,15 @@
 """Transfer (Eq. 9–15), hybrid composition, colour and seams on synthetic subjects."""
 
 import json
+from functools import lru_cache
 
 import cv2
 import numpy as np
 import pytest
+from scipy import ndimage
 
 from pyengine.aam.landmarks import COMPONENTS, INNER_COMPONENTS, canonical_template, folded_triangles
-from pyengine.aam.model import ComponentModel, pca, save_model
+from pyengine.aam.model import ComponentModel, component_triangles, pca, save_model
 from pyengine.aam.warp import rasterize
 from pyengine.avatar import colour
 from pyengine.avatar.spec import load_avatar_models, parse_avatar_spec, resolve_subject
@@ -198,19 +200,107 @@ def test_pose_follows_the_source(models, frames):
     np.testing.assert_allclose(s1["target_points"], s0["target_points"] @ r.T + [30.0, -10.0], atol=1e-6)
 
 
+@lru_cache(maxsize=8)
+def _grid_barycentrics(component: str, pixel_index: bytes):
+    """For each canonical-grid pixel of a component's texture: a triangle of
+    the component's mesh that holds it (the most inside one) and its
+    barycentric coordinates there, from the template points by plain numpy
+    (the piecewise-affine map agrees on shared edges, so any holding triangle will do)."""
+    t = canonical_template()
+    pix = np.frombuffer(pixel_index, dtype=np.int64)
+    tris = component_triangles(t, component)
+    xy = np.stack([pix % t.grid_shape[1], pix // t.grid_shape[1]], axis=1).astype(np.float64)
+    a, b, c = (t.points[tris[:, k]] for k in range(3))
+    v0, v1 = b - a, c - a
+    den = v0[:, 0] * v1[:, 1] - v0[:, 1] * v1[:, 0]
+    d = xy[:, None, :] - a[None]
+    l1 = (d[..., 0] * v1[:, 1] - d[..., 1] * v1[:, 0]) / den
+    l2 = (v0[:, 0] * d[..., 1] - v0[:, 1] * d[..., 0]) / den
+    lam = np.stack([1 - l1 - l2, l1, l2], axis=-1)  # (P, T, 3)
+    best = np.argmax(lam.min(axis=-1), axis=1)
+    bary = lam[np.arange(len(pix)), best]
+    assert bary.min() > -1e-9  # every pixel lies in (or on) a triangle
+    return tris[best], bary
+
+
+def _on_shape(points, component, pixel_index):
+    """Where each of those grid pixels lands when the template mesh is put on ``points`` (68, 2)."""
+    tri, bary = _grid_barycentrics(component, np.asarray(pixel_index, dtype=np.int64).tobytes())
+    return np.einsum("pk,pkd->pd", bary, np.asarray(points, dtype=np.float64)[tri])
+
+
+def _bilinear(img, xy):
+    return np.stack(
+        [ndimage.map_coordinates(img[..., k].astype(np.float64), [xy[:, 1], xy[:, 0]], order=1, mode="nearest")
+         for k in range(3)], axis=1,
+    )  # fmt: skip
+
+
+def _chromaticity(rgb):
+    m = np.median(np.asarray(rgb, dtype=np.float64).reshape(-1, 3), axis=0)
+    return m / m.sum()
+
+
 def test_clone_and_reshape_textures(models, frames):
-    av = Avatar(models["alice"], dict.fromkeys(("right_eye", "left_eye", "nose", "mouth", "face"), models["ogre"]))
+    """Eq. 12–15 and the two modes, against the equations computed here from
+    the models' matrices, textures sampled here from the frame, and the
+    synthetic subjects' own skin colours."""
+    src, ogre = models["alice"], models["ogre"]
+    av = Avatar(src, dict.fromkeys(("right_eye", "left_eye", "nose", "mouth", "face"), ogre))
     f, pts = frames[0]
     clone = av.analyse(f, pts, mode="clone", colour_method="none")
     reshape = av.analyse(f, pts, mode="reshape", colour_method="none")
+    np.testing.assert_allclose(reshape.target_points, clone.target_points)  # the shape does not depend on the mode
+    # the similarity taking the frame's landmarks onto the source's mean shape (least squares, x' = [a -b; b a] x + t)
+    x, y = pts[:, 0], pts[:, 1]
+    g = np.zeros((136, 4))
+    g[0::2] = np.stack([x, -y, np.ones(68), np.zeros(68)], axis=1)
+    g[1::2] = np.stack([y, x, np.zeros(68), np.ones(68)], axis=1)
+    a, b, tx, ty = np.linalg.lstsq(g, src.mean_shape.ravel(), rcond=None)[0]
+    aligned = pts @ np.array([[a, -b], [b, a]]).T + [tx, ty]
     for c in clone.textures:
-        np.testing.assert_array_equal(reshape.textures[c], reshape.source_textures[c])
-        expect = av.pairs[c].texture(clone.texture_params[c])
-        np.testing.assert_array_equal(clone.textures[c], expect)
-    # ogre's green skin in clone mode, alice's own skin in reshape mode
-    g_clone = clone.textures["face"].mean(axis=0)
-    g_reshape = reshape.textures["face"].mean(axis=0)
-    assert g_clone[1] > g_clone[0] and g_reshape[0] > g_reshape[1]
+        ci, co = src.components[c], ogre.components[c]
+        idx = list(COMPONENTS[c])
+        # Eq. 12: p_O = α (S_Oᵀ S_I) p_I, p_I = S_Iᵀ (s_I − s̄_I) (α: Eq. 9, test_scaling_factor_is_target_over_source)
+        p_i = ci.shape_basis.T @ (aligned[idx] - ci.mean_shape).ravel()
+        p_o = scaling_factor(ci.mean_shape, co.mean_shape) * (co.shape_basis.T @ (ci.shape_basis @ p_i))
+        np.testing.assert_allclose(clone.shape_params[c], p_i, atol=1e-6 * max(1.0, np.abs(p_i).max()))
+        np.testing.assert_allclose(clone.target_shape_params[c], p_o, atol=1e-6 * max(1.0, np.abs(p_o).max()))
+        # the source's texture: each grid pixel sampled (bilinear) where the template mesh on the landmarks puts it
+        a_i = _bilinear(f, _on_shape(pts, c, ci.pixel_index))
+        # reshape: that texture itself (measured: within 0.002 grey levels)
+        d = np.abs(reshape.textures[c] - a_i)
+        assert d.mean() < 0.05 and d.max() < 1.0, (c, d.mean(), d.max())
+        # clone, Eq. 14–15: λ_I = A_Iᵀ (a_I − ā_I), λ_O = (A_Oᵀ A_I) λ_I, a_O = ā_O + A_O λ_O (in 0..255)
+        lam_i = ci.texture_basis.T @ (a_i - ci.mean_texture).ravel()
+        # (the fast path probes the large bare face on a checkerboard of its pixels; measured within 2.3)
+        assert np.all(np.abs(clone.texture_params[c] - lam_i) <= 0.02 * ci.texture_sd + 1.0), c
+        lam_o = co.texture_basis.T @ (ci.texture_basis @ clone.texture_params[c])
+        a_o = np.clip(co.mean_texture + (co.texture_basis @ lam_o).reshape(-1, 3), 0.0, 255.0)
+        np.testing.assert_allclose(clone.textures[c], a_o, atol=1e-6)
+        lam_o = co.texture_basis.T @ (ci.texture_basis @ lam_i)
+        a_o = np.clip(co.mean_texture + (co.texture_basis @ lam_o).reshape(-1, 3), 0.0, 255.0)
+        assert np.abs(clone.textures[c] - a_o).max() < 1.0, c  # measured 0.03
+    # ground truth: on the bare-face skin, clone mode shows the ogre's skin colour, reshape mode alice's own
+    skin = colour.template_masks().skin.ravel()[src.components["face"].pixel_index]
+    assert skin.sum() > 10000
+    subjects = {n: np.asarray(s.appearance.skin) / sum(s.appearance.skin) for n, s in synth.SUBJECTS.items()}
+    for ft, name in ((clone, "ogre"), (reshape, "alice")):
+        got = _chromaticity(ft.textures["face"][skin])
+        np.testing.assert_allclose(got, subjects[name], atol=0.03)  # measured 0.005 (ogre), 0.015 (alice)
+        assert min(subjects, key=lambda n: np.linalg.norm(subjects[n] - got)) == name
+    # drawn: each mode's texture on the target shape; in reshape mode that is the source's texture there
+    pix = src.components["face"].pixel_index[skin]
+    a_src = _bilinear(f, _on_shape(pts, "face", pix))
+    for mode, ft in (("clone", clone), ("reshape", reshape)):
+        out = av.render(f, pts, mode=mode, colour_method="none")
+        drawn = _bilinear(out, _on_shape(ft.target_points, "face", pix))  # (resampled twice: not exact)
+        d = np.abs(drawn - ft.textures["face"][skin])
+        assert d.mean() < 2.0 and np.percentile(d, 95) < 5.0, (mode, d.mean())  # measured 0.7-0.8, 1.7-2.3
+        if mode == "reshape":
+            assert np.abs(drawn - a_src).mean() < 2.0
+        else:
+            assert np.abs(drawn - a_src).mean() > 30  # the ogre's skin, not alice's
     assert [lay.triangles.shape[0] for lay in clone.layers][-1] == 14  # the openings: 6 mouth + 2 × 4 eyes
 
 
