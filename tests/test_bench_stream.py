@@ -81,3 +81,76 @@ def test_bench_transfer_json(tmp_path, capsys):
     for mode in ("clone", "reshape"):
         m = out["modes"][mode]
         assert m["frames"] == 4 and m["ms_median"] > 0 and m["reference_ms_median"] > 0
+    assert out["fit_backend"] is None and out["landmarks"].startswith("ground truth")  # nothing is fitted
+
+
+# ------------------------------------------------------------------ bench fit
+
+FIT_ARGS = ["bench", "fit", "--subjects", "alice", "--fits", "3", "--frames", "0", "--batch", "2", "--size", "240x320"]
+
+
+def test_bench_fit_names_its_backends_skips_what_cannot_run(monkeypatch, capsys):
+    """No OpenCL platform: opencl is skipped with the reason, numpy runs and is named; without dlib
+    the real set is skipped with the reason (not an error)."""
+    from pyengine.errors import MissingExtraError
+    from pyengine.tools import annotate
+
+    class NoPlatforms:
+        class Error(Exception):
+            pass
+
+        @staticmethod
+        def get_platforms():
+            return []
+
+    def no_dlib(*a, **k):
+        raise MissingExtraError(f"the dlib landmark detector is not installed: {annotate.INSTALL_HINT}")
+
+    monkeypatch.setattr(opencl, "_cl", lambda: NoPlatforms)
+    monkeypatch.setattr(opencl, "_contexts", {})
+    monkeypatch.setattr(opencl, "_unusable", {})
+    monkeypatch.setattr(annotate, "get_detector", no_dlib)
+    assert main(FIT_ARGS + ["--backends", "numpy,opencl", "--json", "--quiet"]) == 0
+    d = json.loads(capsys.readouterr().out)
+    assert d["backends"] == ["numpy"] and list(d["results"]) == ["numpy"]
+    assert d["results"]["numpy"]["backend"] == "numpy" and d["results"]["numpy"]["small"]["fits"] == 3
+    assert "no OpenCL platform found" in d["backends_skipped"]["opencl"]
+    assert d["config"]["held_out"]["min_expression_distance_to_training"] == 0.1
+    assert d["real"]["skipped"].startswith("the dlib landmark detector is not installed: pip install")
+    assert d["real"]["clip"].endswith("face_clip.mp4")
+
+
+def test_bench_fit_real_set_without_a_clip_is_skipped(tmp_path):
+    import argparse
+
+    args = argparse.Namespace(real_clip=str(tmp_path / "missing.mp4"), quiet=True)
+    assert "no clip" in bench._real_set(args, ["numpy"], {}, None, {})["skipped"]
+    args.real_clip = "none"
+    assert bench._real_set(args, ["numpy"], {}, None, {}) == {"skipped": "--real-clip none"}
+
+
+def _have_dlib() -> bool:
+    from pyengine.tools import annotate
+
+    return annotate.detector_available("dlib")
+
+
+@pytest.mark.skipif(not _have_dlib(), reason="the annotate extra (dlib) is not installed")
+def test_bench_fit_real_set_on_the_face_clip(capsys):
+    """Held-out frames of the real clip, away from the frames the clip's model was trained on, fitted
+    from perturbed starts with dlib's landmarks as the reference."""
+    args = FIT_ARGS + ["--backends", "numpy", "--real-fits", "6", "--real-step", "3", "--real-train-frames", "12"]
+    assert main(args + ["--json", "--quiet"]) == 0
+    real = json.loads(capsys.readouterr().out)["real"]
+    assert "skipped" not in real, real
+    assert real["detector"] == "dlib" and real["frames_in_clip"] == 472 and real["scan_step"] == 3
+    assert len(real["train_frames"]) == 12 and len(real["held_out_frames"]) == 6
+    assert real["held_out_candidates"] >= 6 and real["min_gap_frames"] == 12
+    gaps = [min(abs(h - t) for t in real["train_frames"]) for h in real["held_out_frames"]]
+    assert min(gaps) >= 12
+    r = real["results"]["numpy"]
+    assert r["backend"] == "numpy"
+    for s in ("small", "large"):
+        assert r[s]["fits"] == 6 and r[s]["ms"]["median"] > 0
+        assert 0 <= r[s]["error"]["below_0.05"] <= 1 and r[s]["error"]["median"] < r[s]["initial_error_median"]
+    assert r["small"]["error"]["median"] < 0.05  # a person-specific model on its own clip

@@ -16,9 +16,22 @@ bounding box). Errors are the mean point-to-point distance over the outer-
 eye-corner distance (landmarks 36 and 45). Both backends fit the same faces
 in one run; ``ms`` are per fit, one face per call, and ``batched_ms`` per fit
 when ``--batch`` faces go in one call (median and p90 over the batches).
-Then the tracker runs on each subject's performance video (rendered, or
-``--demo DIR`` from ``pyengine demo-data``): fraction of frames tracked and
-mean normalised error against the ground truth on the tracked frames.
+The held-out renders (:func:`pyengine.tools.synth.held_out_set`) share no
+expression with the training renders. Then the tracker runs on each
+subject's performance video (rendered, or ``--demo DIR`` from ``pyengine
+demo-data``): fraction of frames tracked and mean normalised error against
+the ground truth on the tracked frames.
+
+The *real* set: a real face clip (``tests/data/face_clip.mp4`` of the
+checkout, or ``--real-clip``) annotated by dlib's 68-point detector
+(:func:`pyengine.tools.annotate.annotate_video`: the clip's model is trained
+on ``--real-train-frames`` of its frames), then fitted, from the same kind of
+perturbed starts, on held-out frames at least ``--real-gap`` frames away from
+every training frame, with the detector's landmarks as the reference. Without
+dlib (the ``annotate`` extra) or the clip, it is reported as skipped, with
+the reason. Every result names the backend that ran it; a backend that cannot
+run (``opencl`` with no usable OpenCL device) is listed under
+``backends_skipped`` with the reason.
 """
 
 from __future__ import annotations
@@ -89,6 +102,13 @@ def _fit_args(p):
     p.add_argument("--demo", default=None, help="a pyengine demo-data directory to take the videos from")
     p.add_argument("--size", default="480x640", help="render size HxW (default 480x640, the demo videos' size)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--real-clip", default=None, help="real face clip for the real set (default: the checkout's "
+                   "tests/data/face_clip.mp4; 'none' skips the real set)")  # fmt: skip
+    p.add_argument("--real-fits", type=int, default=40, help="held-out real frames fitted per set (default 40)")
+    p.add_argument("--real-train-frames", type=int, default=16, help="clip frames of the real model (default 16)")
+    p.add_argument("--real-gap", type=int, default=12, help="held-out real frames are at least this many frames "
+                   "from every training frame (default 12)")  # fmt: skip
+    p.add_argument("--real-step", type=int, default=2, help="scan every k-th clip frame with dlib (default 2)")
     p.add_argument("--json", action="store_true", help="print the results as JSON")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
 
@@ -175,7 +195,149 @@ def _performance(args, name: str, n: int):
     return [a for a, _ in out], [b for _, b in out]
 
 
-@bench("fit", "AAM fitting: speed, accuracy and robustness on synthetic subjects; tracking", _fit_args)
+def _new_acc() -> dict:
+    return {"ms": [], "batched_ms": [], "iters": [], "err": [], "init_err": []}
+
+
+def _fit_faces(fitter, imgs, inits, truths, acc: dict, batch: int) -> None:
+    """Fit ``imgs`` from ``inits`` one per call (timed, errors against ``truths``), then in
+    batches of ``batch`` (timed per fit); the results go into ``acc``."""
+    from ..aam.landmarks import normalised_error
+
+    fitter.fit(imgs[0], inits[0])  # warm up
+    for img, init, truth in zip(imgs, inits, truths):
+        t = time.perf_counter()
+        r = fitter.fit(img, init)
+        acc["ms"].append(1000 * (time.perf_counter() - t))
+        acc["iters"].append(r.iterations)
+        acc["err"].append(normalised_error(r.shape, truth))
+        acc["init_err"].append(normalised_error(init, truth))
+    for i in range(0, len(imgs) - batch + 1, max(batch, 1)):
+        t = time.perf_counter()
+        fitter.fit_batch(imgs[i : i + batch], inits[i : i + batch])
+        acc["batched_ms"].append(1000 * (time.perf_counter() - t) / batch)
+
+
+def _set_summary(acc: dict) -> dict:
+    import numpy as np
+
+    err = np.asarray(acc["err"])
+    return {
+        "fits": int(err.size),
+        "ms": _stats(acc["ms"]),
+        "batched_ms": _stats(acc["batched_ms"]),
+        "iterations": _stats(acc["iters"]),
+        "error": {
+            "mean": float(err.mean()),
+            "median": float(np.median(err)),
+            "below_0.05": float(np.mean(err < 0.05)),
+            "p90": float(np.percentile(err, 90)),
+        },
+        "initial_error_median": float(np.median(acc["init_err"])),
+    }
+
+
+def _fitters(model, backends, device, options, skipped: dict, args) -> dict:
+    """``{backend: Fitter}`` for the backends that can run; the others go into ``skipped`` with the reason."""
+    from ..aam.fit import Fitter
+    from ..errors import OpenCLDeviceError
+
+    out = {}
+    for b in backends:
+        if b in skipped:
+            continue
+        try:
+            out[b] = Fitter(model, backend=b, device=device, **options)
+        except OpenCLDeviceError as e:
+            skipped[b] = str(e)
+            _log(args, f"backend {b} skipped: {e}")
+    return out
+
+
+def _default_clip() -> str | None:
+    """``tests/data/face_clip.mp4`` of the checkout this pyengine runs from (or of the current directory)."""
+    import os
+
+    import pyengine
+
+    for root in (os.path.dirname(os.path.dirname(os.path.abspath(pyengine.__file__))), os.getcwd()):
+        path = os.path.join(root, "tests", "data", "face_clip.mp4")
+        if os.path.isfile(path):
+            return path
+    return None
+
+
+def _real_set(args, backends, options, cfg, skipped: dict) -> dict:
+    """The real-face set (module docstring): ``{"skipped": reason}`` when it cannot run."""
+    import os
+    import tempfile
+
+    import numpy as np
+
+    from ..errors import MissingExtraError
+    from . import annotate
+
+    clip = args.real_clip
+    if clip is not None and clip.strip().lower() in ("", "none"):
+        return {"skipped": "--real-clip none"}
+    clip = clip or _default_clip()
+    if clip is None or not os.path.isfile(clip):
+        return {"clip": clip, "skipped": f"no clip: {clip or 'tests/data/face_clip.mp4 is not in this checkout'} "
+                "(give one with --real-clip)"}  # fmt: skip
+    try:
+        det = annotate.get_detector("dlib")
+    except MissingExtraError as e:
+        return {"clip": clip, "skipped": str(e)}
+    t0 = time.perf_counter()
+    _log(args, f"real: annotating {clip} with dlib, training on {args.real_train_frames} frames")
+    with tempfile.TemporaryDirectory(prefix="pyengine-bench-real-") as d:
+        # the model the way `pyengine train --from-video` makes it (refinement on numpy: the same
+        # model whichever backends this machine has)
+        ann = annotate.annotate_video(
+            clip, d, n_frames=args.real_train_frames, detector=det, step=args.real_step, cfg=cfg, backend="numpy",
+            name_hint="face_clip", seed=args.seed,
+        )  # fmt: skip
+    t_train = time.perf_counter() - t0
+    scan, model = ann.scan, ann.model
+    used = np.asarray(ann.frames)
+    pool = [i for i, ok in zip(scan.indices, scan.candidate) if ok and np.abs(used - i).min() >= args.real_gap]
+    if len(pool) < 2:
+        return {"clip": clip, "skipped": f"only {len(pool)} usable frames {args.real_gap} frames away from training"}
+    pick = sorted({pool[k] for k in np.linspace(0, len(pool) - 1, min(args.real_fits, len(pool))).round().astype(int)})
+    frames = annotate._read_frames(clip, set(pick))
+    pick = [i for i in pick if i in frames]
+    imgs, refs = [frames[i] for i in pick], [scan.shape_at(i) for i in pick]
+    lv = model.levels[0]
+    fitters = _fitters(model, backends, args.device, options, skipped, args)
+    rng = np.random.default_rng([args.seed, 68])
+    per = {b: {s: _new_acc() for s in SETS} for b in fitters}
+    for set_name, (sc, rot, sh) in SETS.items():
+        inits = [_perturb(lv.s0, t, rng, sc, rot, sh) for t in refs]
+        for b, f in fitters.items():
+            _fit_faces(f, imgs, inits, refs, per[b][set_name], args.batch)
+    out = {
+        "clip": clip,
+        "detector": det.name,
+        "reference": "dlib's 68 landmarks (raw, before annotate's uncrossing and refinement)",
+        "frames_in_clip": scan.n_frames,
+        "scan_step": scan.step,
+        "frames_usable": int(sum(scan.candidate)),
+        "train_frames": [int(i) for i in ann.frames],
+        "refined": None if ann.refinement is None else int(sum(ann.refinement.kept)),
+        "min_gap_frames": args.real_gap,
+        "held_out_candidates": len(pool),
+        "held_out_frames": [int(i) for i in pick],
+        "model": {"pixels": lv.n_pixels, "shape_modes": lv.n_shape, "appearance_modes": int(lv.A.shape[1])},
+        "results": {
+            b: {"backend": f.backend, **{s: _set_summary(per[b][s]) for s in SETS}} for b, f in fitters.items()
+        },
+        "seconds": {"annotate_and_train": round(t_train, 1), "total": round(time.perf_counter() - t0, 1)},
+    }
+    _log(args, f"real: {len(pick)} held-out frames fitted in {out['seconds']['total']:.1f} s")
+    return out
+
+
+@bench("fit", "AAM fitting: speed, accuracy and robustness on synthetic subjects and a real clip; tracking", _fit_args)
 def bench_fit(args) -> dict:
     import numpy as np
 
@@ -203,7 +365,8 @@ def bench_fit(args) -> dict:
         options["max_iters"] = mi[0] if len(mi) == 1 else mi
     cfg = _training_config(args)
     rng = np.random.default_rng(args.seed)
-    per = {b: {s: {"ms": [], "batched_ms": [], "iters": [], "err": [], "init_err": []} for s in SETS} for b in backends}
+    per = {b: {s: _new_acc() for s in SETS} for b in backends}
+    skipped: dict = {}
     track = {b: {"frames": 0, "tracked": 0, "err": [], "ms": []} for b in backends}
     subjects_out = {}
     t_start = time.perf_counter()
@@ -211,8 +374,8 @@ def bench_fit(args) -> dict:
         t0 = time.perf_counter()
         ts = synth.training_set(name, 16, args.seed, size=_size(args))
         model = train([a for a, _ in ts], [b for _, b in ts], cfg, name_hint=name, progress=False)
-        # held out: other expressions, poses, lights
-        test = synth.training_set(name, args.fits, args.seed + 1000, size=_size(args))
+        # held out: expressions none of which is in the training set, other poses and lights
+        test = synth.held_out_set(name, args.fits, args.seed, size=_size(args), train_n=16, train_seed=args.seed)
         imgs, truths = [a for a, _ in test], [b for _, b in test]
         lv = model.levels[0]
         subjects_out[name] = {
@@ -223,27 +386,11 @@ def bench_fit(args) -> dict:
             "detector_calibrated": model.detector is not None,
         }
         _log(args, f"{name}: trained ({lv.n_pixels} px, {lv.n_shape} shape / {lv.A.shape[1]} appearance modes)")
-        fitters = {b: fitmod.Fitter(model, backend=b, device=args.device, **options) for b in backends}
-        for b, f in fitters.items():
-            if f.backend != b:
-                _log(args, f"backend {b} unavailable, skipped")
-        fitters = {b: f for b, f in fitters.items() if f.backend == b}
+        fitters = _fitters(model, backends, args.device, options, skipped, args)
         for set_name, (sc, rot, sh) in SETS.items():
             inits = [_perturb(lv.s0, t, rng, sc, rot, sh) for t in truths]
             for b, f in fitters.items():
-                acc = per[b][set_name]
-                f.fit(imgs[0], inits[0])  # warm up
-                for img, init, truth in zip(imgs, inits, truths):
-                    t = time.perf_counter()
-                    r = f.fit(img, init)
-                    acc["ms"].append(1000 * (time.perf_counter() - t))
-                    acc["iters"].append(r.iterations)
-                    acc["err"].append(normalised_error(r.shape, truth))
-                    acc["init_err"].append(normalised_error(init, truth))
-                for i in range(0, len(imgs) - args.batch + 1, max(args.batch, 1)):
-                    t = time.perf_counter()
-                    f.fit_batch(imgs[i : i + args.batch], inits[i : i + args.batch])
-                    acc["batched_ms"].append(1000 * (time.perf_counter() - t) / args.batch)
+                _fit_faces(f, imgs, inits, truths, per[b][set_name], args.batch)
         if args.frames > 0:
             frames, gts = _performance(args, name, args.frames)
             for b in fitters:
@@ -258,28 +405,17 @@ def bench_fit(args) -> dict:
                         acc["tracked"] += 1
                         acc["err"].append(normalised_error(r.shape, gt))
         _log(args, f"{name}: done in {time.perf_counter() - t0:.1f} s")
+    real = _real_set(args, backends, options, cfg, skipped)
+    if "skipped" in real:
+        _log(args, f"real set skipped: {real['skipped']}")
 
     results = {}
     for b in backends:
         if not per[b]["small"]["ms"]:
             continue
-        res = {}
+        res = {"backend": b}
         for set_name in SETS:
-            acc = per[b][set_name]
-            err = np.asarray(acc["err"])
-            res[set_name] = {
-                "fits": int(err.size),
-                "ms": _stats(acc["ms"]),
-                "batched_ms": _stats(acc["batched_ms"]),
-                "iterations": _stats(acc["iters"]),
-                "error": {
-                    "mean": float(err.mean()),
-                    "median": float(np.median(err)),
-                    "below_0.05": float(np.mean(err < 0.05)),
-                    "p90": float(np.percentile(err, 90)),
-                },
-                "initial_error_median": float(np.median(acc["init_err"])),
-            }
+            res[set_name] = _set_summary(per[b][set_name])
         if track[b]["frames"]:
             tk = track[b]
             res["tracking"] = {
@@ -292,6 +428,8 @@ def bench_fit(args) -> dict:
         results[b] = res
     out = {
         "benchmark": "fit",
+        "backends": list(results),
+        "backends_skipped": skipped,
         "subjects": subjects_out,
         "config": {
             "training": {
@@ -300,12 +438,17 @@ def bench_fit(args) -> dict:
             },
             "fit": {k: (list(v) if isinstance(v, tuple) else v) for k, v in options.items()},
             "fits_per_subject_and_set": args.fits,
+            "held_out": {
+                "sampler": "synth.held_out_set",
+                "min_expression_distance_to_training": synth.HELD_OUT_MIN_DISTANCE,
+            },
             "batch": args.batch,
             "sets": {k: {"scale": v[0], "rotation_deg": v[1], "shift": v[2]} for k, v in SETS.items()},
             "seed": args.seed,
             "size": list(_size(args)),
         },
         "results": results,
+        "real": real,
         "seconds": round(time.perf_counter() - t_start, 1),
     }
     if not args.json:
@@ -317,22 +460,35 @@ def _print_fit(out: dict) -> None:
     def f(v, spec=".2f"):
         return "-" if v is None else format(v, spec)
 
-    for b, res in out["results"].items():
+    def sets(b, res, label=""):
         for s in SETS:
             r = res[s]
             print(
-                f"{b:6s} {s:5s}: ms median {f(r['ms']['median'])} p90 {f(r['ms']['p90'])} | batched "
+                f"{b:6s} {label}{s:5s}: ms median {f(r['ms']['median'])} p90 {f(r['ms']['p90'])} | batched "
                 f"{f(r['batched_ms']['median'])} p90 {f(r['batched_ms']['p90'])}"
                 f" | iters {f(r['iterations']['median'], '.0f')}"
                 f" | error mean {f(r['error']['mean'], '.4f')} median {f(r['error']['median'], '.4f')}"
                 f" <0.05 {f(100 * r['error']['below_0.05'], '.1f')}%"
             )
+
+    for b, res in out["results"].items():
+        sets(b, res)
         if "tracking" in res:
             t = res["tracking"]
             print(
                 f"{b:6s} track: {100 * t['tracked_fraction']:.1f}% of {t['frames']} frames tracked, "
                 f"error mean {f(t['error_mean'], '.4f')}, {f(t['ms_per_frame']['median'], '.1f')} ms/frame"
             )
+    for b, why in out.get("backends_skipped", {}).items():
+        print(f"{b:6s} skipped: {why}")
+    real = out.get("real", {})
+    if "skipped" in real:
+        print(f"real set skipped: {real['skipped']}")
+    elif real:
+        print(f"real set: {len(real['held_out_frames'])} held-out frames of {real['clip']} (model on "
+              f"{len(real['train_frames'])} frames, reference: dlib)")  # fmt: skip
+        for b, res in real["results"].items():
+            sets(b, res, "real ")
 
 
 # --------------------------------------------------------------------------
@@ -583,6 +739,8 @@ def bench_transfer(args) -> dict:
     frames, points = zip(*performance(args.source, n_frames=args.frames, seed=1))
     source = load_model(os.path.join(models, f"{args.source}.npz"))
     out = transfer_timings(frames, points, source, args.avatar, subject_dir=models)
+    out["landmarks"] = "ground truth of the synthetic performance"
+    out["fit_backend"] = None  # driven by the ground truth: nothing is fitted
     if not args.json:
         print(json.dumps(out, indent=2))
     return out
