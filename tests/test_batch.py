@@ -295,9 +295,47 @@ def _segment_task_pids():
     return out
 
 
+def _stopped(pid, timeout=5.0):
+    """Wait until every thread of ``pid`` is stopped (SIGSTOP takes effect asynchronously)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            states = []
+            for t in os.listdir(f"/proc/{pid}/task"):
+                with open(f"/proc/{pid}/task/{t}/stat") as f:
+                    states.append(f.read().rsplit(")", 1)[1].split()[0])
+        except OSError:
+            return False
+        if states and all(x in "tT" for x in states):
+            return True
+        time.sleep(0.001)
+    return False
+
+
+def _in_segment(pid):
+    """Whether ``pid`` holds a file of a segment's work directory open (the
+    segment's input, which the task decodes until its last frame is
+    encoded): the task is in the middle of its segment, it has not returned."""
+    try:
+        fds = os.listdir(f"/proc/{pid}/fd")
+    except OSError:
+        return False
+    for fd in fds:
+        try:
+            target = os.readlink(f"/proc/{pid}/fd/{fd}")
+        except OSError:
+            continue
+        if "/pyengine-seg-" in target:
+            return True
+    return False
+
+
 def _run_and_kill(m, outdir, summary):
-    """Run the batch in a thread and SIGKILL one worker while it runs a
-    segment task; returns (killed pid or None, batch summary or exception)."""
+    """Run the batch in a thread and SIGKILL one worker in the middle of a
+    segment: a worker running a segment task is stopped (SIGSTOP), and
+    killed only if, stopped, it still runs the task and has the segment's
+    files open (else it continues and the next one is tried). Returns
+    (killed pid or None, batch summary or exception)."""
     box = {}
 
     def go():
@@ -312,41 +350,41 @@ def _run_and_kill(m, outdir, summary):
     deadline = time.monotonic() + 60
     while killed is None and th.is_alive() and time.monotonic() < deadline:
         for pid in _segment_task_pids():
-            time.sleep(0.2)  # let it get into its frames
-            if pid not in _segment_task_pids():
-                continue  # it finished (Ray retitles an idle worker): killing it now would test nothing
             try:
-                os.kill(pid, signal.SIGKILL)
-                killed = pid
+                os.kill(pid, signal.SIGSTOP)
             except ProcessLookupError:
                 continue
-            break
-        time.sleep(0.02)
+            try:
+                if _stopped(pid) and pid in _segment_task_pids() and _in_segment(pid):
+                    os.kill(pid, signal.SIGKILL)
+                    killed = pid
+                    break
+            finally:
+                if killed != pid:
+                    try:
+                        os.kill(pid, signal.SIGCONT)
+                    except ProcessLookupError:
+                        pass
+        time.sleep(0.01)
     th.join(timeout=120)
     return killed, box
 
 
 def test_killed_worker_is_survived(assets, local_ray, tmp_path):
-    """SIGKILL a worker in the middle of a segment task: Ray retries the
-    task and the output is complete. The kill can land just as a task ends
-    (then nothing is retried): such a run must still be complete, and the
-    batch is run again, up to three times, until a kill interrupts a task."""
+    """SIGKILL a worker in the middle of a segment (stopped while it decodes
+    and encodes the segment): Ray retries the task, the output is complete,
+    and the summary counts the retry (one attempt more than segments)."""
     m = _manifest(assets / "m_kill.jsonl", [_job("long.mp4", f"{tmp_path.name}/killed.mp4")])
-    retried = False
-    for _ in range(3):
-        killed, box = _run_and_kill(m, tmp_path.parent, tmp_path / "s.json")
-        assert killed is not None, "no segment task was seen running"
-        assert "e" not in box, box.get("e")
-        s = box["s"]
-        assert s["done"] == 1, s
-        r = s["results"][0]
-        assert r["frames"] == 75 and r["segments"] == 3, r
-        fr, _ = _frames(tmp_path / "killed.mp4")
-        assert [t for t, _ in fr] == _input_pts(assets / "long.mp4")
-        if r["task_attempts"] > r["segments"]:
-            retried = True
-            break
-    assert retried, "no kill interrupted a running segment task in three runs"
+    killed, box = _run_and_kill(m, tmp_path.parent, tmp_path / "s.json")
+    assert killed is not None, "no worker was seen in the middle of a segment"
+    assert "e" not in box, box.get("e")
+    s = box["s"]
+    assert s["done"] == 1, s
+    r = s["results"][0]
+    assert r["frames"] == 75 and r["segments"] == 3, r
+    assert r["task_attempts"] == r["segments"] + 1, r
+    fr, _ = _frames(tmp_path / "killed.mp4")
+    assert [t for t, _ in fr] == _input_pts(assets / "long.mp4")
 
 
 def test_two_node_cluster(assets, tmp_path, monkeypatch):

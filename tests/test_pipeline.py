@@ -192,3 +192,61 @@ def test_engine_api_process_and_frames(assets):
     with pytest.raises(ValueError):
         eng.process(rgb.astype(np.float32))
     assert eng.stats()["frames_tracked"] >= 6
+
+
+def test_run_warmup_and_timestamp_map(tmp_path):
+    """The hooks batch segments use: frames the timestamp map leaves out are
+    neither processed nor written; warm-up frames go through the first step
+    only and are not written; the others are written with the mapped pts, in
+    ``output_info``'s time base."""
+    from dataclasses import replace
+    from fractions import Fraction
+
+    from pyengine.video import pipeline
+    from pyengine.video.io import Reader
+
+    src = tmp_path / "in.mp4"
+    write_video(src, n=30, size=(64, 96), audio=False)
+    seen = {"first": [], "last": []}
+
+    def number(frame):  # the input frame's number (30 fps)
+        return round(frame.pts * frame.time_base * 30)
+
+    def first(rgba, index, state):
+        seen["first"].append(index)
+        return index
+
+    def last(rgba, index, state):
+        seen["last"].append(index)
+        return rgba
+
+    class Steps:
+        steps = [("first", first), ("last", last)]
+
+    reader = Reader(src)
+    out_info = replace(reader.info, time_base=Fraction(1, 210))
+    reader.close()
+    done = []
+    out = tmp_path / "out.mp4"
+    stats = pipeline.run(
+        src, out, Steps(), crf=0, progress=False, output_info=out_info,
+        timestamps=lambda f: None if not 5 <= number(f) < 25 else (number(f) - 10) * 7,
+        warmup=lambda f: number(f) < 10, on_frame=done.append,
+    )  # fmt: skip
+    assert (stats.frames_in, stats.frames_out, stats.frames_warmup, stats.frames_left_out) == (30, 15, 5, 10)
+    assert seen["first"] == list(range(20)) and seen["last"] == list(range(5, 20)) and done == list(range(1, 16))
+    d = stats.as_dict()
+    assert d["frames_warmup"] == 5 and d["frames_left_out"] == 10
+    with av.open(str(src)) as c:
+        want = [f.to_ndarray(format="rgb24").astype(int) for f in c.decode(video=0)][10:25]
+    with av.open(str(out)) as c:
+        got = [(f.pts * f.time_base, f.to_ndarray(format="rgb24").astype(int)) for f in c.decode(video=0)]
+    assert [t for t, _ in got] == [Fraction(k, 30) for k in range(15)]
+    for k, (_, img) in enumerate(got):  # the right frames (not their neighbours), almost lossless
+        diffs = [np.abs(img - w).mean() for w in want]
+        assert int(np.argmin(diffs)) == k and diffs[k] < 2.0, (k, diffs[k])
+    # without the hooks every frame is processed and written with its own pts
+    seen["first"].clear()
+    stats = pipeline.run(src, tmp_path / "all.mp4", Steps(), progress=False)
+    assert (stats.frames_out, stats.frames_warmup, stats.frames_left_out) == (30, 0, 0) and len(seen["first"]) == 30
+    assert "frames_warmup" not in stats.as_dict()

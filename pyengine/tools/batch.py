@@ -17,15 +17,17 @@ module only cuts the work into tasks and puts the results back together:
 3. **split** (driver): one demux pass copies each segment's packets into its
    own NUT file (stream copy, no re-encode; NUT keeps any codec and the
    timestamps exactly).
-4. **segment task** (worker, one CPU): decodes its file in order with its
-   own tracker; the ``K`` warm-up frames before its first frame are tracked
-   and their output discarded, so the tracking state crosses the cut; its own
-   frames go through the engine (track, transfer, composite) and are encoded
-   with the job's encoder settings by :class:`pyengine.video.io.Writer` (the same
-   code as ``pyengine transfer``) into an mp4, the first frame an IDR frame.
-   The source and avatar models come from the object store: put there once
-   per batch, fetched once per node, the :class:`~pyengine.avatar.transfer.Avatar`
-   built once per worker process.
+4. **segment task** (worker, one CPU): streams its file through the same
+   decode ∥ track ∥ transfer ∥ composite ∥ encode loop as ``pyengine
+   transfer`` (:func:`pyengine.video.pipeline.run`) with its own tracker: the
+   ``K`` warm-up frames before its first frame are only tracked (``warmup``:
+   not written), so the tracking state crosses the cut; frames of the
+   neighbouring segments are left out, and its own frames get their pts on
+   the input's timeline back (``timestamps``); they are encoded with the
+   job's encoder settings into an mp4 (the first frame an IDR frame: a fresh
+   encoder's). The source and avatar models come from the object store: put
+   there once per batch, fetched once per node, the
+   :class:`~pyengine.avatar.transfer.Avatar` built once per worker process.
 5. **join** (driver): the segments' packets are remuxed one after another
    (no re-encoding; their codec headers — SPS/PPS — must be identical, which
    is checked) together with the original input's audio and subtitle streams
@@ -35,10 +37,13 @@ module only cuts the work into tasks and puts the results back together:
 
 A task whose worker dies is retried by Ray (``max_retries``); a task that
 raises anything but a :class:`~pyengine.errors.PyengineError` (a user error,
-deterministic) is resubmitted up to ``retries`` times. A job that still fails
-is reported with its error in the summary while the other jobs finish. A
-completed job leaves a record (its settings, input and output sizes); a rerun
-skips jobs whose record matches and whose output is intact.
+deterministic) is resubmitted up to ``retries`` times. The summary's
+``task_attempts`` counts every run of every segment task, Ray's retries
+included: each task reports Ray's attempt number with its result (or error),
+so an attempt whose worker was killed, however early, is counted. A job that
+still fails is reported with its error in the summary while the other jobs
+finish. A completed job leaves a record (its settings, input and output
+sizes); a rerun skips jobs whose record matches and whose output is intact.
 
 Progress (jobs, segments, frames, fps) goes to stderr; the summary is
 ``OUTDIR/batch_summary.json`` (and :func:`run_batch`'s return value).
@@ -373,7 +378,9 @@ def split_segments(src, segments: list[Segment], workdir) -> list[str]:
 
 
 def process_segment(spec: dict, data: bytes, source_model, avatar, report=None) -> dict:
-    """Track, transfer, composite and encode one segment.
+    """Track, transfer, composite and encode one segment, through the
+    streaming engine's loop (:func:`pyengine.video.pipeline.run`, as
+    ``pyengine transfer``).
 
     ``spec``: the segment (``start``, ``end``, ``warm``, ``frames``), the
     input's time base (``tb``: ``[num, den]``), frame size and rate, the
@@ -382,15 +389,13 @@ def process_segment(spec: dict, data: bytes, source_model, avatar, report=None) 
     called now and then with the frames done. Returns the encoded mp4 bytes
     and counts.
     """
-    import av
-
     from ..engine import Engine
     from ..errors import CorruptVideoError
-    from ..video.io import Reader, VideoInfo, Writer, frame_to_rgb, rgb_to_frame
+    from ..video.io import VideoInfo
+    from ..video.pipeline import run
 
     t0 = time.perf_counter()
     tb = Fraction(*spec["tb"])
-    start, end, warm = spec["start"], spec["end"], spec["warm"]
     engine = Engine(
         source_model, avatar, compositor=spec["compositor"], backend=spec["backend"], smoothing=spec["smoothing"]
     )
@@ -398,53 +403,26 @@ def process_segment(spec: dict, data: bytes, source_model, avatar, report=None) 
         src = os.path.join(td, "in.nut")
         with open(src, "wb") as f:
             f.write(data)
-        seg_tb, shift = _segment_timing(src, spec)
-        reader = Reader(src, max_pixels=spec["width"] * spec["height"])
+        clock = _SegmentClock(spec, *_segment_timing(src, spec))
         info = VideoInfo(
             width=spec["width"], height=spec["height"], time_base=tb,
             rate=Fraction(*spec["rate"]) if spec["rate"] else None, frames=0, codec=spec["codec"], container="mp4",
         )  # fmt: skip
         out_path = os.path.join(td, "out.mp4")
-        writer = Writer(out_path, info, codec=spec["codec"], crf=spec["crf"], preset=spec["preset"])
-        done = warmed = tracked = 0
         last_report = time.perf_counter()
-        ok = False
-        try:
-            for kind, frame in reader.items():
-                if kind != "video":
-                    continue
-                if spec["ordered_by_decode"]:
-                    pts = done  # no timestamps: every frame is owned, in order
-                    fpts = frame.pts
-                else:
-                    exact = Fraction(frame.pts) * seg_tb / tb - shift
-                    if exact.denominator != 1:
-                        raise CorruptVideoError(f"frame pts {frame.pts} does not map back to the input", spec["label"])
-                    pts = fpts = int(exact)
-                if pts < warm or (end is not None and pts >= end):
-                    continue
-                rgb = frame_to_rgb(frame)
-                if pts < start:
-                    engine.analyse(rgb)
-                    warmed += 1
-                    continue
-                layers = engine.analyse(rgb)
-                if layers is not None:
-                    tracked += 1
-                out = engine.render(rgb, layers) if layers is not None else rgb
-                of = rgb_to_frame(out, frame)
-                of.pts, of.time_base = fpts, tb
-                if done == 0:
-                    of.pict_type = av.video.frame.PictureType.I  # the segment starts with an IDR frame
-                writer.write(of)
-                done += 1
-                if report is not None and time.perf_counter() - last_report > 0.5:
-                    report(done)
-                    last_report = time.perf_counter()
-            ok = True
-        finally:
-            reader.close()
-            writer.close(ok=ok)
+
+        def on_frame(n):
+            nonlocal last_report
+            if report is not None and time.perf_counter() - last_report > 0.5:
+                report(n)
+                last_report = time.perf_counter()
+
+        stats = run(
+            src, out_path, engine, codec=spec["codec"], crf=spec["crf"], preset=spec["preset"],
+            max_pixels=spec["width"] * spec["height"], progress=False, output_info=info,
+            timestamps=clock.output_pts, warmup=clock.is_warmup, on_frame=on_frame,
+        )  # fmt: skip
+        done = stats.frames_out
         if done != spec["frames"]:
             raise CorruptVideoError(
                 f"segment {spec['index']}: decoded {done} of its {spec['frames']} frames", spec["label"]
@@ -454,9 +432,42 @@ def process_segment(spec: dict, data: bytes, source_model, avatar, report=None) 
     if report is not None:
         report(done)
     return {
-        "data": encoded, "frames": done, "warm_frames": warmed, "tracked": tracked,
+        "data": encoded, "frames": done, "warm_frames": stats.frames_warmup,
+        "tracked": stats.stages["composite"].count,  # frames written with the avatar drawn in
         "wall_s": time.perf_counter() - t0, "pid": os.getpid(), "fit_backend": engine.tracker.backend,
     }  # fmt: skip
+
+
+class _SegmentClock:
+    """The segment's frames on the input's timeline: which are its own
+    (written, with the input's pts), which warm the tracker up, which belong
+    to a neighbour (left out)."""
+
+    def __init__(self, spec: dict, seg_tb: Fraction, shift: Fraction):
+        self.tb, self.seg_tb, self.shift = Fraction(*spec["tb"]), seg_tb, shift
+        self.start, self.end, self.warm = spec["start"], spec["end"], spec["warm"]
+        self.by_decode = spec["ordered_by_decode"]  # no timestamps: every frame is its own, in order
+        self.label = spec["label"]
+
+    def input_pts(self, frame) -> int:
+        exact = Fraction(frame.pts) * self.seg_tb / self.tb - self.shift
+        if exact.denominator != 1:
+            from ..errors import CorruptVideoError
+
+            raise CorruptVideoError(f"frame pts {frame.pts} does not map back to the input", self.label)
+        return int(exact)
+
+    def output_pts(self, frame) -> int | None:
+        """The frame's pts in the input's time base; None: not this segment's."""
+        if self.by_decode:
+            return frame.pts
+        pts = self.input_pts(frame)
+        if pts < self.warm or (self.end is not None and pts >= self.end):
+            return None
+        return pts
+
+    def is_warmup(self, frame) -> bool:
+        return not self.by_decode and self.input_pts(frame) < self.start
 
 
 def _segment_timing(path, spec) -> tuple[Fraction, Fraction]:
@@ -479,12 +490,51 @@ def _segment_timing(path, spec) -> tuple[Fraction, Fraction]:
 _AVATARS: dict = {}
 
 
+def _attempt_number() -> int | None:
+    """Which attempt of the running Ray task this is (1: the first; Ray counts
+    up each time it runs the task again after its worker died), or None where
+    this Ray does not tell."""
+    try:
+        import ray
+
+        return int(ray._private.worker.global_worker.core_worker.get_current_task_attempt_number()) + 1
+    except Exception:  # noqa: BLE001 - a private API: only the summary's attempt count needs it
+        return None
+
+
+def _ray_attempts(ray, error: BaseException, retries: int) -> int:
+    """How many times a segment task that ended in ``error`` ran."""
+    cause = getattr(error, "cause", None) or error
+    n = getattr(cause, "pyengine_attempt", None)
+    if isinstance(n, int) and n > 0:
+        return n  # it raised, in that attempt
+    if isinstance(error, ray.exceptions.WorkerCrashedError):
+        return max(retries, 0) + 1  # every attempt's worker died
+    return 1
+
+
 def _ray_segment_task(spec, data, model_refs, reference, board):
     """The Ray task: fetch the models (once per worker), build the avatar
-    (once per worker), process the segment."""
+    (once per worker), process the segment. The result (or the error) carries
+    Ray's attempt number: an attempt whose worker was killed, however early,
+    is counted by the one that ends."""
+    attempt = _attempt_number()
+    try:
+        out = _segment_task_body(spec, data, model_refs, reference, board)
+    except Exception as e:
+        try:
+            e.pyengine_attempt = attempt
+        except AttributeError:
+            pass
+        raise
+    out["attempt"] = attempt
+    return out
+
+
+def _segment_task_body(spec, data, model_refs, reference, board):
     key = spec["key"]
     if board is not None:
-        board.start.remote(key)  # first, so that an attempt killed early still counts
+        board.start.remote(key)  # the progress of this attempt starts from 0
     import ray
 
     from ..avatar.transfer import Avatar
@@ -713,7 +763,8 @@ class _JobState:
     seg_inputs: list = field(default_factory=list)
     seg_outputs: dict = field(default_factory=dict)
     seg_results: dict = field(default_factory=dict)
-    attempts: dict = field(default_factory=dict)
+    submissions: dict = field(default_factory=dict)  # segment -> times the driver submitted it
+    attempts: dict = field(default_factory=dict)  # segment -> times it ran (Ray's retries included)
     frames: int = 0
     t0: float = 0.0
     wall_s: float = 0.0
@@ -918,7 +969,8 @@ def _drive(ray, todo, outdir, segment_seconds, warmup, retries, progress, max_pi
                 "first_pts": 0 if first_pts is None else first_pts, "key": f"{st.job.key}/{i}"}  # fmt: skip
         with open(st.seg_inputs[i], "rb") as f:
             data = ray.put(f.read())
-        st.attempts[i] = st.attempts.get(i, 0) + 1
+        st.submissions[i] = st.submissions.get(i, 0) + 1
+        st.attempts[i] = st.attempts.get(i, 0) + 1  # Ray's retries of it are added when it ends
         in_flight[task.remote(spec, data, st.refs, st.reference, board)] = (st, i)
 
     def finish(st: _JobState) -> None:
@@ -959,11 +1011,13 @@ def _drive(ray, todo, outdir, segment_seconds, warmup, retries, progress, max_pi
                     res = ray.get(r)
                 except Exception as e:  # noqa: BLE001
                     cause = getattr(e, "cause", None) or e
-                    if isinstance(cause, PyengineError) or st.attempts.get(i, 0) > retries:
+                    st.attempts[i] += _ray_attempts(ray, e, retries) - 1
+                    if isinstance(cause, PyengineError) or st.submissions.get(i, 0) > retries:
                         fail(st, cause)
                     else:
                         pending.insert(0, (st, i))
                     continue
+                st.attempts[i] += (res.pop("attempt", None) or 1) - 1
                 path = os.path.join(st.workdir, f"{st.segments[i].name}.out.mp4")
                 with open(path, "wb") as f:
                     f.write(res.pop("data"))
@@ -987,6 +1041,8 @@ def _drive(ray, todo, outdir, segment_seconds, warmup, retries, progress, max_pi
         except Exception:  # noqa: BLE001 - only for the attempt counts
             pass
         for st in todo:
+            # the attempts that reported their start: a lower bound, for a Ray
+            # that does not tell a task its attempt number (see _ray_attempts)
             for i in range(len(st.segments)):
                 n = starts.get(f"{st.job.key}/{i}")
                 if n:

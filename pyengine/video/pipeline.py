@@ -18,6 +18,11 @@ frame's fit) ∥ *transfer* (Eq. 9–17 → layers) ∥ *composite* (Rust). A
 processor with ``analyse(rgba, index)`` and ``render(rgba, state)`` instead
 gets those two as its steps. A processor may also expose ``stats()`` (a dict
 merged into ``--stats``) and ``tracked_count()`` (for the progress bar).
+
+For a part of a stream (a ``pyengine batch`` segment) :func:`run` takes two
+hooks: ``timestamps`` gives each decoded frame its output pts (or leaves it
+out), ``warmup`` marks the frames that only warm the processor up (the
+tracker's fit crosses into the first frame written).
 """
 
 from __future__ import annotations
@@ -28,11 +33,14 @@ import queue
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
+
+import av
 
 from ..errors import PyengineError
 from ..progress import Progress
-from .io import Reader, Writer, check_encoder, frame_to_rgba, rgba_to_frame
+from .io import Reader, VideoInfo, Writer, check_encoder, frame_to_rgba, rgba_to_frame
 
 _END = object()
 
@@ -79,6 +87,8 @@ class StageClock:
 class RunStats:
     frames_in: int = 0
     frames_out: int = 0
+    frames_warmup: int = 0  # decoded and given to the first step only (``warmup``), not written
+    frames_left_out: int = 0  # decoded, neither processed nor written (``timestamps`` gave None)
     packets_copied: int = 0
     wall_s: float = 0.0
     stages: dict = field(default_factory=dict)
@@ -93,6 +103,8 @@ class RunStats:
             "fps": round(self.frames_out / self.wall_s, 3) if self.wall_s > 0 else None,
             "stages_ms": {k: v.as_dict() for k, v in self.stages.items()},
         }
+        if self.frames_warmup or self.frames_left_out:
+            d["frames_warmup"], d["frames_left_out"] = self.frames_warmup, self.frames_left_out
         d.update(self.processor)
         return d
 
@@ -132,17 +144,33 @@ def run(
     progress: bool | None = None,
     stats_path: str | None = None,
     queue_size: int = 8,
+    output_info: VideoInfo | None = None,
+    timestamps: Callable[[av.VideoFrame], int | None] | None = None,
+    warmup: Callable[[av.VideoFrame], bool] | None = None,
+    on_frame: Callable[[int], None] | None = None,
 ) -> RunStats:
     """Stream ``src`` through ``processor`` into ``dst``; returns the stats.
 
     On any error (or Ctrl-C) the output is removed (or, with
     ``keep_partial``, finished as a valid file up to the last frame written)
     and the error re-raised.
+
+    For writing a part of the stream (``pyengine batch`` segments):
+    ``output_info`` describes the output video stream (frame size, time base,
+    rate; default: the input's). ``timestamps(frame)`` gives each decoded
+    frame its output pts, in ``output_info``'s time base, or ``None`` to leave
+    it out (neither processed nor written). ``warmup(frame)`` (asked of the
+    frames not left out, before ``timestamps`` retimes them) marks a frame
+    that only warms the processor up: it goes through the first step (the
+    tracker, which carries its fit on to the next frame) and is not written.
+    ``on_frame(n)`` is called after each frame written with the count so far.
+    Without these every frame is processed and written with its own pts.
     """
     processor = processor or IdentityProcessor()
     kw = {} if max_pixels is None else {"max_pixels": max_pixels}
     reader = Reader(src, format=input_format, **kw)
     info = reader.info
+    out_info = output_info or info
     if progress is None:
         progress = sys.stderr.isatty()
     steps = processor_steps(processor)
@@ -160,7 +188,7 @@ def run(
         # made at the first frame, which carries the rotation to keep
         return Writer(
             dst,
-            info,
+            out_info,
             copy_streams=reader.others,
             codec=codec,
             crf=crf,
@@ -183,9 +211,20 @@ def run(
             t = time.perf_counter()
             for kind, obj in reader.items():
                 if kind == "video":
+                    what = "video"
+                    if timestamps is not None:
+                        pts = timestamps(obj)
+                        if pts is None:
+                            stats.frames_left_out += 1
+                            t = time.perf_counter()
+                            continue
+                    if warmup is not None and warmup(obj):
+                        what = "warm"
+                    if timestamps is not None:
+                        obj.pts, obj.time_base = pts, out_info.time_base  # the output frame copies them
                     rgba = frame_to_rgba(obj)
                     clock.add(time.perf_counter() - t)
-                    if not _put(q_out, ("video", index, obj, rgba, _START), stop):
+                    if not _put(q_out, (what, index, obj, rgba, _START), stop):
                         return
                     index += 1
                 elif not _put(q_out, ("packet", obj), stop):
@@ -208,6 +247,13 @@ def run(
             try:
                 while True:
                     item = _get(q_in, stop)
+                    if item is not _END and item[0] == "warm" and k == 0:
+                        # a warm-up frame: the first step only, then it is dropped
+                        _, index, frame, rgba, state = item
+                        t = time.perf_counter()
+                        fn(rgba, index, None)
+                        clock.add(time.perf_counter() - t)
+                        item = ("warm",)
                     if item is _END or item[0] != "video":
                         if not _put(q_out, item, stop) or item is _END or item[0] == "error":
                             return
@@ -245,6 +291,9 @@ def run(
             kind = item[0]
             if kind == "error":
                 raise item[1]
+            if kind == "warm":
+                stats.frames_warmup += 1
+                continue
             if kind == "packet":
                 w = writer_box.get("w")
                 if w is None:
@@ -266,6 +315,8 @@ def run(
             clock.add(time.perf_counter() - t)
             stats.frames_out += 1
             bar.update(stats.frames_out, tracked_fn() if tracked_fn else None)
+            if on_frame is not None:
+                on_frame(stats.frames_out)
         if errors:
             raise errors[0]
         stats.frames_in = reader.frames_decoded
@@ -299,6 +350,6 @@ def run(
             with open(tmp, "w") as f:
                 json.dump(stats.as_dict(), f, indent=1)
             os.replace(tmp, stats_path)
-    if stats.frames_out != stats.frames_in:
+    if stats.frames_out != stats.frames_in - stats.frames_warmup - stats.frames_left_out:
         raise PyengineError(f"internal error: {stats.frames_in} frames in but {stats.frames_out} out", dst)
     return stats
