@@ -118,6 +118,11 @@ def test_bench_fit_names_its_backends_skips_what_cannot_run(monkeypatch, capsys)
     assert d["config"]["held_out"]["min_expression_distance_to_training"] == 0.1
     assert d["real"]["skipped"].startswith("the dlib landmark detector is not installed: pip install")
     assert d["real"]["clip"].endswith("face_clip.mp4")
+    # only opencl asked for, and it cannot run: the device error (exit 17), not an empty result
+    assert main(FIT_ARGS + ["--backends", "opencl", "--json", "--quiet"]) == 17
+    io = capsys.readouterr()
+    assert "bench fit: no backend can run: opencl: " in io.err and "no OpenCL platform found" in io.err
+    assert not io.out
 
 
 def test_bench_fit_real_set_without_a_clip_is_skipped(tmp_path):

@@ -251,6 +251,8 @@ def _fitters(model, backends, device, options, skipped: dict, args) -> dict:
         except OpenCLDeviceError as e:
             skipped[b] = str(e)
             _log(args, f"backend {b} skipped: {e}")
+    if not out:  # nothing to measure (--backends opencl with no usable device): the device error, exit 17
+        raise OpenCLDeviceError("bench fit: no backend can run: " + "; ".join(f"{b}: {w}" for b, w in skipped.items()))
     return out
 
 
