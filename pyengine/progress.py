@@ -55,6 +55,13 @@ class Progress:
             )  # fmt: skip
 
     # ---- counting
+    def set_total(self, total: int | None) -> None:
+        """The total, once known or when it grows (a batch learns its frames job by job)."""
+        total = int(total) if total else None
+        if total != self.total:
+            self.total = total
+            if self._bar is not None:
+                self._bar.total = total
     def update(self, done: int, tracked: int | None = None, force: bool = False, status: str | None = None) -> None:
         """Set the count to ``done`` (``tracked`` of them tracked)."""
         if tracked is not None and done:

@@ -24,6 +24,7 @@ import pytest  # noqa: E402
 
 from pyengine.aam.model import TrainingConfig, save_model, train  # noqa: E402
 from pyengine.errors import ManifestError  # noqa: E402
+from pyengine.options import TransferOptions  # noqa: E402
 from pyengine.tools import synth  # noqa: E402
 from pyengine.tools.batch import (  # noqa: E402
     Segment,
@@ -117,7 +118,12 @@ def test_manifest_errors_name_the_line(tmp_path):
         ('{"input": "a.mp4", "output": "../a.mp4", "source": "s.npz", "avatar": "x"}', "inside OUTDIR"),
         ('{"input": "a.mp4", "output": "a.avi", "source": "s.npz", "avatar": "x"}', "must end in"),
         ('{"input": "a.mp4", "output": "a.mp4", "source": "s.npz", "avatar": "x", "speed": 2}', "unknown key 'speed'"),
-        ('{"input": "a.mp4", "output": "a.mp4", "source": "s.npz", "avatar": "x", "mode": "paint"}', "'mode'"),
+        ('{"input": "a.mp4", "output": "a.mp4", "source": "s.npz", "avatar": "x", "mode": "paint"}',
+         "mode must be one of clone, reshape, got 'paint'"),
+        ('{"input": "a.mp4", "output": "a.mp4", "source": "s.npz", "avatar": "x", "scaling": "no"}',
+         "scaling must be true or false"),
+        ('{"input": "a.mp4", "output": "a.mp4", "source": "s.npz", "avatar": "x", "smoothing": 2}',
+         "smoothing must be a number in [0, 0.95]"),
         ('{"input": "a.mp4", "output": "a.mp4", "source": "s.npz", "avatar": "x", "crf": "high"}', "'crf'"),
     ]
     for text, want in cases:
@@ -128,10 +134,13 @@ def test_manifest_errors_name_the_line(tmp_path):
     m.write_text(json.dumps(_job("a.mp4", "x/o.mp4")) + "\n" + json.dumps(_job("b.mp4", "x/o.mp4")) + "\n")
     with pytest.raises(ManifestError, match=r"also written by line 1 \(line 2\)"):
         parse_manifest(m, out)
-    m.write_text(json.dumps(_job("a.mp4", "x/o.mp4", crf=20, mode="reshape")) + "\n")
+    m.write_text(json.dumps(_job("a.mp4", "x/o.mp4", crf=20, mode="reshape", scaling=False, color_reference="r.json"))
+                 + "\n")  # fmt: skip
     (job,) = parse_manifest(m, out)
     assert job.input == str(tmp_path / "a.mp4") and job.output == str(out / "x" / "o.mp4")
-    assert job.source == str(tmp_path / "models" / "alice.npz") and job.crf == 20 and job.mode == "reshape"
+    assert job.source == str(tmp_path / "models" / "alice.npz") and job.crf == 20
+    # the transfer options of the line, as the command line and Engine take them; the reference beside the manifest
+    assert job.options == TransferOptions(mode="reshape", scaling=False, color_reference=str(tmp_path / "r.json"))
 
 
 def test_plan_cuts_at_keyframes_with_warmup():

@@ -63,19 +63,20 @@ from dataclasses import asdict, dataclass, field
 from fractions import Fraction
 from pathlib import Path
 
-from ..errors import BatchError, ManifestError, MissingExtraError, PyengineError
+from ..errors import BatchError, ManifestError, MissingExtraError, PyengineError, UsageError
+from ..options import FIELDS as OPTION_FIELDS
+from ..options import TransferOptions
+from ..progress import Progress, say
 
-#: Manifest keys: required ones, then the optional ones with their defaults.
+#: Manifest keys: required ones, then the optional ones with their defaults
+#: (the transfer options' keys and checks are :mod:`pyengine.options`').
 REQUIRED_KEYS = ("input", "output", "source", "avatar")
 OPTIONAL_KEYS = {
-    "mode": "clone",
-    "color": "pca",
-    "color_reference": None,
+    **{f.name: f.default for f in OPTION_FIELDS},
     "subjects": None,
     "codec": "libx264",
     "crf": None,
     "preset": None,
-    "smoothing": 0.3,
     "compositor": "native",
     "backend": "auto",
 }
@@ -101,14 +102,11 @@ class Job:
     rel_output: str
     source: str
     avatar: str
-    mode: str = "clone"
-    color: str = "pca"
-    color_reference: str | None = None
+    options: TransferOptions = field(default_factory=TransferOptions)
     subjects: str | None = None
     codec: str = "libx264"
     crf: int | None = None
     preset: str | None = None
-    smoothing: float = 0.3
     compositor: str = "native"
     backend: str = "auto"
 
@@ -155,20 +153,17 @@ def parse_manifest(path, outdir) -> list[Job]:
             if unknown:
                 known = ", ".join(list(REQUIRED_KEYS) + list(OPTIONAL_KEYS))
                 raise ManifestError(f"unknown key {unknown[0]!r} (keys: {known})", path, n)
-            for k in ("input", "output", "source", "avatar", "color_reference", "subjects", "codec", "preset"):
+            for k in ("input", "output", "source", "avatar", "subjects", "codec", "preset"):
                 if k in d and d[k] is not None and (not isinstance(d[k], str) or not d[k]):
                     raise ManifestError(f"{k!r} must be a non-empty string", path, n)
             opts = {k: d.get(k, v) for k, v in OPTIONAL_KEYS.items()}
-            if opts["mode"] not in ("clone", "reshape"):
-                raise ManifestError(f"'mode' must be clone or reshape, got {opts['mode']!r}", path, n)
-            if opts["color"] not in ("pca", "mk", "none"):
-                raise ManifestError(f"'color' must be pca, mk or none, got {opts['color']!r}", path, n)
+            try:
+                transfer_options = TransferOptions.from_mapping(d, base=base)
+            except UsageError as e:
+                raise ManifestError(str(e), path, n) from None
             crf = opts["crf"]
             if crf is not None and (isinstance(crf, bool) or not isinstance(crf, int) or not 0 <= crf <= 63):
                 raise ManifestError(f"'crf' must be an integer 0..63, got {crf!r}", path, n)
-            sm = opts["smoothing"]
-            if isinstance(sm, bool) or not isinstance(sm, (int, float)) or not 0.0 <= sm <= 0.95:
-                raise ManifestError(f"'smoothing' must be a number in [0, 0.95], got {sm!r}", path, n)
             rel = d["output"]
             rp = Path(rel)
             if rp.is_absolute() or ".." in rp.parts:
@@ -182,7 +177,7 @@ def parse_manifest(path, outdir) -> list[Job]:
                 raise ManifestError(f"output {rel!r} is also written by line {seen[rel]}", path, n)
             seen[rel] = n
             inp = _resolve(base, d["input"])
-            cref, subj = opts["color_reference"], opts["subjects"]
+            subj = opts["subjects"]
             out = os.fspath(outdir / rp)
             if "://" not in inp and os.path.abspath(inp) == out:
                 raise ManifestError("the output would overwrite the input", path, n)
@@ -190,10 +185,9 @@ def parse_manifest(path, outdir) -> list[Job]:
                 Job(
                     line=n, input=inp, output=out, rel_output=rel, source=_resolve(base, d["source"]),
                     avatar=d["avatar"],
-                    color_reference=None if cref is None else _resolve(base, cref),
                     subjects=None if subj is None else _resolve(base, subj),
-                    mode=opts["mode"], color=opts["color"], codec=opts["codec"], crf=crf, preset=opts["preset"],
-                    smoothing=float(sm), compositor=opts["compositor"], backend=opts["backend"],
+                    options=transfer_options, codec=opts["codec"], crf=crf, preset=opts["preset"],
+                    compositor=opts["compositor"], backend=opts["backend"],
                 )
             )  # fmt: skip
     if not jobs:
@@ -397,7 +391,8 @@ def process_segment(spec: dict, data: bytes, source_model, avatar, report=None) 
     t0 = time.perf_counter()
     tb = Fraction(*spec["tb"])
     engine = Engine(
-        source_model, avatar, compositor=spec["compositor"], backend=spec["backend"], smoothing=spec["smoothing"]
+        source_model, avatar, options=TransferOptions(**spec["options"]), compositor=spec["compositor"],
+        backend=spec["backend"],
     )
     with tempfile.TemporaryDirectory(prefix="pyengine-seg-") as td:
         src = os.path.join(td, "in.nut")
@@ -486,7 +481,7 @@ def _segment_timing(path, spec) -> tuple[Fraction, Fraction]:
         return st.time_base, Fraction(0)
 
 
-# worker-side cache of built avatars: (model refs, mode, colour) -> Avatar
+# worker-side cache of built avatars: (model refs, transfer options, colour reference) -> Avatar
 _AVATARS: dict = {}
 
 
@@ -539,8 +534,8 @@ def _segment_task_body(spec, data, model_refs, reference, board):
 
     from ..avatar.transfer import Avatar
 
-    cache_key = (tuple(sorted((c, r.hex()) for c, r in model_refs.items())), spec["mode"], spec["color"],
-                 spec.get("reference_id"))  # fmt: skip
+    options = TransferOptions(**spec["options"])
+    cache_key = (tuple(sorted((c, r.hex()) for c, r in model_refs.items())), options, spec.get("reference_id"))
     avatar = _AVATARS.get(cache_key)
     if avatar is None:
         # one object per model: the avatar tells components that come from the
@@ -549,8 +544,7 @@ def _segment_task_body(spec, data, model_refs, reference, board):
         fetched = dict(zip(unique, ray.get(list(unique.values()))))
         models = {c: fetched[r.hex()] for c, r in model_refs.items()}
         source = models.pop("__source__")
-        avatar = Avatar(source, models, mode=spec["mode"], colour_method=spec["color"], reference=reference,
-                        label=spec["avatar_label"])  # fmt: skip
+        avatar = Avatar(source, models, reference=reference, label=spec["avatar_label"], **options.avatar_kwargs())
         if len(_AVATARS) >= 4:
             _AVATARS.pop(next(iter(_AVATARS)))
         _AVATARS[cache_key] = avatar
@@ -903,7 +897,6 @@ def _drive(ray, todo, outdir, segment_seconds, warmup, retries, progress, max_pi
     task = ray.remote(num_cpus=1, max_retries=max(retries, 0))(_ray_segment_task)
     model_refs: dict[str, object] = {}  # real path -> ObjectRef (each model shipped once)
     ref_refs: dict[str, object] = {}
-    t0 = time.perf_counter()
 
     def put_model(path):
         rp = os.path.realpath(path)
@@ -921,8 +914,7 @@ def _drive(ray, todo, outdir, segment_seconds, warmup, retries, progress, max_pi
         pending[:] = [(s2, i) for s2, i in pending if s2 is not st]
         if st.workdir:
             shutil.rmtree(st.workdir, ignore_errors=True)
-        if progress:
-            sys.stderr.write(f"\npyengine batch: job line {st.job.line} failed: {st.error}\n")
+        say(progress, f"pyengine batch: job line {st.job.line} failed: {st.error}")
 
     def prepare(st: _JobState) -> None:
         job = st.job
@@ -935,8 +927,8 @@ def _drive(ray, todo, outdir, segment_seconds, warmup, retries, progress, max_pi
             for c, name in parts.items():
                 refs[c] = refs["__source__"] if name == SOURCE else put_model(resolve_subject(name, subject_dir))
             reference = None
-            if job.color_reference:
-                rp = os.path.realpath(job.color_reference)
+            if job.options.color_reference:
+                rp = os.path.realpath(job.options.color_reference)
                 if rp not in ref_refs:
                     ref_refs[rp] = ray.put(load_reference(rp))
                 reference = ref_refs[rp]
@@ -951,10 +943,10 @@ def _drive(ray, todo, outdir, segment_seconds, warmup, retries, progress, max_pi
                 "tb": [index.time_base.numerator, index.time_base.denominator],
                 "rate": [index.rate.numerator, index.rate.denominator] if index.rate else None,
                 "width": index.width, "height": index.height, "codec": job.codec, "crf": job.crf,
-                "preset": job.preset, "mode": job.mode, "color": job.color, "compositor": job.compositor,
-                "backend": job.backend, "smoothing": job.smoothing, "label": job.input, "avatar_label": label,
+                "preset": job.preset, "options": job.options.as_dict(), "compositor": job.compositor,
+                "backend": job.backend, "label": job.input, "avatar_label": label,
                 "ordered_by_decode": any(p is None for p in index.pts),
-                "reference_id": job.color_reference,
+                "reference_id": job.options.color_reference,
             }  # fmt: skip
             st.refs, st.reference = refs, reference
         except Exception as e:  # noqa: BLE001 - the job fails, the batch goes on
@@ -994,6 +986,7 @@ def _drive(ray, todo, outdir, segment_seconds, warmup, retries, progress, max_pi
     queue = list(todo)
     last_bar = 0.0
     frames_done_final = 0
+    bar = Progress(None, progress, label="batch")
     try:
         while queue or pending or in_flight:
             while len(in_flight) < window and (pending or queue):
@@ -1029,7 +1022,7 @@ def _drive(ray, todo, outdir, segment_seconds, warmup, retries, progress, max_pi
             now = time.perf_counter()
             if progress and now - last_bar > 0.5:
                 last_bar = now
-                _progress_line(ray, board, todo, frames_done_final, now - t0)
+                _progress_update(bar, ray, board, todo, frames_done_final)
     except BaseException:
         for r in in_flight:
             ray.cancel(r, force=True)
@@ -1048,9 +1041,8 @@ def _drive(ray, todo, outdir, segment_seconds, warmup, retries, progress, max_pi
                 if n:
                     st.attempts[i] = max(st.attempts.get(i, 0), n)
         ray.kill(board)
-    if progress:
-        _progress_line(ray, None, todo, frames_done_final, time.perf_counter() - t0)
-        sys.stderr.write("\n")
+    _progress_update(bar, ray, None, todo, frames_done_final, force=True)
+    bar.close()
     return {
         "ray": {
             "address": ray.get_runtime_context().gcs_address,
@@ -1061,7 +1053,11 @@ def _drive(ray, todo, outdir, segment_seconds, warmup, retries, progress, max_pi
     }
 
 
-def _progress_line(ray, board, todo, frames_final, elapsed) -> None:
+def _progress_update(bar: Progress, ray, board, todo, frames_final, force: bool = False) -> None:
+    """The batch's progress: frames done (the tasks' reports between their
+    results), with jobs and segments done as the status."""
+    if not bar.enabled:
+        return
     frames = frames_final
     if board is not None:
         try:
@@ -1073,13 +1069,7 @@ def _progress_line(ray, board, todo, frames_final, elapsed) -> None:
     failed = sum(s.status == "failed" for s in todo)
     segs = sum(len(s.segments) for s in todo)
     segs_done = sum(len(s.seg_outputs) for s in todo)
-    total = sum(sum(x.frames for x in s.segments) for s in todo if s.segments)
-    fps = frames / elapsed if elapsed > 0 else 0.0
-    parts = [
-        f"jobs {jobs_done}/{len(todo)}" + (f" ({failed} failed)" if failed else ""),
-        f"segments {segs_done}/{segs}",
-        f"frames {frames}" + (f"/{total}" if total else ""),
-        f"{fps:6.1f} fps",
-    ]
-    sys.stderr.write("\r" + "  ".join(parts) + "  ")
-    sys.stderr.flush()
+    bar.set_total(sum(sum(x.frames for x in s.segments) for s in todo if s.segments) or None)
+    status = f"jobs {jobs_done}/{len(todo)}" + (f" ({failed} failed)" if failed else "")
+    status += f", segments {segs_done}/{segs}"
+    bar.update(frames, status=status, force=force)

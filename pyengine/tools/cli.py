@@ -233,7 +233,7 @@ def cmd_sheet(args):
 def _backend_args(p):
     p.add_argument(
         "--backend", choices=["auto", "opencl", "numpy"], default="auto",
-        help="fitting backend (default auto: OpenCL when a platform exists, else numpy)",
+        help="fitting backend (default auto: OpenCL when a device exists, else numpy; opencl without a device: exit 17)",
     )  # fmt: skip
     p.add_argument("--device", default=None, help="OpenCL platform/device by name (default: $PYENGINE_OPENCL)")
 
@@ -387,7 +387,8 @@ def cmd_transfer(args):
 # --------------------------------------------------------------------- batch
 def _batch_args(p):
     p.add_argument("manifest", help="JSON lines, one job each: input, output (relative to OUTDIR), source, avatar, "
-                   "optional mode, color, color_reference, subjects, codec, crf, preset, smoothing")  # fmt: skip
+                   f"optional {', '.join(options.option_names())}, subjects, codec, crf, preset, compositor, "
+                   "backend")  # fmt: skip
     p.add_argument("-o", "--outdir", required=True, help="directory the outputs (and batch_summary.json) go to")
     p.add_argument("--ray-address", default=None, help="join this Ray cluster (default: start a local Ray)")
     p.add_argument("--num-cpus", type=int, default=None, help="CPUs of the local Ray (default: this machine's cores)")
@@ -416,7 +417,7 @@ def cmd_batch(args):
     summary = run_batch(
         args.manifest, args.outdir, ray_address=args.ray_address, num_cpus=args.num_cpus,
         segment_seconds=args.segment_seconds or None, warmup=args.warmup, retries=args.retries, force=args.force,
-        progress=(not args.quiet) and sys.stderr.isatty(), max_pixels=args.max_pixels, summary_path=args.summary,
+        progress=not args.quiet, max_pixels=args.max_pixels, summary_path=args.summary,
     )  # fmt: skip
     if args.json:
         print(json.dumps(summary, indent=1))

@@ -1,7 +1,8 @@
 """The streaming engine (DESIGN §1, §8): decode ∥ track ∥ transfer ∥ composite ∥ encode.
 
-Four threads joined by bounded queues, so memory stays flat however long the
-stream is. Every input frame yields exactly one output frame with the same
+Threads (decode, one per processor step, encode: five for the Engine) joined
+by bounded queues, so memory stays flat however long the stream is. Every
+input frame yields exactly one output frame with the same
 ``pts``; packets of the other streams (audio, subtitles) are remuxed in their
 demux order without re-encoding.
 
