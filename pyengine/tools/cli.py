@@ -233,7 +233,7 @@ def cmd_sheet(args):
 def _backend_args(p):
     p.add_argument(
         "--backend", choices=["auto", "opencl", "numpy"], default="auto",
-        help="fitting backend (default auto: OpenCL when a device exists, else numpy; opencl without a device: exit 17)",
+        help="fitting backend (default auto: OpenCL when a device exists, else numpy; opencl with none: exit 17)",
     )  # fmt: skip
     p.add_argument("--device", default=None, help="OpenCL platform/device by name (default: $PYENGINE_OPENCL)")
 
