@@ -48,7 +48,8 @@ class Engine:
 
     Use :meth:`process` on single frames (RGB or RGBA arrays, returned in
     the same layout), :meth:`process_frames` on a stream of
-    ``av.VideoFrame`` (timestamps kept), or pass the engine to :func:`run`.
+    ``av.VideoFrame`` (timestamps kept), :meth:`stream` for a threaded
+    push/pull stream (``feed`` / ``frames``), or pass the engine to :func:`run`.
     Frames are expected in order: the tracker carries each fit into the next
     frame.
     """
@@ -154,6 +155,16 @@ class Engine:
             rgba = frame_to_rgba(f)  # a fresh array: drawn into in place
             layers = self.analyse(rgba)
             yield rgba_to_frame(rgba if layers is None else self.render(rgba, layers), f)
+
+    def stream(self, *, queue_size: int = 8):
+        """A :class:`~pyengine.embed.FrameStream` over this engine: ``feed(frame)``
+        from a capture loop's thread, ``frames()`` from a send loop's, the
+        steps (track ∥ transfer ∥ composite) in threads of their own between
+        bounded queues of ``queue_size`` frames. One stream at a time per
+        engine (the tracker carries each fit into the next frame)."""
+        from .embed import FrameStream
+
+        return FrameStream(self, queue_size=queue_size)
 
     def tracked_count(self) -> int:
         return self.tracked
