@@ -130,11 +130,8 @@ def test_zero_frames(tmp_path):
         pipeline.run(p, tmp_path / "o.mp4", progress=False)
 
 
-def test_odd_size_and_too_large(tmp_path):
-    p = tmp_path / "odd.mkv"
-    write_video(p, n=3, size=(63, 95), codec="mpeg4", audio=False)
-    with pytest.raises(UnsupportedVideoError, match="odd"):
-        pipeline.run(p, tmp_path / "o.mp4", progress=False)
+def test_too_large(tmp_path):
+    # (odd sizes are written at their own size: tests/test_inputs.py)
     p2 = tmp_path / "big.mkv"
     write_video(p2, n=2, size=(2160, 3840), audio=False, codec="mpeg4")
     with pytest.raises(UnsupportedVideoError, match="over the limit"):

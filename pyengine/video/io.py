@@ -13,8 +13,10 @@ naming the file.
 
 from __future__ import annotations
 
+import bisect
 import os
 import sys
+from collections import deque
 from dataclasses import dataclass
 from fractions import Fraction
 from pathlib import Path
@@ -46,8 +48,72 @@ STREAM_FORMATS = {"mpegts": "mpegts", "matroska": "matroska", "mkv": "matroska",
 _EXT_FORMATS = {".ts": "mpegts", ".mkv": "matroska", ".mp4": "mp4", ".mov": "mov", ".webm": "webm"}
 
 
+#: How many decoded frames are held to put their timestamps back in order
+#: (packed B-frames displace a timestamp by one frame).
+_REORDER_DEPTH = 4
+
+
 def _label(src) -> str:
     return "<stdin>" if src == "-" else os.fspath(src)
+
+
+def _note(notes: list, label: str, text: str) -> None:
+    if text not in notes:
+        notes.append(text)
+        print(f"pyengine: note: {label}: {text}", file=sys.stderr)
+
+
+#: Encoders that need even sizes for 4:2:0 (and an even width for 4:2:2).
+_EVEN_SIZE_CODECS = ("libx264", "libx264rgb", "libx265", "h264_", "hevc_")
+
+
+def _describe(pix_fmt: str | None) -> tuple[str, int]:
+    """(chroma "420"/"422"/"444", bits per sample) of a pixel format; grey,
+    palette and unknown formats count as 8-bit 4:2:0 (the avatar adds colour)."""
+    try:
+        fm = av.VideoFormat(pix_fmt or "yuv420p")
+    except (ValueError, av.error.FFmpegError, TypeError):
+        return "420", 8
+    comps = fm.components
+    if len(comps) < 3 or fm.has_palette:
+        return "420", 8
+    bits = max(c.bits for c in comps)
+    sub_x, sub_y = fm.chroma_width(64) < 64, fm.chroma_height(64) < 64
+    return ("420" if sub_x and sub_y else "422" if sub_x else "444"), bits
+
+
+def choose_pix_fmt(codec: str, supported: list[str], in_fmt: str | None, width: int, height: int):
+    """``(pix_fmt, note)``: the output pixel format for an input's, and why it
+    differs (``None`` when the input's chroma and bit depth are kept).
+
+    The input's chroma subsampling (4:2:0, 4:2:2, 4:4:4) and bit depth (8,
+    10) are kept where the encoder takes them; an odd width or height, which
+    H.264/HEVC code in 4:2:0 only at even sizes, is written at its own size
+    as 4:2:2 (odd height) or 4:4:4 (odd width).
+    """
+    chroma, bits = _describe(in_fmt)
+    want, reason = chroma, None
+    even = codec.startswith(_EVEN_SIZE_CODECS)
+    if even and width % 2 and want != "444":
+        want, reason = "444", f"odd frame size {width}x{height}: {codec} codes an odd width only in 4:4:4"
+    elif even and height % 2 and want == "420":
+        want, reason = "422", f"odd frame size {width}x{height}: {codec} codes 4:2:0 only at even sizes"
+    deep = "10le" if bits > 8 else ""
+    names = [f"yuv{want}p{deep}"]
+    if (in_fmt or "").startswith("yuvj") and not deep:
+        names.insert(0, f"yuvj{want}p")  # full range kept
+    if deep:
+        names.append(f"yuv{want}p")
+    if want == "420" or not even:
+        names.append("yuv420p")
+    names += ["yuv444p", "yuv422p"] if want == "444" else ["yuv422p", "yuv444p"]
+    out = next((n for n in names if n in supported), supported[0]) if supported else names[0]
+    got = _describe(out)
+    if reason is None and (got[0] != chroma or got[1] < min(bits, 10)):
+        reason = f"{codec} cannot write {names[0]}"
+    if reason is None and bits > 10:
+        reason = f"{codec} writes at most 10 bits here"
+    return out, (None if reason is None else f"pixel format {in_fmt or 'unknown'} written as {out} ({reason})")
 
 
 @dataclass(frozen=True)
@@ -61,6 +127,7 @@ class VideoInfo:
     frames: int  # declared frame count, 0 when unknown
     codec: str
     container: str
+    pix_fmt: str | None = None  # the decoder's pixel format (None: unknown, written as yuv420p)
 
 
 class Reader:
@@ -101,11 +168,6 @@ class Reader:
         if w <= 0 or h <= 0:
             self.container.close()
             raise NotAVideoError("video stream has no frame size (undecodable stream)", self.label)
-        if w % 2 or h % 2:
-            self.container.close()
-            raise UnsupportedVideoError(
-                f"odd frame size {w}x{h}: H.264/yuv420p needs even width and height", self.label
-            )
         if w * h > max_pixels:
             self.container.close()
             raise UnsupportedVideoError(
@@ -123,8 +185,43 @@ class Reader:
             frames=int(self.video.frames or 0),
             codec=cc.name,
             container=self.container.format.name,
+            pix_fmt=cc.pix_fmt,
         )
         self.frames_decoded = 0
+        #: frames whose timestamp was missing, out of order or repeated and was replaced
+        self.timestamps_fixed = 0
+        #: True/False once the first frame is decoded (interlaced = its fields are woven)
+        self.interlaced: bool | None = None
+        #: what was done about unusual input, one line each (printed once on stderr, in --stats)
+        self.notes: list[str] = []
+
+    def note(self, text: str) -> None:
+        """Print ``text`` once on stderr and keep it for ``--stats``."""
+        _note(self.notes, self.label, text)
+
+    def _retime(self, held: deque, known: list, last: list, step: int, flush: bool):
+        """Yield the held frames that are ready (all with ``flush``), each with
+        a strictly increasing pts: the smallest timestamp still held (the
+        decoder gives frames in display order; a demuxer that lost the
+        reordering -- packed B-frames in AVI -- gives their timestamps out of
+        order), or the last one plus a frame's duration when it is missing or
+        not after the last (as ffmpeg's best-effort timestamps)."""
+        while held and (flush or len(held) > _REORDER_DEPTH):
+            frame, ts = held.popleft()
+            if ts is not None:
+                ts = known.pop(0)
+            if ts is None or (last[0] is not None and ts <= last[0]):
+                ts = 0 if last[0] is None else last[0] + step
+            if ts != frame.pts:
+                self.timestamps_fixed += 1
+                if self.timestamps_fixed == 1:
+                    self.note(
+                        f"video timestamps out of order or missing (from frame {self.frames_decoded - len(held) - 1}): "
+                        "best-effort timestamps used, every frame kept"
+                    )
+            frame.pts = ts
+            last[0] = ts
+            yield frame
 
     def items(self):
         """Yield ``("video", frame)`` / ``("packet", packet)`` in demux order.
@@ -134,19 +231,38 @@ class Reader:
         decodes no frame at all raises :class:`EmptyVideoError`.
         """
         streams = [self.video] + self.others
+        held: deque = deque()  # decoded frames not yet given out, with their timestamps
+        known: list = []  # the held frames' timestamps, sorted
+        last: list = [None]  # the last timestamp given out
+        tb, rate = self.info.time_base, self.info.rate
+        step = max(1, round(1 / (rate * tb))) if rate and tb else 1
+        damage = None
         try:
             for packet in self.container.demux(streams):
                 if packet.stream.index == self.video.index:
                     for frame in packet.decode():
                         self.frames_decoded += 1
-                        yield "video", frame
+                        if self.interlaced is None:
+                            self.interlaced = bool(frame.interlaced_frame)
+                        ts = frame.pts if frame.pts is not None else frame.best_effort_timestamp
+                        held.append((frame, ts))
+                        if ts is not None:
+                            bisect.insort(known, ts)
+                        for f in self._retime(held, known, last, step, flush=False):
+                            yield "video", f
                 elif packet.dts is not None:
                     yield "packet", packet
         except av.error.FFmpegError as e:
+            damage = e
+        # the frames before the damage (or the end) are given out before the error
+        for f in self._retime(held, known, last, step, flush=True):
+            yield "video", f
+        if damage is not None:
             raise CorruptVideoError(
-                f"damaged after {self.frames_decoded} frames ({e.strerror or e}); the frames before were processed",
+                f"damaged after {self.frames_decoded} frames ({damage.strerror or damage}); "
+                "the frames before were processed",
                 self.label,
-            ) from None
+            )
         if self.frames_decoded == 0:
             raise EmptyVideoError("the video stream holds no frames", self.label)
         if self.info.frames and self.frames_decoded < self.info.frames and self.src != "-":
@@ -195,6 +311,7 @@ class Writer:
         threads: int = 0,
         keep_partial: bool = False,
         rotation: float = 0.0,
+        interlaced: bool = False,
     ):
         self.dst = dst if dst == "-" else os.fspath(dst)
         self.label = "<stdout>" if self.dst == "-" else self.dst
@@ -230,7 +347,20 @@ class Writer:
         self.video.time_base = info.time_base
         self.video.codec_context.time_base = info.time_base
         pix_fmts = [f.name for f in (self.video.codec.video_formats or [])]
-        self.video.pix_fmt = "yuv420p" if not pix_fmts or "yuv420p" in pix_fmts else pix_fmts[0]
+        #: what was done about the input's format, one line each (printed once on stderr)
+        self.notes: list[str] = []
+        # the input's chroma and bit depth where the encoder takes them (odd sizes too)
+        self.pix_fmt, why = choose_pix_fmt(codec, pix_fmts, info.pix_fmt, info.width, info.height)
+        self.video.pix_fmt = self.pix_fmt
+        if why:
+            _note(self.notes, self.label, why)
+        in_bits = _describe(info.pix_fmt)[1]
+        if in_bits > 8:
+            _note(self.notes, self.label, f"{in_bits}-bit input: frames processed at 8 bits per channel")
+        if interlaced:
+            fl = av.codec.context.Flags
+            self.video.codec_context.flags |= int(fl.interlaced_dct | fl.interlaced_me)
+            _note(self.notes, self.label, "interlaced input: frames processed as woven fields, written interlaced")
         self.video.thread_type = "AUTO"
         if threads:
             self.video.codec_context.thread_count = threads

@@ -94,6 +94,7 @@ class RunStats:
     wall_s: float = 0.0
     stages: dict = field(default_factory=dict)
     processor: dict = field(default_factory=dict)
+    input: dict = field(default_factory=dict)  # pixel formats, timestamps fixed, notes (video/io.py)
 
     def as_dict(self) -> dict:
         d = {
@@ -106,6 +107,8 @@ class RunStats:
         }
         if self.frames_warmup or self.frames_left_out:
             d["frames_warmup"], d["frames_left_out"] = self.frames_warmup, self.frames_left_out
+        if self.input:
+            d["input"] = self.input
         d.update(self.processor)
         return d
 
@@ -198,6 +201,7 @@ def run(
             threads=codec_threads,
             keep_partial=keep_partial,
             rotation=rotation,
+            interlaced=bool(reader.interlaced),
         )
 
     def fail(e: BaseException) -> None:
@@ -344,6 +348,14 @@ def run(
         stats.wall_s = time.perf_counter() - t0
         bar.update(stats.frames_out, tracked_fn() if tracked_fn else None, force=True)
         bar.close()
+        w = writer_box.get("w")
+        stats.input = {
+            "pix_fmt": info.pix_fmt,
+            "pix_fmt_out": w.pix_fmt if w is not None else None,
+            "interlaced": bool(reader.interlaced),
+            "timestamps_fixed": reader.timestamps_fixed,
+            "notes": reader.notes + (w.notes if w is not None else []),
+        }
         if hasattr(processor, "stats"):
             stats.processor = processor.stats()
         if stats_path:
