@@ -67,11 +67,7 @@ pub fn composite(
     threads: usize,
 ) -> Result<(), ComposeError> {
     validate(frame, layers)?;
-    let threads = if threads == 0 {
-        default_threads()
-    } else {
-        threads
-    };
+    let threads = resolve_threads(threads);
     match backend {
         Backend::Fused => {
             crate::raster::composite(frame, layers, threads);
@@ -94,11 +90,15 @@ pub fn composite_fused(
     portable: bool,
 ) -> Result<(), ComposeError> {
     validate(frame, layers)?;
-    let threads = if threads == 0 {
+    crate::raster::composite_with(frame, layers, resolve_threads(threads), portable);
+    Ok(())
+}
+
+/// `threads` as given, or one per core for 0.
+fn resolve_threads(threads: usize) -> usize {
+    if threads == 0 {
         default_threads()
     } else {
         threads
-    };
-    crate::raster::composite_with(frame, layers, threads, portable);
-    Ok(())
+    }
 }
