@@ -21,7 +21,8 @@ echo "== ruff"
 ruff check pyengine tests ci
 echo "== pytest"
 set +e
-python -m pytest -q "$@"
+# the GStreamer element tests need ci/apt.sh's packages: their absence fails them unless PYENGINE_REQUIRE_GST=0
+PYENGINE_REQUIRE_GST="${PYENGINE_REQUIRE_GST:-1}" python -m pytest -q "$@"
 rc=$?
 set -e
 if [ "$rc" -eq 5 ]; then
