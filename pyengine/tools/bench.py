@@ -1139,3 +1139,119 @@ def transfer_timings(
     finally:
         cv2.setNumThreads(old_threads)
     return out
+
+
+# --------------------------------------------------------------------------
+# bench live
+
+
+def _live_args(p):
+    p.add_argument("--frames", type=int, default=300, help="frames sent in real time (default 300: 10 s)")
+    p.add_argument("--size", default="640x360", help="WIDTHxHEIGHT of the generated clip (default 640x360)")
+    p.add_argument("--fps", type=int, default=30, help="frame rate of the clip (default 30)")
+    p.add_argument("--source", default="alice", help="synthetic source subject (default alice)")
+    p.add_argument("--avatar", default="face=ogre,mouth=goblin,nose=ogre,eyes=joker", help="avatar spec")
+    p.add_argument("--behind", default="drop", choices=("drop", "pass", "wait"), help="--behind (default drop)")
+    p.add_argument("--backend", default="auto", help="fitting backend (default auto)")
+    p.add_argument("--workdir", default=None, help="keep the generated clip and models here (default: a temp dir)")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.add_argument("--quiet", action="store_true")
+
+
+@bench("live", "latency of a clip sent in real time over UDP (mpegts) through transfer, received over UDP", _live_args)
+def bench_live(args) -> dict:
+    """The clip (zerolatency H.264, like a live encoder's) is sent over UDP on
+    127.0.0.1 at its own pace into ``pyengine transfer`` (a child process, live
+    mode), whose output goes over UDP to a receiver thread here. Reported: the
+    transfer's own per-frame latency (decoded → sent, from ``--stats``) and
+    the wire-to-wire latency (sent by the sender → decoded by the receiver)."""
+    import os
+    import subprocess
+    import tempfile
+    from fractions import Fraction
+
+    import av
+    import numpy as np
+
+    from ..errors import PyengineError, UsageError
+    from ..video import live
+    from .synth import write_performance
+
+    try:
+        w, h = (int(x) for x in args.size.lower().split("x"))
+    except ValueError:
+        raise UsageError(f"--size {args.size!r}: expected WIDTHxHEIGHT") from None
+    work = args.workdir or tempfile.mkdtemp(prefix="pyengine-bench-live-")
+    models = _synthetic_models(args, work)
+    clip = os.path.join(work, f"live_{w}x{h}_{args.frames}.mp4")
+    if not os.path.exists(clip):
+        raw = clip + ".src.mp4"
+        _log(args, f"rendering a {args.frames}-frame {w}x{h} {args.fps} fps performance of {args.source}")
+        write_performance(raw, raw + ".jsonl", args.source, n_frames=args.frames, fps=args.fps, seed=1,
+                          size=(h, w), audio=False)  # fmt: skip
+        with av.open(raw) as i, av.open(clip + ".partial.mp4", "w") as o:  # as a live encoder sends it
+            vs = o.add_stream("libx264", rate=args.fps)
+            vs.width, vs.height, vs.pix_fmt = w, h, "yuv420p"
+            vs.options = {"tune": "zerolatency", "preset": "veryfast", "crf": "20"}
+            for k, f in enumerate(i.decode(video=0)):
+                f.pts, f.time_base = k, Fraction(1, args.fps)
+                for p in vs.encode(f):
+                    o.mux(p)
+            for p in vs.encode():
+                o.mux(p)
+        os.replace(clip + ".partial.mp4", clip)
+    pin, pout = live.free_udp_port(), live.free_udp_port()
+    stats_path = os.path.join(work, "live_stats.json")
+    rx = live.Receiver(f"udp://127.0.0.1:{pout}", timeout=5, open_timeout=120)
+    if not live.wait_udp_bound(pout, 10):
+        raise PyengineError("bench live: the receiver did not bind its port")
+    cmd = [sys.executable, "-m", "pyengine", "transfer", f"udp://127.0.0.1:{pin}", "-o", f"udp://127.0.0.1:{pout}",
+           "--source", os.path.join(models, f"{args.source}.npz"), "--avatar", args.avatar, "--subjects", models,
+           "--behind", args.behind, "--timeout", "2", "--stats", stats_path, "--quiet",
+           "--backend", args.backend]  # fmt: skip
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        if not live.wait_udp_bound(pin, 120, alive=lambda: proc.poll() is None):
+            raise PyengineError(f"bench live: transfer did not start: {proc.communicate()[1].decode().strip()}")
+        _log(args, f"sending {args.frames} frames in real time")
+        sent = live.send_realtime(clip, f"udp://127.0.0.1:{pin}?pkt_size=1316")
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        rx.join(30)
+        rx.stop()
+    if proc.returncode != 0:
+        raise PyengineError(f"bench live: transfer exited {proc.returncode}: {err.decode().strip()}")
+    with open(stats_path) as f:
+        st = json.load(f)
+    with av.open(clip) as c:
+        tb = c.streams.video[0].time_base
+    sent_s = sorted((float(p * tb), t) for p, t in sent.items())
+    s0 = sent_s[0][0]
+    by_time = {round(s - s0, 3): t for s, t in sent_s}
+    wire = []
+    if rx.frames:
+        r0 = rx.frames[0][0]
+        for p, t in rx.frames:
+            a = by_time.get(round(float((p - r0) * Fraction(1, 90000)), 3))
+            if a is not None:
+                wire.append((t - a) * 1000.0)
+    wire_ms = np.asarray(wire)
+    out = {
+        "size": [w, h], "fps": args.fps, "frames_sent": len(sent), "frames_received": len(rx.frames),
+        "frames_out": st["frames_out"], "frames_dropped": st["frames_dropped"], "frames_passed": st["frames_passed"],
+        "frames_tracked": st.get("frames_tracked"), "behind": st["behind"],
+        "latency_ms": st["latency_ms"],
+        "wire_to_wire_ms": {
+            "frames": int(wire_ms.size),
+            **({"p50": round(float(np.percentile(wire_ms, 50)), 2), "p95": round(float(np.percentile(wire_ms, 95)), 2),
+                "max": round(float(wire_ms.max()), 2)} if wire_ms.size else {}),
+        },
+        "stages_ms": {k: v["ms_per_frame"] for k, v in st["stages_ms"].items()},
+        "fit_backend": st.get("fit_backend"), "cpus": _cpu_count(), "workdir": work,
+    }  # fmt: skip
+    if not args.json:
+        print(json.dumps(out, indent=2))
+    return out

@@ -335,16 +335,19 @@ def cmd_track(args):
 
 # ------------------------------------------------------------------ transfer
 def _transfer_args(p):
-    p.add_argument("input", help="input video: a file, a URL, or - for stdin (mpegts / matroska / fragmented mp4)")
-    p.add_argument("-o", "--output", required=True, help="output video file, or - for stdout (see --format)")
+    p.add_argument("input", help="input video: a file, a URL (udp://, rtmp://, rtsp://, http://, ...), a camera "
+                   "/dev/videoN, or - for stdin (mpegts / matroska / fragmented mp4)")  # fmt: skip
+    p.add_argument("-o", "--output", required=True, help="output video file, a URL (udp://, rtmp://: mpegts / flv), "
+                   "a v4l2loopback /dev/videoN, or - for stdout (see --format)")  # fmt: skip
     p.add_argument("--source", required=True, help="the source person's model file")
     p.add_argument("--avatar", required=True, help="avatar spec: ogre, or face=ogre,mouth=goblin,nose=ogre,eyes=joker")
     p.add_argument("--subjects", default=None, help="directory of subject models NAME.npz (default: the source's)")
     options.add_arguments(p)
-    p.add_argument("--codec", default="libx264", help="video encoder (default libx264)")
+    p.add_argument("--codec", default=None, help="video encoder (default libx264; rawvideo to a /dev/videoN)")
     p.add_argument("--crf", type=int, default=None, help="encoder quality (libx264: 0-51)")
     p.add_argument("--preset", default=None, help="encoder preset (libx264: ultrafast ... veryslow)")
-    p.add_argument("--format", default=None, help="output container for -o -: mpegts (default), matroska or mp4")
+    p.add_argument("--format", default=None, help="output container for -o - or a URL: mpegts (default), matroska, "
+                   "mp4 or flv (rtmp://)")  # fmt: skip
     p.add_argument("--input-format", default=None, help="force the input container format (e.g. for a pipe)")
     p.add_argument("--compositor", default="native", help="native (default), a native backend name, or reference")
     p.add_argument("--max-pixels", type=int, default=None, help="largest frame accepted, in pixels (default 1920*1080)")
@@ -352,6 +355,19 @@ def _transfer_args(p):
     p.add_argument("--stats", default=None, metavar="FILE.json", help="write per-stage timings and tracking counts")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     _backend_args(p)
+    g = p.add_argument_group("live streams")
+    g.add_argument("--live", action=argparse.BooleanOptionalAction, default=None,
+                   help="live mode: no encoder lookahead/B-frames, 2-frame queues, --behind policy, latency in "
+                   "--stats, the input's end (EOF, timeout, disconnect) ends the output cleanly (default: on for "
+                   "udp/rtp/tcp/rtmp/rtsp/srt inputs and /dev/videoN cameras; off for files, http, stdin)")  # fmt: skip
+    g.add_argument("--behind", default="drop", choices=("drop", "pass", "wait"),
+                   help="live: a frame arriving more than --late-ms behind the stream: drop (not written; default), "
+                   "pass (written without the avatar) or wait (processed anyway, latency grows)")  # fmt: skip
+    g.add_argument("--late-ms", type=float, default=100.0, help="live: how late a frame may be (default 100)")
+    g.add_argument("--timeout", type=float, default=5.0,
+                   help="live: seconds without input that end the stream (default 5)")  # fmt: skip
+    g.add_argument("--open-timeout", type=float, default=30.0,
+                   help="live: seconds to wait for the stream to start (default 30)")  # fmt: skip
 
 
 @command("transfer", "put an avatar on the person in a video (same timing, same audio)", _transfer_args)
@@ -359,6 +375,7 @@ def cmd_transfer(args):
     from ..avatar import compose
     from ..engine import Engine
     from ..errors import UsageError
+    from ..video import live
     from ..video.pipeline import run
 
     if args.compositor not in compose.backends():
@@ -366,20 +383,36 @@ def cmd_transfer(args):
     opts = options.TransferOptions.from_args(args)
     if args.output != "-" and args.input != "-" and os.path.abspath(args.output) == os.path.abspath(args.input):
         raise UsageError("the output would overwrite the input")
+    is_live = live.is_live_input(args.input) if args.live is None else args.live
+    live_cfg = (
+        live.LiveConfig(behind=args.behind, late_ms=args.late_ms, timeout=args.timeout, open_timeout=args.open_timeout)
+        if is_live
+        else None
+    )
+    codec = args.codec or ("rawvideo" if live.is_device(args.output) else "libx264")
+    if live.is_device(args.output):
+        live.check_v4l2(args.output, output=True)  # before the models load
     engine = Engine(
         args.source, args.avatar, subject_dir=args.subjects, options=opts, compositor=args.compositor,
         backend=args.backend, device=args.device,
     )  # fmt: skip
     stats = run(
         args.input, args.output, engine, input_format=args.input_format, output_format=args.format,
-        codec=args.codec, crf=args.crf, preset=args.preset, keep_partial=args.keep_partial,
-        max_pixels=args.max_pixels, progress=not args.quiet, stats_path=args.stats,
+        codec=codec, crf=args.crf, preset=args.preset, keep_partial=args.keep_partial,
+        max_pixels=args.max_pixels, progress=not args.quiet, stats_path=args.stats, live=live_cfg,
     )  # fmt: skip
     if not args.quiet:
         d = stats.as_dict()
+        extra = ""
+        if live_cfg is not None:
+            lat = d["latency_ms"]
+            extra = (
+                f", {d['frames_dropped']} dropped, {d['frames_passed']} passed; latency p50 {lat.get('p50')} ms "
+                f"p95 {lat.get('p95')} ms; input ended: {d['live_end']}"
+            )
         print(
             f"wrote {args.output}: {d['frames_out']} frames, {d.get('frames_tracked', 0)} tracked, "
-            f"{d['fps']} fps",
+            f"{d['fps']} fps{extra}",
             file=sys.stderr,
         )
 

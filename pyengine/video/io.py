@@ -35,6 +35,7 @@ from ..errors import (
     UnsupportedVideoError,
     VideoError,
 )
+from .live import output_target
 
 #: Largest frame the engine takes by default (pixels): 1080p. Larger frames
 #: (4K) are refused with a clear message unless ``--max-pixels`` allows them:
@@ -43,7 +44,7 @@ from ..errors import (
 DEFAULT_MAX_PIXELS = 1920 * 1080
 
 #: Container formats for ``-o -`` (stdout) and their PyAV names.
-STREAM_FORMATS = {"mpegts": "mpegts", "matroska": "matroska", "mkv": "matroska", "mp4": "mp4"}
+STREAM_FORMATS = {"mpegts": "mpegts", "matroska": "matroska", "mkv": "matroska", "mp4": "mp4", "flv": "flv"}
 
 _EXT_FORMATS = {".ts": "mpegts", ".mkv": "matroska", ".mp4": "mp4", ".mov": "mov", ".webm": "webm"}
 
@@ -134,7 +135,14 @@ class Reader:
     """Demux and decode a video; yields ``("video", av.VideoFrame)`` and
     ``("packet", av.Packet)`` items in stream order (see :meth:`items`)."""
 
-    def __init__(self, src: str | os.PathLike, format: str | None = None, max_pixels: int = DEFAULT_MAX_PIXELS):
+    def __init__(
+        self,
+        src: str | os.PathLike,
+        format: str | None = None,
+        max_pixels: int = DEFAULT_MAX_PIXELS,
+        options: dict | None = None,
+        timeout: float | tuple | None = None,
+    ):
         self.src = src if src == "-" else os.fspath(src)
         self.label = _label(self.src)
         if self.src != "-" and "://" not in self.src:
@@ -149,7 +157,8 @@ class Reader:
                 raise NotAVideoError("empty file, not a video", self.label)
         try:
             target = sys.stdin.buffer if self.src == "-" else self.src
-            self.container = av.open(target, mode="r", format=format)
+            # options/timeout: a live input's probe size and read timeout (video/live.py)
+            self.container = av.open(target, mode="r", format=format, options=options or {}, timeout=timeout)
         except av.error.FileNotFoundError:
             raise InputFileError("no such file", self.label) from None
         except (av.error.InvalidDataError, av.error.EOFError):
@@ -311,6 +320,7 @@ class Writer:
         threads: int = 0,
         keep_partial: bool = False,
         rotation: float = 0.0,
+        encoder_options: dict | None = None,
         interlaced: bool = False,
     ):
         self.dst = dst if dst == "-" else os.fspath(dst)
@@ -318,9 +328,14 @@ class Writer:
         self.keep_partial = keep_partial
         check_encoder(codec, format)
         options = {}
+        live = None if self.dst == "-" else output_target(self.dst, format)
         if self.dst == "-":
             fmt = STREAM_FORMATS[format or "mpegts"]
             target = sys.stdout.buffer
+            self.tmp = None
+        elif live is not None:  # a URL (udp, rtmp, ...) or a V4L2 device: written as it goes
+            fmt, options = live
+            target = self.dst
             self.tmp = None
         else:
             ext = Path(self.dst).suffix.lower()
@@ -369,6 +384,7 @@ class Writer:
             opts["crf"] = str(crf)
         if preset is not None:
             opts["preset"] = preset
+        opts.update(encoder_options or {})
         self.video.options = opts
         self.stream_map = {}
         self.adts: set[int] = set()  # ADTS AAC streams whose config is still unknown

@@ -39,8 +39,9 @@ from dataclasses import dataclass, field
 
 import av
 
-from ..errors import PyengineError
+from ..errors import CorruptVideoError, PyengineError
 from ..progress import Progress
+from . import live as live_mod
 from .io import Reader, VideoInfo, Writer, check_encoder, frame_to_rgba, rgba_to_frame
 
 _END = object()
@@ -90,10 +91,12 @@ class RunStats:
     frames_out: int = 0
     frames_warmup: int = 0  # decoded and given to the first step only (``warmup``), not written
     frames_left_out: int = 0  # decoded, neither processed nor written (``timestamps`` gave None)
+    frames_dropped: int = 0  # live mode, ``behind="drop"``: arrived too late, not written
     packets_copied: int = 0
     wall_s: float = 0.0
     stages: dict = field(default_factory=dict)
     processor: dict = field(default_factory=dict)
+    live: dict = field(default_factory=dict)  # live mode: policy counts, latency p50/p95
     input: dict = field(default_factory=dict)  # pixel formats, timestamps fixed, notes (video/io.py)
 
     def as_dict(self) -> dict:
@@ -107,6 +110,7 @@ class RunStats:
         }
         if self.frames_warmup or self.frames_left_out:
             d["frames_warmup"], d["frames_left_out"] = self.frames_warmup, self.frames_left_out
+        d.update(self.live)
         if self.input:
             d["input"] = self.input
         d.update(self.processor)
@@ -132,6 +136,14 @@ def _get(q: queue.Queue, stop: threading.Event):
                 return _END
 
 
+def _put_within(q: queue.Queue, item, seconds: float) -> bool:
+    try:
+        q.put(item, timeout=seconds)
+        return True
+    except queue.Full:
+        return False
+
+
 def run(
     src,
     dst,
@@ -152,6 +164,7 @@ def run(
     timestamps: Callable[[av.VideoFrame], int | None] | None = None,
     warmup: Callable[[av.VideoFrame], bool] | None = None,
     on_frame: Callable[[int], None] | None = None,
+    live: live_mod.LiveConfig | None = None,
 ) -> RunStats:
     """Stream ``src`` through ``processor`` into ``dst``; returns the stats.
 
@@ -169,10 +182,34 @@ def run(
     tracker, which carries its fit on to the next frame) and is not written.
     ``on_frame(n)`` is called after each frame written with the count so far.
     Without these every frame is processed and written with its own pts.
+
+    ``live`` (a :class:`~pyengine.video.live.LiveConfig`) runs in live mode:
+    the input is opened with a read timeout and its end (EOF, timeout,
+    disconnect) finishes the output with every frame so far; queues are
+    ``live.queue_size`` deep; the encoder has no lookahead or B-frames; a
+    frame that arrives more than ``live.late_ms`` behind the stream's clock
+    and is not taken by the pipeline within one frame's time is dropped
+    (``behind="drop"``: not written, the later timestamps stay
+    increasing), sent on without processing (``"pass"``: the real face), or
+    waited for (``"wait"``); per-frame latency (decoded → muxed) goes into
+    the stats.
     """
     processor = processor or IdentityProcessor()
     kw = {} if max_pixels is None else {"max_pixels": max_pixels}
+    clock_live = live_mod.LatencyClock() if live is not None else None
+    if live is not None:
+        if live_mod.is_device(src):
+            live_mod.check_v4l2(src, output=False)
+            input_format = input_format or live_mod.V4L2_FORMAT
+        live_mod.check_protocol(src, output=False)
+        kw["options"] = live_mod.input_options(src, live.timeout)
+        kw["timeout"] = (live.open_timeout, live.timeout)
+        queue_size = min(queue_size, live.queue_size)
+        if preset is None and codec == "libx264":
+            preset = "veryfast"
     reader = Reader(src, format=input_format, **kw)
+    if live is not None:
+        reader.video.thread_type = "SLICE"  # frame threads would hold frames back
     info = reader.info
     out_info = output_info or info
     if progress is None:
@@ -202,21 +239,47 @@ def run(
             keep_partial=keep_partial,
             rotation=rotation,
             interlaced=bool(reader.interlaced),
+            encoder_options=live_mod.encoder_options(codec) if live is not None else None,
         )
 
     def fail(e: BaseException) -> None:
         errors.append(e)
         stop.set()
 
+    def source():
+        if live is None:
+            yield from reader.items()
+            return
+        try:
+            yield from reader.items()
+        except CorruptVideoError as e:
+            if reader.frames_decoded == 0:
+                raise
+            # a live stream's end (timeout, disconnect, EOF): the output is complete
+            why = str(e)
+            clock_live.ended = f"no input for {live.timeout:g} s" if "exit requested" in why else why
+            try:
+                for f in reader.video.decode(None):  # the frames the decoder still holds (B-frames)
+                    reader.frames_decoded += 1
+                    yield "video", f
+            except av.error.FFmpegError:
+                pass
+
     def decode():
         clock = stats.stages["decode"]
         q_out = queues[0]
         index = 0
+        lateness = live_mod.Lateness() if live is not None else None
+        grace = float(1 / info.rate) if info.rate else 1 / 30  # one frame's time
         try:
             t = time.perf_counter()
-            for kind, obj in reader.items():
+            for kind, obj in source():
                 if kind == "video":
                     what = "video"
+                    late = False
+                    if live is not None:
+                        arrival = time.perf_counter()
+                        late = lateness.late_s(obj.pts, obj.time_base, arrival) * 1000.0 > live.late_ms
                     if timestamps is not None:
                         pts = timestamps(obj)
                         if pts is None:
@@ -229,7 +292,28 @@ def run(
                         obj.pts, obj.time_base = pts, out_info.time_base  # the output frame copies them
                     rgba = frame_to_rgba(obj)
                     clock.add(time.perf_counter() - t)
-                    if not _put(q_out, (what, index, obj, rgba, _START), stop):
+                    item = (what, index, obj, rgba, _START)
+                    if live is not None:
+                        clock_live.arrive(index, arrival)
+                        # behind: late against the stream's clock and the pipeline does not take
+                        # the frame within one frame's time (a frame late for another reason, e.g.
+                        # the input's own buffering, goes on while the pipeline has room)
+                        if late and not _put_within(q_out, item, grace):
+                            if live.behind == "drop":
+                                clock_live.drop(index)
+                                stats.frames_dropped += 1
+                                t = time.perf_counter()
+                                continue
+                            if live.behind == "pass":
+                                clock_live.passed += 1
+                                item = (what, index, obj, rgba, None)  # not processed: the real face
+                            else:
+                                clock_live.waited += 1
+                            if not _put(q_out, item, stop):
+                                return
+                        elif not late and not _put(q_out, item, stop):
+                            return
+                    elif not _put(q_out, item, stop):
                         return
                     index += 1
                 elif not _put(q_out, ("packet", obj), stop):
@@ -317,7 +401,10 @@ def run(
                 pending_packets.clear()
             t = time.perf_counter()
             w.write(rgba_to_frame(out, frame))
-            clock.add(time.perf_counter() - t)
+            t1 = time.perf_counter()
+            clock.add(t1 - t)
+            if clock_live is not None:
+                clock_live.sent(index, t1)
             stats.frames_out += 1
             bar.update(stats.frames_out, tracked_fn() if tracked_fn else None)
             if on_frame is not None:
@@ -358,11 +445,13 @@ def run(
         }
         if hasattr(processor, "stats"):
             stats.processor = processor.stats()
+        if clock_live is not None:
+            stats.live = clock_live.as_dict(live)
         if stats_path:
             tmp = f"{stats_path}.tmp"
             with open(tmp, "w") as f:
                 json.dump(stats.as_dict(), f, indent=1)
             os.replace(tmp, stats_path)
-    if stats.frames_out != stats.frames_in - stats.frames_warmup - stats.frames_left_out:
+    if stats.frames_out != stats.frames_in - stats.frames_warmup - stats.frames_left_out - stats.frames_dropped:
         raise PyengineError(f"internal error: {stats.frames_in} frames in but {stats.frames_out} out", dst)
     return stats
