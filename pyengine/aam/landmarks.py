@@ -84,7 +84,7 @@ class Template:
 @lru_cache(maxsize=1)
 def canonical_template() -> Template:
     """Load the shipped template (``pyengine/data/template.json``)."""
-    text = resources.files("pyengine").joinpath("data/template.json").read_text()
+    text = resources.files("pyengine").joinpath("data/template.json").read_text(encoding="utf-8")
     d = json.loads(text)
     return Template(
         points=np.asarray(d["points"], dtype=np.float64),

@@ -182,7 +182,7 @@ def _no_device(why: str, spec: str, device: str | None, required: bool) -> None:
 
 def kernel_source(name: str) -> str:
     """The text of ``kernels/<name>`` shipped inside the package."""
-    return resources.files("pyengine").joinpath("kernels", name).read_text()
+    return resources.files("pyengine").joinpath("kernels", name).read_text(encoding="utf-8")
 
 
 def build_program(ctx, name: str, source: str | None = None, options: tuple[str, ...] = ()):

@@ -726,7 +726,7 @@ def is_complete(outdir: Path, job: Job) -> bool:
     settings and input."""
     rec = _record_path(outdir, job)
     try:
-        d = json.loads(rec.read_text())
+        d = json.loads(rec.read_text(encoding="utf-8"))
     except (OSError, ValueError):
         return False
     return d.get("fingerprint") == _fingerprint(job) and d.get("output_stat") == _stat(job.output)
