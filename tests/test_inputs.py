@@ -95,6 +95,7 @@ def write_packed_avi(path, n=60, size=(72, 96), fps=24, audio=True):
         a = c.add_stream("mp2", rate=48000)
         a.layout = "mono"
     c.start_encoding()
+    audio_pts = 0
     for j, b in enumerate(slots):
         p = av.Packet(b)
         p.pts = p.dts = j
@@ -102,14 +103,15 @@ def write_packed_avi(path, n=60, size=(72, 96), fps=24, audio=True):
         p.stream = v
         p.is_keyframe = vop_type(b) == "I"
         c.mux(p)
-    if a is not None:
-        for s in range(0, 48000 * n // fps - 1152, 1152):
+        while a is not None and audio_pts < 48000 * (j + 1) // fps:  # interleaved, as real AVIs are
             af = av.AudioFrame.from_ndarray(np.zeros((1, 1152), np.int16), format="s16", layout="mono")
-            af.sample_rate, af.pts = 48000, s
-            for p in a.encode(af):
-                c.mux(p)
-        for p in a.encode():
-            c.mux(p)
+            af.sample_rate, af.pts = 48000, audio_pts
+            audio_pts += 1152
+            for q in a.encode(af):
+                c.mux(q)
+    if a is not None:
+        for q in a.encode():
+            c.mux(q)
     c.close()
 
 

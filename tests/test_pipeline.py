@@ -121,8 +121,6 @@ def test_bad_inputs_give_one_line_errors_and_distinct_codes(assets, tmp_path):
     v.width, v.height, v.pix_fmt = 64, 48, "yuv420p"
     c.start_encoding()
     c.close()
-    odd = tmp_path / "odd.mkv"
-    write_video(odd, n=2, size=(63, 95), codec="mpeg4", audio=False)
     big = tmp_path / "4k.mkv"
     write_video(big, n=1, size=(2160, 3840), codec="mpeg4", audio=False)
     bad_model = tmp_path / "bad.npz"
@@ -133,7 +131,7 @@ def test_bad_inputs_give_one_line_errors_and_distinct_codes(assets, tmp_path):
         "no video stream": ([audio_only, *base], 12, "no video stream"),
         "truncated": ([cut, *base], 13, "truncated"),
         "zero frames": ([empty, *base], None, ""),
-        "odd size": ([odd, *base], 15, "odd frame size"),
+        # (odd sizes are written at their own size: tests/test_inputs.py)
         "4K": ([big, *base], 15, "over the limit"),
         "codec": ([video, *base, "--codec", "nosuchcodec"], 16, "unknown encoder"),
         "model": ([video, "--source", bad_model, "--avatar", AVATAR, "--quiet"], 6, "bad.npz"),

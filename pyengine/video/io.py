@@ -162,17 +162,32 @@ class Reader:
         except av.error.FileNotFoundError:
             raise InputFileError("no such file", self.label) from None
         except (av.error.InvalidDataError, av.error.EOFError):
-            raise NotAVideoError("not a video (no container format recognised)", self.label) from None
+            # a short or damaged start the probe does not recognise: the
+            # extension's format, as `ffmpeg -f` would
+            hint = None if format or self.src == "-" else _EXT_FORMATS.get(Path(self.src).suffix.lower())
+            try:
+                if hint is None:
+                    raise av.error.InvalidDataError(0, "no format")
+                self.container = av.open(self.src, mode="r", format=hint, options=options or {}, timeout=timeout)
+            except (av.error.FFmpegError, ValueError):
+                raise NotAVideoError("not a video (no container format recognised)", self.label) from None
         except av.error.FFmpegError as e:
             raise NotAVideoError(f"cannot open: {e.strerror or e}", self.label) from None
-        except ValueError as e:  # e.g. unknown format name
+        except ValueError as e:  # e.g. unknown format name, or a damaged header's metadata
+            if format is None or isinstance(e, UnicodeDecodeError):
+                raise NotAVideoError(f"cannot open: {e}", self.label) from None
             raise CodecError(f"cannot open with format {format!r}: {e}", self.label) from None
         if not self.container.streams.video:
             self.container.close()
             raise NoVideoStreamError("has no video stream", self.label)
         self.video = self.container.streams.video[0]
-        self.video.thread_type = "AUTO"
+        # slice threads, not frame threads: a frame-threaded decoder loses the
+        # frames in flight at a damaged packet (and adds a frame of latency per thread)
+        self.video.thread_type = "SLICE"
         cc = self.video.codec_context
+        if cc is None:  # a codec FFmpeg does not know (e.g. a damaged codec tag)
+            self.container.close()
+            raise NotAVideoError("video stream of an unknown codec (undecodable stream)", self.label)
         w, h = int(cc.width or 0), int(cc.height or 0)
         if w <= 0 or h <= 0:
             self.container.close()
@@ -246,23 +261,42 @@ class Reader:
         tb, rate = self.info.time_base, self.info.rate
         step = max(1, round(1 / (rate * tb))) if rate and tb else 1
         damage = None
+        skipped: list = []  # (frames before the first damaged packet, its error), then one None per packet
+
+        def take(frame):
+            self.frames_decoded += 1
+            if self.interlaced is None:
+                self.interlaced = bool(frame.interlaced_frame)
+            ts = frame.pts if frame.pts is not None else frame.best_effort_timestamp
+            held.append((frame, ts))
+            if ts is not None:
+                bisect.insort(known, ts)
+
         try:
             for packet in self.container.demux(streams):
                 if packet.stream.index == self.video.index:
-                    for frame in packet.decode():
-                        self.frames_decoded += 1
-                        if self.interlaced is None:
-                            self.interlaced = bool(frame.interlaced_frame)
-                        ts = frame.pts if frame.pts is not None else frame.best_effort_timestamp
-                        held.append((frame, ts))
-                        if ts is not None:
-                            bisect.insort(known, ts)
+                    try:
+                        frames = packet.decode()
+                    except av.error.FFmpegError as e:
+                        # a damaged packet is skipped, as ffmpeg does: the decoder
+                        # goes on from the next one (the stream ends with an error)
+                        if not skipped:
+                            skipped.append((self.frames_decoded, e))
+                        skipped.append(None)
+                        continue
+                    for frame in frames:
+                        take(frame)
                         for f in self._retime(held, known, last, step, flush=False):
                             yield "video", f
                 elif packet.dts is not None:
                     yield "packet", packet
         except av.error.FFmpegError as e:
             damage = e
+            try:  # the frames the decoder still holds (B-frame and threading delay)
+                for frame in self.video.codec_context.decode(None):
+                    take(frame)
+            except av.error.FFmpegError:
+                pass
         # the frames before the damage (or the end) are given out before the error
         for f in self._retime(held, known, last, step, flush=True):
             yield "video", f
@@ -272,11 +306,20 @@ class Reader:
                 "the frames before were processed",
                 self.label,
             )
+        truncated = self.info.frames and self.frames_decoded < self.info.frames and self.src != "-"
+        if skipped and not (truncated and self.frames_decoded):
+            n, e = skipped[0]
+            raise CorruptVideoError(
+                f"damaged: {len(skipped) - 1} video packet(s) could not be decoded and were skipped (the first "
+                f"after {n} frames: {e.strerror or e}); the other {self.frames_decoded} frames were processed",
+                self.label,
+            )
         if self.frames_decoded == 0:
             raise EmptyVideoError("the video stream holds no frames", self.label)
-        if self.info.frames and self.frames_decoded < self.info.frames and self.src != "-":
+        if truncated:
+            also = f" ({len(skipped) - 1} damaged packet(s) skipped)" if skipped else ""
             raise CorruptVideoError(
-                f"truncated: {self.frames_decoded} of {self.info.frames} frames decoded; "
+                f"truncated: {self.frames_decoded} of {self.info.frames} frames decoded{also}; "
                 "the frames before were processed",
                 self.label,
             )
@@ -390,6 +433,10 @@ class Writer:
         self.adts: set[int] = set()  # ADTS AAC streams whose config is still unknown
         self.strip: set[int] = set()  # AAC streams whose ADTS headers must go (not into mpegts)
         for s in copy_streams:
+            if s.type == "audio" and not (s.codec_context and s.codec_context.sample_rate):
+                # (a damaged input's stray stream: the muxer cannot write its header)
+                print(f"pyengine: warning: cannot copy audio stream {s.index}: sample rate unknown", file=sys.stderr)
+                continue
             try:
                 self.stream_map[s.index] = self.container.add_stream_from_template(s)
             except (av.error.FFmpegError, ValueError) as e:
@@ -405,6 +452,7 @@ class Writer:
         if rotation:
             self.video.set_display_rotation(rotation)
         self.frames_written = 0
+        self.packets_dropped = 0  # copied packets the muxer refused
         self._closed = False
 
     def write(self, frame: av.VideoFrame) -> None:
@@ -418,13 +466,24 @@ class Writer:
 
     def _mux(self, packet) -> None:
         if self._held is None:
-            self.container.mux(packet)
+            self._mux_one(packet)
             return
         self._held.append(packet)
         if not self.adts or len(self._held) > 1000:
             held, self._held = self._held, None
             for p in held:
-                self.container.mux(p)
+                self._mux_one(p)
+
+    def _mux_one(self, packet) -> None:
+        try:
+            self.container.mux(packet)
+        except av.error.ArgumentError:  # EINVAL
+            # a copied packet the muxer refuses (a damaged input's timestamps
+            # going backwards): dropped, the video goes on
+            if packet.stream.index == self.video.index:
+                raise
+            self.packets_dropped += 1
+            _note(self.notes, self.label, f"{packet.stream.type} packets with damaged timestamps dropped")
 
     def write_packet(self, packet: av.Packet) -> None:
         idx = packet.stream.index
@@ -467,7 +526,7 @@ class Writer:
             if self._held is not None:
                 held, self._held = self._held, None
                 for p in held:
-                    self.container.mux(p)
+                    self._mux_one(p)
             self.container.close()
         except av.error.FFmpegError as e:
             self._abort()
