@@ -48,7 +48,7 @@ def _strictly_increasing(ts) -> bool:
 # --------------------------------------------------------------- timestamps
 
 
-def write_packed_avi(path, n=60, size=(72, 96), fps=24, audio=True):
+def write_packed_avi(path, n=60, size=(72, 96), fps=24, audio=True, images=None):
     """An AVI of MPEG-4 Part 2 with DivX-style *packed B-frames*: each P-frame
     shares its packet with the B-frame shown before it, and an N-VOP (a "not
     coded" frame) fills the B-frame's slot. FFmpeg decodes the frames in
@@ -61,7 +61,8 @@ def write_packed_avi(path, n=60, size=(72, 96), fps=24, audio=True):
     cc.max_b_frames, cc.gop_size = 1, 12
     packets = []
     for i in range(n):
-        f = av.VideoFrame.from_ndarray(_frame(i, w, h), format="rgb24").reformat(format="yuv420p")
+        img = _frame(i, w, h) if images is None else images[i]
+        f = av.VideoFrame.from_ndarray(img, format="rgb24").reformat(format="yuv420p")
         f.pts = i
         packets += [bytes(p) for p in cc.encode(f)]
     packets += [bytes(p) for p in cc.encode(None)]
@@ -171,7 +172,7 @@ def test_odd_frame_size_written_at_its_own_size(tmp_path, size, pix_fmt):
     assert any("odd frame size" in n for n in st["input"]["notes"])
 
 
-def write_format(path, pix_fmt, n=10, size=(64, 96), codec="libx264", flags=0):
+def write_format(path, pix_fmt, n=10, size=(64, 96), codec="libx264", flags=0, images=None):
     h, w = size
     c = av.open(str(path), "w")
     v = c.add_stream(codec, rate=25)
@@ -179,7 +180,7 @@ def write_format(path, pix_fmt, n=10, size=(64, 96), codec="libx264", flags=0):
     if flags:
         v.codec_context.flags |= flags
     for i in range(n):
-        f = av.VideoFrame.from_ndarray(_frame(i, w, h), format="rgb24")
+        f = av.VideoFrame.from_ndarray(_frame(i, w, h) if images is None else images[i], format="rgb24")
         f.pts = i
         f.time_base = Fraction(1, 25)
         for p in v.encode(f):
@@ -315,3 +316,47 @@ def test_several_audio_and_subtitle_streams(tmp_path):
     kinds_out, subs_out = streams(out)
     assert sorted(kinds_out) == sorted(kinds_in)
     assert sorted(subs_out) == sorted(subs_in) and len(subs_in) == 6
+
+
+# --------------------------------------------------------------- the real transfer
+
+
+@pytest.fixture(scope="module")
+def subjects(subject_models, tmp_path_factory):
+    from pyengine.aam.model import save_model
+
+    d = tmp_path_factory.mktemp("subjects")
+    for name in ("alice", "ogre"):
+        save_model(subject_models[name], d / f"{name}.npz")
+    return d
+
+
+@pytest.mark.parametrize("kind", ["packed-avi", "odd-size", "yuv422p10le"])
+def test_pyengine_transfer_keeps_every_frame(tmp_path, subjects, kind):
+    """``pyengine transfer`` (the real engine) on alice's performance as each
+    kind of input: every frame out, at the input's size and format."""
+    from pyengine.tools import synth
+    from pyengine.tools.cli import main
+
+    n = 8
+    size = (241, 321) if kind == "odd-size" else (240, 320)
+    images = [rgb for rgb, _ in synth.performance("alice", n_frames=n, seed=1, size=size)]
+    if kind == "packed-avi":
+        src, want_fmt = tmp_path / "in.avi", "yuv420p"
+        write_packed_avi(src, n=n, size=size, images=images)
+    else:
+        src = tmp_path / "in.mkv"
+        odd = kind == "odd-size"  # (libx264 cannot write the odd-size input: mpeg4 can)
+        codec = "mpeg4" if odd else "libx264"
+        write_format(src, "yuv420p" if odd else kind, n=n, size=size, images=images, codec=codec)
+        want_fmt = "yuv444p" if kind == "odd-size" else kind
+    out, stats = tmp_path / "out.mp4", tmp_path / "stats.json"
+    rc = main(["transfer", str(src), "-o", str(out), "--source", str(subjects / "alice.npz"), "--avatar", "ogre",
+               "--quiet", "--stats", str(stats)])  # fmt: skip
+    assert rc == 0
+    got, (w, h) = _decoded(out)
+    assert len(got) == n and (h, w) == size and {f for _, f, _ in got} == {want_fmt}
+    assert _strictly_increasing([t for t, _, _ in got])
+    st = json.loads(stats.read_text())
+    assert st["frames_out"] == n
+    assert st["frames_tracked"] >= n // 2  # the avatar was drawn (at odd sizes too)
