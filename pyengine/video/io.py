@@ -214,6 +214,9 @@ class Reader:
         self.frames_decoded = 0
         #: frames whose timestamp was missing, out of order or repeated and was replaced
         self.timestamps_fixed = 0
+        #: decoded frames held back to sort their timestamps (latency; 0: none,
+        #: out-of-order timestamps are then only pushed forward)
+        self.reorder_depth = _REORDER_DEPTH
         #: True/False once the first frame is decoded (interlaced = its fields are woven)
         self.interlaced: bool | None = None
         #: what was done about unusual input, one line each (printed once on stderr, in --stats)
@@ -230,7 +233,7 @@ class Reader:
         reordering -- packed B-frames in AVI -- gives their timestamps out of
         order), or the last one plus a frame's duration when it is missing or
         not after the last (as ffmpeg's best-effort timestamps)."""
-        while held and (flush or len(held) > _REORDER_DEPTH):
+        while held and (flush or len(held) > self.reorder_depth):
             frame, ts = held.popleft()
             if ts is not None:
                 ts = known.pop(0)
