@@ -157,10 +157,21 @@ def muxer_options(fmt: str) -> dict:
     return opts
 
 
-def input_options(src, timeout: float) -> dict:
-    """Demuxer/protocol options for a live input: a short probe, a read timeout."""
+def input_options(src, timeout: float, format: str | None = None) -> dict:
+    """Demuxer/protocol options for a live input: a short probe, a read timeout.
+
+    MPEG-TS over a network (the format probed, or ``format="mpegts"``) is
+    demuxed without FFmpeg's H.264/HEVC parser: each PES packet is one whole
+    frame, handed on as soon as it is complete (the parser would hold every
+    frame until the next one starts: a frame of latency). A raw elementary
+    stream needs the parser: name it (``--input-format h264``). The probe
+    ends at the first decodable frame."""
     opts = {"probesize": "500000", "analyzeduration": "200000"}
     s = scheme(src)
+    if s in ("udp", "udplite", "rtp", "tcp", "srt") and format in (None, "mpegts"):
+        # the probe ends at the first decodable frame: its frames would otherwise
+        # come out in a burst, up to a second late
+        opts.update({"fflags": "+noparse+nofillin", "probesize": "32", "fpsprobesize": "0"})
     if s in ("udp", "udplite", "rtp"):
         opts.update({"overrun_nonfatal": "1", "fifo_size": "100000", "timeout": str(int(timeout * 1e6))})
     elif s in ("tcp", "http", "https"):

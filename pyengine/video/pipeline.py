@@ -202,7 +202,7 @@ def run(
             live_mod.check_v4l2(src, output=False)
             input_format = input_format or live_mod.V4L2_FORMAT
         live_mod.check_protocol(src, output=False)
-        kw["options"] = live_mod.input_options(src, live.timeout)
+        kw["options"] = live_mod.input_options(src, live.timeout, input_format)
         kw["timeout"] = (live.open_timeout, live.timeout)
         queue_size = min(queue_size, live.queue_size)
         if preset is None and codec == "libx264":
@@ -210,6 +210,7 @@ def run(
     reader = Reader(src, format=input_format, **kw)
     if live is not None:
         reader.video.thread_type = "SLICE"  # frame threads would hold frames back
+        reader.reorder_depth = 0  # a live stream's timestamps are not sorted by holding frames back
     info = reader.info
     out_info = output_info or info
     if progress is None:
@@ -227,7 +228,7 @@ def run(
 
     def make_writer(rotation: float) -> Writer:
         # made at the first frame, which carries the rotation to keep
-        return Writer(
+        w = Writer(
             dst,
             out_info,
             copy_streams=reader.others,
@@ -241,6 +242,9 @@ def run(
             interlaced=bool(reader.interlaced),
             encoder_options=live_mod.encoder_options(codec) if live is not None else None,
         )
+        if live is not None:
+            w.video.thread_type = "SLICE"  # frame-threaded encoding holds frames back (2 at 2 cores)
+        return w
 
     def fail(e: BaseException) -> None:
         errors.append(e)
