@@ -131,6 +131,42 @@ def test_stdin_live_to_stdout(assets, tmp_path):
     assert s["live"] is True and s["frames_out"] == N and s["live_end"] == "end of stream"
 
 
+def test_live_mpegts_with_audio_keeps_audio(tmp_path):
+    """The short probe of a live MPEG-TS input still finds the audio's parameters: it is copied."""
+    src = tmp_path / "a.mp4"
+    synth.write_performance(src, tmp_path / "a.jsonl", "alice", n_frames=30, size=(120, 160), audio=True)
+    pin, res = live.free_udp_port(), {}
+    out = tmp_path / "out.ts"
+
+    def go():
+        try:
+            res["stats"] = run(f"udp://127.0.0.1:{pin}", out, None, live=live.LiveConfig(timeout=1.0, open_timeout=20),
+                               progress=False).as_dict()  # fmt: skip
+        except BaseException as e:  # noqa: BLE001
+            res["error"] = e
+
+    th = threading.Thread(target=go, daemon=True)
+    th.start()
+    assert live.wait_udp_bound(pin, 10)
+    with av.open(str(src)) as inp:  # video + audio, in real time
+        o = av.open(f"udp://127.0.0.1:{pin}?pkt_size=1316", "w", format="mpegts", options=live.muxer_options("mpegts"))
+        m = {s.index: o.add_stream_from_template(s) for s in inp.streams}
+        t0 = time.perf_counter()
+        for p in inp.demux():
+            if p.dts is None:
+                continue
+            time.sleep(max(0.0, t0 + float(p.dts * p.time_base) - time.perf_counter()))
+            p.stream = m[p.stream.index]
+            o.mux(p)
+        o.close()
+    th.join(20)
+    assert not th.is_alive() and "error" not in res, res
+    assert res["stats"]["frames_out"] == 30 and res["stats"]["packets_copied"] > 0
+    with av.open(str(out)) as c:
+        assert [s.type for s in c.streams] == ["video", "audio"] and c.streams.audio[0].rate == 48000
+        assert sum(1 for _ in c.decode(video=0)) == 30
+
+
 class Slow:
     """A processor slower than real time (20 fps against 30): paints the frame black."""
 

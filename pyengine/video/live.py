@@ -165,13 +165,14 @@ def input_options(src, timeout: float, format: str | None = None) -> dict:
     frame, handed on as soon as it is complete (the parser would hold every
     frame until the next one starts: a frame of latency). A raw elementary
     stream needs the parser: name it (``--input-format h264``). The probe
-    ends at the first decodable frame."""
+    reads 50 ms of the stream."""
     opts = {"probesize": "500000", "analyzeduration": "200000"}
     s = scheme(src)
     if s in ("udp", "udplite", "rtp", "tcp", "srt") and format in (None, "mpegts"):
-        # the probe ends at the first decodable frame: its frames would otherwise
-        # come out in a burst, up to a second late
-        opts.update({"fflags": "+noparse+nofillin", "probesize": "32", "fpsprobesize": "0"})
+        # a short probe (50 ms: long enough for the audio's parameters): the
+        # frames it reads come out in a burst, late by its length
+        opts.update({"fflags": "+noparse+nofillin", "probesize": "20000", "analyzeduration": "50000",
+                     "fpsprobesize": "0"})  # fmt: skip
     if s in ("udp", "udplite", "rtp"):
         opts.update({"overrun_nonfatal": "1", "fifo_size": "100000", "timeout": str(int(timeout * 1e6))})
     elif s in ("tcp", "http", "https"):
@@ -181,13 +182,13 @@ def input_options(src, timeout: float, format: str | None = None) -> dict:
     return opts
 
 
-def encoder_options(codec: str) -> dict:
+def encoder_options(codec: str, rate=None) -> dict:
     """No lookahead, no B-frames, a keyframe every 2 s (a receiver joining late)."""
-    if codec in ("libx264", "libx265"):
-        return {"tune": "zerolatency"}
     if codec == "rawvideo":
         return {}
-    return {"bf": "0"}
+    opts = {"g": str(max(1, round(2 * float(rate or 30))))}
+    opts.update({"tune": "zerolatency"} if codec in ("libx264", "libx265") else {"bf": "0"})
+    return opts
 
 
 @dataclass(frozen=True)

@@ -240,7 +240,7 @@ def run(
             keep_partial=keep_partial,
             rotation=rotation,
             interlaced=bool(reader.interlaced),
-            encoder_options=live_mod.encoder_options(codec) if live is not None else None,
+            encoder_options=live_mod.encoder_options(codec, out_info.rate) if live is not None else None,
         )
         if live is not None:
             w.video.thread_type = "SLICE"  # frame-threaded encoding holds frames back (2 at 2 cores)
