@@ -90,7 +90,7 @@ class EmptyVideoError(VideoError):
 
 
 class UnsupportedVideoError(VideoError):
-    """Frame size or format the encoder cannot take (odd size, too large)."""
+    """Frame size or format the encoder cannot take (above --max-pixels, or a size the codec refuses)."""
 
     exit_code = 15
 

@@ -504,7 +504,6 @@ def _compose_args(p):
 
 @bench("compose", "compositor ms per face (native backends vs the numpy reference, one run)", _compose_args)
 def bench_compose(args) -> dict:
-
     out = compose_timings()
     if not args.json:
         print(format_compose(out))
