@@ -46,6 +46,7 @@ class Progress:
         self.status = ""
         self.t0 = time.perf_counter()
         self._last_plain = self.t0
+        self._printed = None  # the (count, status) of the last plain line
         self._bar = None
         self.plain = self.enabled and not _isatty(self.stream)
         if self.enabled and not self.plain:
@@ -93,6 +94,9 @@ class Progress:
 
     # ---- plain lines
     def _line(self, done: int) -> None:
+        if self._printed == (done, self.status):
+            return  # the same line again (a forced update, then close)
+        self._printed = (done, self.status)
         el = max(time.perf_counter() - self.t0, 1e-9)
         rate = done / el
         parts = [f"{done}" + (f"/{self.total}" if self.total else "") + f" {self.unit}", f"{rate:.1f} {self.unit}/s"]

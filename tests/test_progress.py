@@ -55,3 +55,11 @@ def test_unknown_total_and_messages(capsys):
     say(False, "hidden")
     err = capsys.readouterr().err
     assert "annotate: wrote 16 frames" in err and "hidden" not in err
+
+
+def test_a_forced_update_then_close_prints_the_last_line_once():
+    s = io.StringIO()
+    p = Progress(5, True, label="demo", stream=s)
+    p.update(5, tracked=5, force=True)  # what the pipeline does at the end
+    p.close()
+    assert s.getvalue().count("demo: 5/5 frames") == 1
