@@ -18,18 +18,30 @@ __version__: str
 DEFAULT_BACKEND: str
 """Backend ``composite`` uses when ``backend`` is None (``"fused"``)."""
 
-_Layer: TypeAlias = tuple[
-    NDArray[np.uint8],
-    NDArray[np.float32],
-    NDArray[np.float32],
-    NDArray[np.int32],
-    NDArray[np.float32] | None,
-]
-"""``(texture, src, dst, triangles, color)``: texture ``(h, w, 4) uint8``
-premultiplied RGBA; src and dst ``(n, 2) float32`` vertex positions (texture /
-frame pixels); triangles ``(T, 3) int32`` vertex indices; color ``(3, 4)
-float32`` colour matrix or None. A name of this stub only (the module has no
-``_Layer``)."""
+_Layer: TypeAlias = (
+    tuple[
+        NDArray[np.uint8],
+        NDArray[np.float32],
+        NDArray[np.float32],
+        NDArray[np.int32],
+        NDArray[np.float32] | None,
+    ]
+    | tuple[
+        NDArray[np.uint8],
+        NDArray[np.float32],
+        NDArray[np.float32],
+        NDArray[np.int32],
+        NDArray[np.float32] | None,
+        NDArray[np.uint8] | None,
+    ]
+)
+"""``(texture, src, dst, triangles, color[, keep])``: texture ``(h, w, 4)
+uint8`` premultiplied RGBA; src and dst ``(n, 2) float32`` vertex positions
+(texture / frame pixels); triangles ``(T, 3) int32`` vertex indices; color
+``(3, 4) float32`` colour matrix or None; keep ``(h, w) uint8`` occlusion
+mask of the texture's size or None (sampled like the texture; the sample,
+after the colour matrix, is scaled by keep / 255). A name of this stub only
+(the module has no ``_Layer``)."""
 
 def premultiply(image: NDArray[np.uint8]) -> None:
     """Premultiply an ``(H, W, 4) uint8`` C-contiguous RGBA array in place:
@@ -44,7 +56,7 @@ def composite(
     """Composite ``layers`` onto ``frame`` in place.
 
     ``frame``: C-contiguous, writeable ``(H, W, 4) uint8`` RGBA. ``layers``: a
-    sequence of ``(texture, src, dst, triangles, color)`` tuples (see
+    sequence of ``(texture, src, dst, triangles, color[, keep])`` tuples (see
     ``_Layer``), drawn in order with source-over. ``backend``: one of
     ``backends()`` (None: ``DEFAULT_BACKEND``). ``threads``: 0 = one per core.
     The GIL is released while drawing.

@@ -114,6 +114,57 @@ def test_parity_face_scene(backend):
         assert diff[far].max() <= 1
 
 
+def smooth_keep(rng, h, w):
+    """A smooth occlusion mask with fully hidden, partial and kept regions."""
+    yy, xx = np.mgrid[0:h, 0:w]
+    fx, fy, ph = rng.uniform(0.1, 0.3), rng.uniform(0.1, 0.3), rng.uniform(0, 6)
+    return np.clip(127.5 + 200 * np.cos(fx * xx + fy * yy + ph), 0, 255).astype(np.uint8)
+
+
+@pytest.mark.parametrize("backend", CPU_BACKENDS)
+@pytest.mark.parametrize("seed", range(3))
+def test_parity_keep_mask(backend, seed):
+    """Layers with an occlusion keep mask against the reference: the fused
+    backend samples the mask per pixel as the contract says; tiny-skia bakes
+    it into the texture (per texel), which agrees where the mask is smooth."""
+    rng = np.random.default_rng(100 + seed)
+    shape = (90, 120)
+    frame = random_frame(rng, shape)
+    layers = []
+    for tex_shape, kw in [((40, 50), dict(opaque=True)), ((30, 30), dict(color=backend == "fused"))]:
+        ly = random_layer(rng, shape, tex_shape, **kw)
+        layers.append(Layer(ly.texture, ly.src, ly.dst, ly.triangles, ly.color, keep=smooth_keep(rng, *tex_shape)))
+    ref_no_keep = frame.copy()
+    composite_reference(ref_no_keep, [Layer(ly.texture, ly.src, ly.dst, ly.triangles, ly.color) for ly in layers])
+    diff, far = parity(frame, layers, backend)
+    ref = frame.copy()
+    composite_reference(ref, layers)
+    assert np.abs(ref.astype(int) - ref_no_keep).max() > 50, "the mask changes the picture"
+    assert diff.mean() <= 1.0, f"mean |diff| {diff.mean():.3f}"
+    if backend == "fused":
+        assert diff[far].max() <= 1
+        assert (diff > 1).mean() < 1e-3
+    else:
+        # baked per texel: on these noisy textures under a steep mask the
+        # product of bilinears and the bilinear of products differ by a few levels
+        assert diff[far].max() <= 10
+
+
+def test_keep_mask_arguments():
+    frame, layer = good()
+    call(frame, layer + [None])  # six items, no mask
+    call(frame, layer + [np.full((4, 4), 255, np.uint8)])
+    for bad, needle in [
+        (np.zeros((4, 5), np.uint8), "keep: expected shape (4, 4) uint8"),
+        (np.zeros((4, 4), np.float32), "keep: expected dtype uint8"),
+        (np.zeros((4, 8), np.uint8)[:, ::2], "C-contiguous"),
+    ]:
+        frame[...] = 3
+        with pytest.raises(ValueError, match=__import__("re").escape(needle)):
+            call(frame, layer + [bad])
+        assert (frame == 3).all()
+
+
 @pytest.fixture(scope="module")
 def demo_avatar_frames(subject_models, alice_performance):
     """A hybrid avatar of two synthetic demo subjects and the layers
@@ -307,7 +358,7 @@ def test_read_only_and_aliased_frames():
 
 def test_bad_layer_list_and_backend():
     frame, layer = good()
-    with pytest.raises(ValueError, match="layer 0: expected 5 items"):
+    with pytest.raises(ValueError, match="layer 0: expected 5 or 6 items"):
         _native.composite(frame, [tuple(layer[:4])])
     with pytest.raises(ValueError, match="layer 1: expected a tuple"):
         _native.composite(frame, [tuple(layer), layer])

@@ -155,3 +155,41 @@ def test_premultiply_roundtrip_and_layer_validation():
         Layer(p, np.zeros((3, 2)), np.zeros((3, 2)), [[0, 1, 3]])
     with pytest.raises(ValueError, match=r"\(h, w, 4\)"):
         Layer(np.zeros((4, 4, 3), np.uint8), np.zeros((3, 2)), np.zeros((3, 2)), [[0, 1, 2]])
+
+
+def test_keep_mask_scales_the_sample():
+    """The keep mask (occlusion): its bilinear sample at the same pre-image
+    scales all four channels of the colour-corrected sample, then source-over."""
+    frame = _opaque(10, 10, (40, 80, 120))
+    tex = _solid((200, 100, 50), alpha=0.6, size=(4, 4))  # premultiplied (120, 60, 30, 153)
+    keep = np.array([[0, 85, 170, 255]] * 4, np.uint8)  # a ramp along x: keep = 85·u
+    m = np.zeros((3, 4), np.float32)
+    m[:, :3] = np.diag([0.5, 2.0, 1.0])
+    m[:, 3] = [0.1, 0.0, -1.0]
+    quad = np.array([[0, 0], [9, 0], [9, 9], [0, 9]], np.float32)
+    src = np.array([[0, 0], [3, 0], [3, 3], [0, 3]], np.float32)  # u = x / 3
+    composite_reference(frame, [Layer(tex, src, quad, [[0, 1, 2], [0, 2, 3]], color=m, keep=keep)])
+    c, a = tex[0, 0, :3].astype(float), float(tex[0, 0, 3])
+    cs = np.clip(np.diag([0.5, 2.0, 1.0]) @ c + np.array([0.1, 0, -1.0]) * a, 0, a)
+    for x in range(9):  # column 9 is the quad's right edge: not drawn
+        k = 85.0 * (x / 3.0) / 255.0
+        expect = cs * k + np.array([40, 80, 120]) * (1 - a * k / 255)
+        # rounded to nearest (x = 5 lands on a tie: either neighbour)
+        assert np.abs(frame[5, x, :3] - expect).max() <= 0.5 + 1e-6, f"x={x}: {frame[5, x, :3]} vs {expect}"
+        assert frame[5, x, 3] == 255
+    # all-255 is no mask; all-0 draws nothing
+    full, none, plain = _opaque(10, 10), _opaque(10, 10), _opaque(10, 10)
+    composite_reference(plain, [Layer(tex, src, quad, [[0, 1, 2], [0, 2, 3]])])
+    composite_reference(full, [Layer(tex, src, quad, [[0, 1, 2], [0, 2, 3]], keep=np.full((4, 4), 255, np.uint8))])
+    composite_reference(none, [Layer(tex, src, quad, [[0, 1, 2], [0, 2, 3]], keep=np.zeros((4, 4), np.uint8))])
+    np.testing.assert_array_equal(full, plain)
+    np.testing.assert_array_equal(none, _opaque(10, 10))
+
+
+def test_keep_mask_validation():
+    tex = _solid((1, 2, 3), size=(4, 4))
+    args = (tex, np.zeros((3, 2)), np.zeros((3, 2)), [[0, 1, 2]])
+    with pytest.raises(ValueError, match="keep mask must be"):
+        Layer(*args, keep=np.zeros((4, 5), np.uint8))
+    with pytest.raises(ValueError, match="keep mask must be uint8"):
+        Layer(*args, keep=np.zeros((4, 4), np.float32))

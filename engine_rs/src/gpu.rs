@@ -6,7 +6,8 @@
 //! The fragment shader implements the contract's sampling itself: the
 //! interpolated source position is the affine pre-image of the pixel centre,
 //! the texture is read with `textureLoad` and filtered bilinearly with edge
-//! clamping, and the colour matrix is applied per sample. Coverage and the
+//! clamping, the colour matrix is applied per sample and the keep mask (an
+//! `R8Unorm` texture read at the same footprint) scales the sample. Coverage and the
 //! shared-edge rule are the GPU rasteriser's (Vulkan guarantees each pixel
 //! centre on a shared edge is drawn once); blending happens in the
 //! render target's 8-bit format. The device is created once per process.
@@ -21,12 +22,13 @@ struct Params {
     m1: vec4<f32>,
     m2: vec4<f32>,
     use_color: u32,
-    _pad0: u32,
+    use_keep: u32,
     _pad1: u32,
     _pad2: u32,
 };
 @group(0) @binding(0) var tex: texture_2d<f32>;
 @group(0) @binding(1) var<uniform> params: Params;
+@group(0) @binding(2) var keep: texture_2d<f32>;
 
 struct VOut {
     @builtin(position) pos: vec4<f32>,
@@ -58,6 +60,15 @@ fn fs(in: VOut) -> @location(0) vec4<f32> {
     if (params.use_color != 0u) {
         let c = vec3<f32>(dot(params.m0, s), dot(params.m1, s), dot(params.m2, s));
         s = vec4<f32>(clamp(c, vec3<f32>(0.0), vec3<f32>(s.a)), s.a);
+    }
+    if (params.use_keep != 0u) {
+        let k00 = textureLoad(keep, i0, 0).r;
+        let k01 = textureLoad(keep, vec2<i32>(i1.x, i0.y), 0).r;
+        let k10 = textureLoad(keep, vec2<i32>(i0.x, i1.y), 0).r;
+        let k11 = textureLoad(keep, i1, 0).r;
+        let kt = k00 + (k01 - k00) * f.x;
+        let kb = k10 + (k11 - k10) * f.x;
+        s = s * (kt + (kb - kt) * f.y);
     }
     return s / 255.0;
 }
@@ -101,6 +112,16 @@ fn init() -> Result<Gpu, String> {
         entries: &[
             wgpu::BindGroupLayoutEntry {
                 binding: 0,
+                visibility: wgpu::ShaderStages::FRAGMENT,
+                ty: wgpu::BindingType::Texture {
+                    sample_type: wgpu::TextureSampleType::Float { filterable: false },
+                    view_dimension: wgpu::TextureViewDimension::D2,
+                    multisampled: false,
+                },
+                count: None,
+            },
+            wgpu::BindGroupLayoutEntry {
+                binding: 2,
                 visibility: wgpu::ShaderStages::FRAGMENT,
                 ty: wgpu::BindingType::Texture {
                     sample_type: wgpu::TextureSampleType::Float { filterable: false },
@@ -189,7 +210,14 @@ pub fn adapter_info() -> Result<String, String> {
     Ok(info)
 }
 
-fn texture(g: &Gpu, w: u32, h: u32, usage: wgpu::TextureUsages, data: &[u8]) -> wgpu::Texture {
+fn texture(
+    g: &Gpu,
+    (w, h): (u32, u32),
+    format: wgpu::TextureFormat,
+    usage: wgpu::TextureUsages,
+    data: &[u8],
+) -> wgpu::Texture {
+    let bpp = format.block_copy_size(None).unwrap_or(4);
     let size = wgpu::Extent3d {
         width: w,
         height: h,
@@ -201,7 +229,7 @@ fn texture(g: &Gpu, w: u32, h: u32, usage: wgpu::TextureUsages, data: &[u8]) -> 
         mip_level_count: 1,
         sample_count: 1,
         dimension: wgpu::TextureDimension::D2,
-        format: wgpu::TextureFormat::Rgba8Unorm,
+        format,
         usage: usage | wgpu::TextureUsages::COPY_DST,
         view_formats: &[],
     });
@@ -215,7 +243,7 @@ fn texture(g: &Gpu, w: u32, h: u32, usage: wgpu::TextureUsages, data: &[u8]) -> 
         data,
         wgpu::TexelCopyBufferLayout {
             offset: 0,
-            bytes_per_row: Some(w * 4),
+            bytes_per_row: Some(w * bpp),
             rows_per_image: Some(h),
         },
         size,
@@ -245,8 +273,8 @@ pub fn composite(frame: &mut Frame<'_>, layers: &[Layer<'_>]) -> Result<(), Comp
     }
     let target = texture(
         &g,
-        w,
-        h,
+        (w, h),
+        wgpu::TextureFormat::Rgba8Unorm,
         wgpu::TextureUsages::RENDER_ATTACHMENT | wgpu::TextureUsages::COPY_SRC,
         frame.data,
     );
@@ -257,17 +285,27 @@ pub fn composite(frame: &mut Frame<'_>, layers: &[Layer<'_>]) -> Result<(), Comp
         if l.triangles.is_empty() {
             continue;
         }
+        let dims = (l.tex_width as u32, l.tex_height as u32);
+        let bind_only = wgpu::TextureUsages::TEXTURE_BINDING;
         let tex = texture(
             &g,
-            l.tex_width as u32,
-            l.tex_height as u32,
-            wgpu::TextureUsages::TEXTURE_BINDING,
+            dims,
+            wgpu::TextureFormat::Rgba8Unorm,
+            bind_only,
             l.texture,
         );
+        // without a mask a 1x1 placeholder is bound and never read
+        let keep = match l.keep {
+            Some(k) => texture(&g, dims, wgpu::TextureFormat::R8Unorm, bind_only, k),
+            None => texture(&g, (1, 1), wgpu::TextureFormat::R8Unorm, bind_only, &[255]),
+        };
         let mut params = [0f32; 16];
         if let Some(m) = &l.color {
             params[..12].copy_from_slice(m);
             params[12] = f32::from_bits(1);
+        }
+        if l.keep.is_some() {
+            params[13] = f32::from_bits(1);
         }
         let ubuf = g
             .device
@@ -299,6 +337,7 @@ pub fn composite(frame: &mut Frame<'_>, layers: &[Layer<'_>]) -> Result<(), Comp
                 usage: wgpu::BufferUsages::VERTEX,
             });
         let view = tex.create_view(&Default::default());
+        let keep_view = keep.create_view(&Default::default());
         let bind = g.device.create_bind_group(&wgpu::BindGroupDescriptor {
             label: None,
             layout: &g.layout,
@@ -311,9 +350,13 @@ pub fn composite(frame: &mut Frame<'_>, layers: &[Layer<'_>]) -> Result<(), Comp
                     binding: 1,
                     resource: ubuf.as_entire_binding(),
                 },
+                wgpu::BindGroupEntry {
+                    binding: 2,
+                    resource: wgpu::BindingResource::TextureView(&keep_view),
+                },
             ],
         });
-        draws.push((bind, vbuf, l.triangles.len() as u32, tex, ubuf));
+        draws.push((bind, vbuf, l.triangles.len() as u32, (tex, keep), ubuf));
     }
     let stride = (w * 4).div_ceil(256) * 256;
     let readback = g.device.create_buffer(&wgpu::BufferDescriptor {

@@ -15,8 +15,11 @@
 //!   centres exactly on an edge, so a shared edge is covered exactly once)
 //!   takes the edge-clamped bilinear sample of the texture at the affine
 //!   pre-image of its centre; with a colour matrix, `c' = M[:, :3]·c +
-//!   M[:, 3]·a` clamped to `[0, a]` (alpha unchanged); then source-over:
-//!   `out = s + d·(1 − s_a/255)`, rounded to nearest.
+//!   M[:, 3]·a` clamped to `[0, a]` (alpha unchanged); with a keep mask
+//!   (an occlusion mask of the texture's size, 0..255), the edge-clamped
+//!   bilinear sample `k` of the mask at the same pre-image scales all four
+//!   channels: `s' = s·k/255`; then source-over: `out = s' + d·(1 − s'_a/255)`,
+//!   rounded to nearest.
 
 use std::fmt;
 
@@ -43,6 +46,9 @@ pub struct Layer<'a> {
     pub triangles: &'a [i32],
     /// Row-major 3×4 colour matrix, or `None` for identity.
     pub color: Option<[f32; 12]>,
+    /// Occlusion keep mask, `tex_height * tex_width` bytes (0 = drop the
+    /// texel, 255 = keep it), sampled like the texture; `None` keeps all.
+    pub keep: Option<&'a [u8]>,
 }
 
 /// The frame, borrowed mutably: RGBA8, row-major, `height * width * 4` bytes.
@@ -150,6 +156,16 @@ pub fn validate(frame: &Frame<'_>, layers: &[Layer<'_>]) -> Result<(), ComposeEr
                 l.triangles[k],
                 n
             ));
+        }
+        if let Some(keep) = l.keep {
+            if Some(keep.len()) != tex_len.map(|n| n / 4) {
+                return err(format!(
+                    "layer {li}: keep mask has {} bytes, not {}x{} (the texture's size)",
+                    keep.len(),
+                    l.tex_height,
+                    l.tex_width
+                ));
+            }
         }
         if let Some(m) = &l.color {
             if let Some(k) = m.iter().position(|v| !v.is_finite()) {

@@ -103,17 +103,18 @@ struct LayerArrays<'py> {
     dst: PyReadonlyArray<'py, f32, numpy::Ix2>,
     triangles: PyReadonlyArray<'py, i32, numpy::Ix2>,
     color: Option<[f32; 12]>,
+    keep: Option<PyReadonlyArray<'py, u8, numpy::Ix2>>,
 }
 
 fn layer_arrays<'py>(item: &Bound<'py, PyAny>, li: usize) -> PyResult<LayerArrays<'py>> {
     let tup = item.cast::<PyTuple>().map_err(|_| {
         value_error(format!(
-            "layer {li}: expected a tuple (texture, src, dst, triangles, color)"
+            "layer {li}: expected a tuple (texture, src, dst, triangles, color[, keep])"
         ))
     })?;
-    if tup.len() != 5 {
+    if tup.len() != 5 && tup.len() != 6 {
         return Err(value_error(format!(
-            "layer {li}: expected 5 items (texture, src, dst, triangles, color), got {}",
+            "layer {li}: expected 5 or 6 items (texture, src, dst, triangles, color[, keep]), got {}",
             tup.len()
         )));
     }
@@ -159,22 +160,38 @@ fn layer_arrays<'py>(item: &Bound<'py, PyAny>, li: usize) -> PyResult<LayerArray
         m.copy_from_slice(s);
         Some(m)
     };
+    let keep = if tup.len() < 6 || tup.get_item(5)?.is_none() {
+        None
+    } else {
+        let what = format!("layer {li} keep");
+        let (th, tw) = (texture.shape()[0], texture.shape()[1]);
+        let k = typed_array::<u8, numpy::Ix2>(
+            &tup.get_item(5)?,
+            &what,
+            &[Some(th), Some(tw)],
+            &format!("({th}, {tw}) uint8 (the texture's size)"),
+        )?;
+        Some(readonly(&k, &what)?)
+    };
     Ok(LayerArrays {
         texture: readonly(&texture, &format!("layer {li} texture"))?,
         src: readonly(&src, &format!("layer {li} src"))?,
         dst: readonly(&dst, &format!("layer {li} dst"))?,
         triangles: readonly(&triangles, &format!("layer {li} triangles"))?,
         color,
+        keep,
     })
 }
 
 /// Composite `layers` onto `frame` in place.
 ///
 /// `frame`: C-contiguous, writeable `(H, W, 4) uint8` RGBA, written in place.
-/// `layers`: sequence of `(texture, src, dst, triangles, color)` tuples:
-/// texture `(h, w, 4) uint8` premultiplied RGBA, src and dst `(n, 2)
+/// `layers`: sequence of `(texture, src, dst, triangles, color[, keep])`
+/// tuples: texture `(h, w, 4) uint8` premultiplied RGBA, src and dst `(n, 2)
 /// float32` vertex positions (texture / frame pixels, pixel centres at
-/// integers), triangles `(T, 3) int32`, color `(3, 4) float32` or None.
+/// integers), triangles `(T, 3) int32`, color `(3, 4) float32` or None, keep
+/// `(h, w) uint8` occlusion mask (sampled like the texture, scales the
+/// sample by keep/255) or None.
 /// `backend`: one of `backends()` (default `DEFAULT_BACKEND`); `threads`:
 /// 0 = one per core. The GIL is released while drawing. Bad arguments raise
 /// `ValueError`.
@@ -216,6 +233,10 @@ fn composite(
             dst: slice(&a.dst, &format!("layer {li} dst"))?,
             triangles: slice(&a.triangles, &format!("layer {li} triangles"))?,
             color: a.color,
+            keep: match &a.keep {
+                Some(k) => Some(slice(k, &format!("layer {li} keep"))?),
+                None => None,
+            },
         });
     }
     let shape = frame.shape().to_vec();

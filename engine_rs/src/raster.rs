@@ -20,6 +20,8 @@ struct Tex<'a> {
     x0max: usize,
     y0max: usize,
     color: Option<[f32; 12]>,
+    /// The occlusion keep mask (one byte per texel), if any.
+    keep: Option<&'a [u8]>,
     /// Byte offsets to the right and lower neighbours (0 for a 1-pixel dimension).
     dx: usize,
     dy: usize,
@@ -35,6 +37,7 @@ impl<'a> Tex<'a> {
             x0max: l.tex_width.saturating_sub(2),
             y0max: l.tex_height.saturating_sub(2),
             color: l.color,
+            keep: l.keep,
             dx: if l.tex_width > 1 { 4 } else { 0 },
             dy: if l.tex_height > 1 { l.tex_width * 4 } else { 0 },
         }
@@ -52,8 +55,24 @@ impl<'a> Tex<'a> {
         ((y0 * self.w + x0) * 4, x - x0 as f32, y - y0 as f32)
     }
 
+    /// The keep mask's factor `k/255` at the footprint `(i, fx, fy)` (the
+    /// mask's bilinear sample, the same weights as the texture's), or `None`
+    /// without a mask.
+    #[inline(always)]
+    fn keep_factor(&self, i: usize, fx: f32, fy: f32) -> Option<f32> {
+        let keep = self.keep?;
+        let (i, dx, dy) = (i / 4, self.dx / 4, self.dy / 4);
+        // SAFETY: the same footprint as the texture's, one byte per texel;
+        // `validate` checked that the mask holds w * h bytes.
+        let px = |k: usize| unsafe { *keep.get_unchecked(k) } as f32;
+        let top = px(i) + (px(i + dx) - px(i)) * fx;
+        let bot = px(i + dy) + (px(i + dy + dx) - px(i + dy)) * fx;
+        Some((top + (bot - top) * fy) * (1.0 / 255.0))
+    }
+
     /// Edge-clamped bilinear sample at `(x, y)`, premultiplied, 0..255,
-    /// with the colour matrix applied when `COLOR`.
+    /// with the colour matrix applied when `COLOR`, then scaled by the keep
+    /// mask.
     #[inline(always)]
     fn sample<const COLOR: bool>(&self, x: f32, y: f32) -> [f32; 4] {
         let (i, fx, fy) = self.footprint(x, y);
@@ -75,6 +94,11 @@ impl<'a> Tex<'a> {
         if COLOR {
             if let Some(m) = &self.color {
                 out = apply_color(m, out);
+            }
+        }
+        if let Some(k) = self.keep_factor(i, fx, fy) {
+            for o in &mut out {
+                *o *= k;
             }
         }
         out
@@ -155,6 +179,9 @@ fn shade_row_sse2<const COLOR: bool>(
                     _mm_storeu_ps(v.as_mut_ptr(), s);
                     s = _mm_loadu_ps(apply_color(m, v).as_ptr());
                 }
+            }
+            if let Some(k) = tex.keep_factor(i, fx, fy) {
+                s = _mm_mul_ps(s, _mm_set1_ps(k));
             }
             let sa = _mm_shuffle_ps::<0xFF>(s, s);
             let kv = _mm_sub_ps(one, _mm_mul_ps(sa, inv255));

@@ -4,8 +4,10 @@
 //!
 //! tiny-skia puts pixel centres at half-integers; the contract puts them at
 //! integers, so paths and patterns are shifted by half a pixel. The colour
-//! matrix is not a tiny-skia feature: it is applied to a copy of the texture
-//! first (the clamp then acts per texel instead of per sample). Known
+//! matrix and the keep mask are not tiny-skia features: both are applied to
+//! a copy of the texture first (the clamp then acts per texel instead of per
+//! sample, and the mask multiplies texels before filtering, not the filtered
+//! sample: the two agree where mask and texture are smooth). Known
 //! departures from the contract, measured by the parity tests: tiny-skia's
 //! own edge rounding decides pixels whose centres lie within ~1/64 px of an
 //! edge, a triangle whose *source* is degenerate draws nothing (its pattern
@@ -23,12 +25,26 @@ use crate::layer::{
 
 const MIN_BAND_ROWS: usize = 16;
 
-/// Premultiplied texture with the colour matrix baked in (or borrowed as is).
+/// Premultiplied texture with the colour matrix and the keep mask baked in
+/// (or `None`: borrow it as is).
 fn bake(l: &Layer<'_>) -> Option<Vec<u8>> {
-    let m = l.color.as_ref()?;
+    if l.color.is_none() && l.keep.is_none() {
+        return None;
+    }
     let mut out = vec![0u8; l.texture.len()];
-    for (o, p) in out.chunks_exact_mut(4).zip(l.texture.chunks_exact(4)) {
-        let s = apply_color(m, [p[0] as f32, p[1] as f32, p[2] as f32, p[3] as f32]);
+    for (t, (o, p)) in out
+        .chunks_exact_mut(4)
+        .zip(l.texture.chunks_exact(4))
+        .enumerate()
+    {
+        let mut s = [p[0] as f32, p[1] as f32, p[2] as f32, p[3] as f32];
+        if let Some(m) = &l.color {
+            s = apply_color(m, s);
+        }
+        if let Some(keep) = l.keep {
+            let k = keep[t] as f32 * (1.0 / 255.0);
+            s = s.map(|v| v * k);
+        }
         for c in 0..4 {
             o[c] = (s[c] + 0.5) as u8;
         }

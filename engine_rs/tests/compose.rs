@@ -88,6 +88,7 @@ fn layer<'a>(
         dst: &m.dst,
         triangles: &m.tris,
         color,
+        keep: None,
     }
 }
 
@@ -152,6 +153,7 @@ fn span_matches_brute_force_inside_test() {
             dst: &dst,
             triangles: &tris,
             color: None,
+            keep: None,
         };
         let v = [0, 1, 2].map(|i| [to_fixed(dst[2 * i]), to_fixed(dst[2 * i + 1])]);
         let tri = setup_triangle(&l, 0);
@@ -364,6 +366,151 @@ fn colour_matrix_and_source_over() {
     assert_eq!(&out[..4], &[0, 0, 0, 128]);
 }
 
+/// A smooth premultiplied test texture and a smooth keep mask, `tw x th`.
+fn smooth_texture_and_mask(tw: usize, th: usize) -> (Vec<u8>, Vec<u8>) {
+    let tex = (0..tw * th)
+        .flat_map(|i| {
+            let (x, y) = ((i % tw) as f32, (i / tw) as f32);
+            let a = (128.0 + 120.0 * (x * 0.2).sin()) as u8;
+            let c = |v: f32| (v.min(255.0) * a as f32 / 255.0) as u8;
+            [c(x * 4.0), c(y * 5.0), c((x + y) * 2.0), a]
+        })
+        .collect();
+    let keep = (0..tw * th)
+        .map(|i| {
+            let (x, y) = ((i % tw) as f32, (i / tw) as f32);
+            (127.5 + 127.5 * (x * 0.15 + y * 0.1).cos()) as u8
+        })
+        .collect();
+    (tex, keep)
+}
+
+#[test]
+fn keep_mask_scales_the_sample_by_its_bilinear_value() {
+    // 3x2 texture and mask; frame pixels map to texture positions
+    // u = 0.25·x − 0.3, v = 0.4·y − 0.2 (edge-clamped), as above
+    let texels: [[u8; 4]; 6] = [
+        [10, 200, 30, 255],
+        [90, 100, 0, 200],
+        [250, 0, 60, 255],
+        [0, 50, 255, 255],
+        [40, 40, 40, 100],
+        [128, 255, 7, 255],
+    ];
+    let keep = [255u8, 0, 128, 30, 200, 255];
+    let tex: Vec<u8> = texels.iter().flatten().copied().collect();
+    let dst = vec![-10.0f32, -10.0, 30.0, -10.0, -10.0, 30.0, 30.0, 30.0];
+    let src: Vec<f32> = dst
+        .chunks(2)
+        .flat_map(|p| [0.25 * p[0] - 0.3, 0.4 * p[1] - 0.2])
+        .collect();
+    let m = Mesh {
+        src,
+        dst,
+        tris: vec![0, 1, 3, 0, 3, 2],
+    };
+    let bg = [60u8, 120, 180, 255];
+    let color = [
+        0.9, 0.1, 0.0, 0.02, 0.0, 1.1, 0.0, 0.0, 0.05, 0.0, 0.8, 0.01,
+    ];
+    let l = Layer {
+        keep: Some(&keep),
+        ..layer(&tex, 3, 2, &m, Some(color))
+    };
+    let out = render(12, 6, bg, &[l], Backend::Fused, 1);
+    let bil = |u: f64, v: f64, f: &dyn Fn(usize) -> f64| {
+        let x0 = (u.floor() as usize).min(1);
+        let fx = u - x0 as f64;
+        let top = f(x0) + (f(x0 + 1) - f(x0)) * fx;
+        let bot = f(3 + x0) + (f(3 + x0 + 1) - f(3 + x0)) * fx;
+        top + (bot - top) * v
+    };
+    for r in 0..6 {
+        for col in 0..12 {
+            let u = (0.25 * col as f64 - 0.3).clamp(0.0, 2.0);
+            let v = (0.4 * r as f64 - 0.2).clamp(0.0, 1.0);
+            let s: Vec<f64> = (0..4)
+                .map(|c| bil(u, v, &|i| texels[i][c] as f64))
+                .collect();
+            let k = bil(u, v, &|i| keep[i] as f64) / 255.0;
+            let a = s[3];
+            let mut want = [0f64; 4];
+            for c in 0..3 {
+                let m = &color[4 * c..4 * c + 4];
+                let cc = m[0] as f64 * s[0] + m[1] as f64 * s[1] + m[2] as f64 * s[2];
+                want[c] = (cc + m[3] as f64 * a).clamp(0.0, a) * k;
+            }
+            want[3] = a * k;
+            for c in 0..4 {
+                let w = want[c] + bg[c] as f64 * (1.0 - want[3] / 255.0);
+                let got = out[(r * 12 + col) * 4 + c] as f64;
+                assert!(
+                    (got - w).abs() <= 0.5 + 1e-3,
+                    "pixel ({col}, {r}) ch {c}: {got} vs {w}"
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn keep_mask_extremes() {
+    let mut rng = Rng(5);
+    let (tw, th) = (40, 30);
+    let (tex, _) = smooth_texture_and_mask(tw, th);
+    let m = grid_mesh(5, 4, [3.2, 2.7, 70.0, 50.0], 3.0, (tw, th), &mut rng);
+    let full = vec![255u8; tw * th];
+    let none = vec![0u8; tw * th];
+    let bg = [30, 60, 90, 255];
+    for backend in Backend::all() {
+        if matches!(backend.name(), "wgpu") {
+            continue; // needs an adapter: see the wgpu test
+        }
+        let plain = render(80, 60, bg, &[layer(&tex, tw, th, &m, None)], backend, 2);
+        let kept = Layer {
+            keep: Some(&full),
+            ..layer(&tex, tw, th, &m, None)
+        };
+        let with_full = render(80, 60, bg, &[kept], backend, 2);
+        assert!(
+            plain == with_full,
+            "{}: keep 255 is no mask",
+            backend.name()
+        );
+        let dropped = Layer {
+            keep: Some(&none),
+            ..layer(&tex, tw, th, &m, None)
+        };
+        let with_none = render(80, 60, bg, &[dropped], backend, 2);
+        assert!(
+            with_none.chunks(4).all(|p| p == bg),
+            "{}: keep 0 draws nothing",
+            backend.name()
+        );
+    }
+}
+
+#[test]
+fn tiny_skia_keep_mask_matches_fused_on_smooth_masks() {
+    let mut rng = Rng(21);
+    let (tw, th) = (64, 48);
+    let (tex, keep) = smooth_texture_and_mask(tw, th);
+    let m = grid_mesh(6, 5, [10.2, 8.7, 100.0, 80.0], 4.0, (tw, th), &mut rng);
+    let l = Layer {
+        keep: Some(&keep),
+        ..layer(&tex, tw, th, &m, None)
+    };
+    let a = render(128, 100, [30, 60, 90, 255], &[l], Backend::Fused, 1);
+    let b = render(128, 100, [30, 60, 90, 255], &[l], Backend::TinySkia, 1);
+    let diffs: Vec<i32> = a
+        .iter()
+        .zip(&b)
+        .map(|(x, y)| (*x as i32 - *y as i32).abs())
+        .collect();
+    let mean = diffs.iter().sum::<i32>() as f64 / diffs.len() as f64;
+    assert!(mean <= 1.0, "mean abs diff {mean}");
+}
+
 #[test]
 fn layers_draw_in_order() {
     let m = Mesh {
@@ -503,6 +650,7 @@ fn bad_arguments_are_errors_not_panics() {
         dst: &dst,
         triangles: &tris,
         color: None,
+        keep: None,
     };
     let nan_dst = [0.0f32, f32::NAN, 5.0, 0.0, 0.0, 5.0];
     let far_dst = [0.0f32, 0.0, 5.0e7, 0.0, 0.0, 5.0];
@@ -580,6 +728,13 @@ fn bad_arguments_are_errors_not_panics() {
             },
             "colour matrix",
         ),
+        (
+            Layer {
+                keep: Some(&tex[..3]),
+                ..base
+            },
+            "keep mask has 3 bytes",
+        ),
     ];
     for backend in Backend::all() {
         for (l, needle) in &cases {
@@ -623,8 +778,17 @@ fn simd_kernel_matches_portable_bit_for_bit() {
     let color = Some([
         1.1, 0.1, -0.2, 0.05, 0.0, 0.9, 0.1, -0.02, 0.3, 0.0, 0.8, 0.0,
     ]);
-    for color in [None, color] {
-        let layers = [layer(&tex, tw, th, &m, color)];
+    let keep: Vec<u8> = (0..tw * th).map(|_| (rng.next() % 256) as u8).collect();
+    for (color, keep) in [
+        (None, None),
+        (color, None),
+        (None, Some(&keep)),
+        (color, Some(&keep)),
+    ] {
+        let layers = [Layer {
+            keep: keep.map(|k| &k[..]),
+            ..layer(&tex, tw, th, &m, color)
+        }];
         let mut a = [40u8, 90, 140, 255].repeat(120 * 100);
         let mut b = a.clone();
         for (data, portable) in [(&mut a, false), (&mut b, true)] {
@@ -635,7 +799,11 @@ fn simd_kernel_matches_portable_bit_for_bit() {
             };
             composite_fused(&mut f, &layers, 2, portable).unwrap();
         }
-        assert!(a == b, "kernels differ (color {color:?})");
+        assert!(
+            a == b,
+            "kernels differ (color {color:?}, keep {})",
+            keep.is_some()
+        );
     }
 }
 
@@ -710,4 +878,48 @@ fn wgpu_matches_fused_within_tolerance() {
         1,
     );
     assert!(out.chunks(4).all(|p| p[0] == 1), "wgpu: every pixel once");
+}
+
+/// The keep mask on wgpu against the fused rasteriser (skips like the test
+/// above without an adapter).
+#[cfg(feature = "wgpu")]
+#[test]
+fn wgpu_keep_mask_matches_fused() {
+    if let Err(why) = engine_rs::wgpu_adapter_info() {
+        assert!(
+            !wgpu_required(),
+            "no wgpu adapter ({why}), but PYENGINE_REQUIRE_WGPU says one must exist"
+        );
+        eprintln!("SKIPPED: no wgpu adapter ({why}); wgpu_keep_mask_matches_fused checked nothing");
+        return;
+    }
+    let mut rng = Rng(34);
+    let (tw, th) = (64, 48);
+    let (tex, keep) = smooth_texture_and_mask(tw, th);
+    let m = grid_mesh(6, 5, [10.2, 8.7, 100.0, 80.0], 4.0, (tw, th), &mut rng);
+    let color = Some([0.9, 0.1, 0.0, 0.02, 0.0, 1.0, 0.0, 0.0, 0.05, 0.0, 0.9, 0.0]);
+    let layers = [
+        Layer {
+            keep: Some(&keep),
+            ..layer(&tex, tw, th, &m, None)
+        },
+        layer(&tex, tw, th, &m, None),
+        Layer {
+            keep: Some(&keep),
+            ..layer(&tex, tw, th, &m, color)
+        },
+    ];
+    for ls in [&layers[..1], &layers[1..]] {
+        let a = render(128, 100, [30, 60, 90, 255], ls, Backend::Fused, 1);
+        let b = render(128, 100, [30, 60, 90, 255], ls, Backend::Wgpu, 1);
+        let diffs: Vec<i32> = a
+            .iter()
+            .zip(&b)
+            .map(|(x, y)| (*x as i32 - *y as i32).abs())
+            .collect();
+        let mean = diffs.iter().sum::<i32>() as f64 / diffs.len() as f64;
+        let max = diffs.iter().max().unwrap();
+        eprintln!("wgpu keep vs fused: mean {mean:.4}, max {max}");
+        assert!(mean <= 1.0, "mean abs diff {mean}");
+    }
 }

@@ -9,7 +9,9 @@ The native module has several rasterisers (``native_backends()``):
 ``fused``, a half-space rasteriser written for this contract (row bands on
 every core, bilinear sampling + colour matrix + source-over fused per
 pixel), the default because it is the fastest and matches the contract
-exactly; ``tiny-skia``, one non-anti-aliased ``Pattern`` fill per triangle;
+exactly; ``tiny-skia``, one non-anti-aliased ``Pattern`` fill per triangle
+(colour matrix and keep mask baked into a copy of the texture, so they act
+per texel, not per sample);
 and ``wgpu`` in builds with that cargo feature. ``backend="native"`` means
 the native default.
 
@@ -57,9 +59,9 @@ def backends() -> list[str]:
 
 
 def native_layers(layers: list[Layer]) -> list[tuple]:
-    """Layers as the ``(texture, src, dst, triangles, color)`` tuples that
+    """Layers as the ``(texture, src, dst, triangles, color, keep)`` tuples that
     ``pyengine._native.composite`` takes (no copies)."""
-    return [(ly.texture, ly.src, ly.dst, ly.triangles, ly.color) for ly in layers]
+    return [(ly.texture, ly.src, ly.dst, ly.triangles, ly.color, ly.keep) for ly in layers]
 
 
 def composite(frame: np.ndarray, layers: list[Layer], backend: str = NATIVE, threads: int = 0) -> None:

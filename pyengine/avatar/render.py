@@ -17,7 +17,11 @@ the same contract:
   triangle).
 * With a colour matrix ``M`` (3, 4): ``c' = M[:, :3] @ c + M[:, 3] * a`` on
   the premultiplied sample ``(c, a)`` (0..255), clamped to ``[0, a]``.
-* Source-over: ``out = src + dst · (1 − src_a / 255)`` for all four
+* With a keep mask ``K`` ((h, w) uint8, the texture's size: an occlusion
+  mask, 0 = hidden, 255 = drawn): the bilinear, edge-clamped sample ``k`` of
+  ``K`` at the same pre-image scales all four channels of the (colour
+  corrected) premultiplied sample: ``s' = s · k / 255``.
+* Source-over: ``out = s' + dst · (1 − s'_a / 255)`` for all four
   channels, rounded to the nearest integer (an opaque frame stays opaque).
 """
 
@@ -38,6 +42,8 @@ class Layer:
     triangles: np.ndarray  # (T, 3) int32 vertex indices
     color: np.ndarray | None = None  # (3, 4) float32 affine colour matrix M applied while sampling:
     # on premultiplied (c, a): c' = M[:, :3] @ c + M[:, 3] * a  (c, a in 0..255), clamped to [0, a]
+    keep: np.ndarray | None = None  # (h, w) uint8 occlusion keep mask of the texture's size, sampled like
+    # the texture (bilinear, edge-clamped, same pre-image); the sample (after M) is scaled by keep / 255
 
     def __post_init__(self):
         self.texture = np.ascontiguousarray(self.texture, dtype=np.uint8)
@@ -46,6 +52,11 @@ class Layer:
         self.triangles = np.ascontiguousarray(self.triangles, dtype=np.int32)
         if self.color is not None:
             self.color = np.ascontiguousarray(self.color, dtype=np.float32)
+        if self.keep is not None:
+            k = np.asarray(self.keep)
+            if k.dtype != np.uint8:
+                raise ValueError(f"layer keep mask must be uint8 (0..255), got {k.dtype}")
+            self.keep = np.ascontiguousarray(k)
         check_layer(self)
 
 
@@ -64,6 +75,9 @@ def check_layer(layer: Layer) -> None:
         raise ValueError("layer triangle index out of range")
     if layer.color is not None and layer.color.shape != (3, 4):
         raise ValueError(f"layer colour matrix must be (3, 4), got {layer.color.shape}")
+    if layer.keep is not None and (layer.keep.dtype != np.uint8 or layer.keep.shape != t.shape[:2]):
+        k = layer.keep
+        raise ValueError(f"layer keep mask must be {t.shape[:2]} uint8 (the texture's size), got {k.shape} {k.dtype}")
 
 
 def premultiply(rgb: np.ndarray, alpha: np.ndarray) -> np.ndarray:
@@ -161,6 +175,8 @@ def composite_reference(frame: np.ndarray, layers: list[Layer]) -> None:
             pre = np.stack([xs, ys, np.ones_like(xs)], axis=0).astype(np.float64)
             uv = (aff @ pre).T
             s = apply_colour_premultiplied(bilinear(tex, uv), layer.color)
+            if layer.keep is not None:
+                s = s * (bilinear(layer.keep, uv) / 255.0)[:, None]
             d = frame[ys, xs].astype(np.float64)
             out = s + d * (1.0 - s[:, 3:4] / 255.0)
             frame[ys, xs] = np.clip(np.rint(out), 0, 255).astype(np.uint8)
