@@ -42,6 +42,9 @@ from .landmarks import fold_test_triangles, folded_triangles, normalised_error
 
 DEFAULT_MAX_QUALITY = 0.6
 DEFAULT_MAX_SIGMA = 3.0
+SMOOTHERS = ("one_euro", "ema")  # the shape filter of `smoothing` (DESIGN §10)
+ONE_EURO_BETA = 4.0  # how fast the One Euro filter's cutoff rises with the speed (eye-corner distances / s)
+ONE_EURO_D_CUTOFF = 1.0  # Hz, the velocity's smoothing
 
 
 @dataclass
@@ -67,10 +70,14 @@ class Tracker:
         max_quality: float = DEFAULT_MAX_QUALITY,
         max_sigma: float = DEFAULT_MAX_SIGMA,
         smoothing: float = 0.0,
+        smoother: str = "one_euro",
         **fit_options,
     ):
         if not 0.0 <= smoothing < 1.0:
             raise ValueError(f"smoothing must be in [0, 1), got {smoothing!r}")
+        if smoother not in SMOOTHERS:
+            raise ValueError(f"smoother must be one of {SMOOTHERS}, got {smoother!r}")
+        self.smoother = smoother
         self.model = model
         self.fitter = get_fitter(model, backend, device, **fit_options)
         self.max_quality = float(max_quality)
@@ -114,17 +121,42 @@ class Tracker:
         return detect.initial_shape(self.model, boxes[0])
 
     def _smooth(self, shape: np.ndarray, source: str) -> np.ndarray:
+        """The shape drawn: ``shape`` filtered in time on the fine level's parameters ``c``
+        (whole-image coordinates; the first 4 are the similarity, the rest the shape modes,
+        in an orthonormal basis, so the output is always a model instance).
+
+        ``smoother="one_euro"`` (default): :class:`~pyengine.aam.filter.OneEuroFilter` with the
+        similarity and the shape modes as two groups, at rest as strong as the EMA of the same
+        ``smoothing`` (α = 1 − smoothing at 30 frames/s), its cutoff rising with the speed of
+        the landmarks in eye-corner distances per second (``ONE_EURO_BETA``), so fast motion
+        is not delayed. ``"ema"``: the exponential moving average ``c ← s c + (1 − s) c_new``.
+        A new detection restarts the filter."""
         if self.smoothing <= 0.0:
             return shape
         from .model import from_level, to_level
 
         scale = self.fitter.levels[0].image_scale
         c = self.fitter.project(0, to_level(shape, scale))  # fine-level parameters, whole-image coordinates
-        if self._smooth_c is None or source != "track":
-            self._smooth_c = c
-        else:
-            self._smooth_c = self.smoothing * self._smooth_c + (1.0 - self.smoothing) * c
-        return from_level(self.fitter.shape_of(0, self._smooth_c), scale)
+        if self.smoother == "ema":
+            if self._smooth_c is None or source != "track":
+                self._smooth_c = c
+            else:
+                self._smooth_c = self.smoothing * self._smooth_c + (1.0 - self.smoothing) * c
+            return from_level(self.fitter.shape_of(0, self._smooth_c), scale)
+        from .filter import OneEuroFilter, cutoff_for_alpha
+
+        f = self._smooth_c
+        if not isinstance(f, OneEuroFilter):
+            rate = 30.0
+            f = self._smooth_c = OneEuroFilter(
+                [slice(0, 4), slice(4, len(c))], cutoff_for_alpha(1.0 - self.smoothing, 1.0 / rate),
+                ONE_EURO_BETA, ONE_EURO_D_CUTOFF, rate,
+            )  # fmt: skip
+        if source != "track":
+            f.reset()
+        eye = float(np.linalg.norm(shape[45] - shape[36])) * scale  # level pixels
+        # |Δc| over the orthonormal basis is sqrt(68) × the RMS landmark move
+        return from_level(self.fitter.shape_of(0, f(c, np.sqrt(68.0) * max(eye, 1.0))), scale)
 
     def step(self, image: np.ndarray) -> TrackResult:
         """Track the face in the next frame ``image`` (RGB or grey)."""
