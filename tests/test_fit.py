@@ -305,3 +305,102 @@ def test_fit_level_only_and_cached_fitters():
         fit.Fitter(model, backend="cuda")
     with pytest.raises(ValueError):
         fit.Fitter(model, backend="numpy", max_iters=(5, 5, 5))
+
+
+# ---------------------------------------------------------------------------
+# robust fitting (Gross, Matthews & Baker 2006)
+
+
+def _occluded(img: np.ndarray, truth: np.ndarray, frac: float = 0.3, seed: int = 0) -> np.ndarray:
+    """``img`` with a flat bar over the lower ``frac`` of the face's box."""
+    out = img.copy()
+    lo, hi = truth.min(axis=0), truth.max(axis=0)
+    y0 = int(hi[1] - frac * (hi[1] - lo[1]))
+    out[y0 : int(hi[1]) + 1, int(lo[0]) : int(hi[0]) + 1] = np.random.default_rng(seed).uniform(0, 255, 3)
+    return out
+
+
+def _robust_state(robust="tukey"):
+    model = trained()
+    imgs, truths = held_out()
+    f = fit.Fitter(model, backend="numpy", robust=robust)
+    ld = f.data[0]
+    rng = np.random.default_rng(5)
+    inits = np.stack([perturb(model, s, rng) for s in truths[:4]])
+    per_face, origins = f._level_images(imgs[:4], inits)
+    c = f.project(0, inits - origins[:, None, :])
+    return f, ld, [pf[0] for pf in per_face], c
+
+
+def test_robust_step_with_unit_weights_is_the_least_squares_step():
+    f, ld, ims, c = _robust_state()
+    e, qe, ee, r, sig = fit.robust_eval_ref(ld, ims, np.arange(len(c)), c)
+    ones = np.ones_like(r)
+    np.testing.assert_allclose(fit.robust_step_ref(ld, r, ones, ld.K), e @ ld.R.T, rtol=2e-5, atol=1e-6)
+    np.testing.assert_allclose(fit.robust_step_ref(ld, r, ones, 4)[:, :4], e @ ld.R4.T, rtol=2e-5, atol=1e-6)
+    # and with unit weights the weighted appearance fit is the plain projection Qᵀe
+    np.testing.assert_allclose(fit.robust_appearance_ref(ld, e, ones), qe, rtol=2e-5, atol=1e-5)
+
+
+def test_robust_step_is_the_weighted_gauss_newton_step_of_the_definition():
+    f, ld, ims, c = _robust_state()
+    e, qe, ee, r, sig = fit.robust_eval_ref(ld, ims, np.arange(len(c)), c)
+    rng = np.random.default_rng(0)
+    tri = np.asarray(ld.level.pixel_tri)
+    # weights constant on each triangle: the per-triangle Hessian is exact
+    wt = rng.uniform(0.0, 1.0, (len(c), tri.max() + 1))
+    w = wt[:, tri]
+    for k in (4, ld.K):
+        got = fit.robust_step_ref(ld, r, w, k)
+        for i in range(len(c)):
+            sd = ld.SD[:k]
+            H = (sd * w[i]) @ sd.T  # Σ_x w(x) SD(x) SD(x)ᵀ
+            want = np.linalg.solve(H, sd @ (w[i] * r[i]))  # argmin Σ w (r − SD Δc)²
+            np.testing.assert_allclose(got[i, :k], want, rtol=1e-5, atol=1e-8 * np.abs(want).max())
+    # the weighted appearance fit: argmin_λ Σ w (e − Qλ)² (weighted least squares by lstsq)
+    lam = fit.robust_appearance_ref(ld, e, w)
+    for i in range(len(c)):
+        sw = np.sqrt(w[i])
+        want, *_ = np.linalg.lstsq(ld.Q * sw[:, None], e[i] * sw, rcond=None)
+        np.testing.assert_allclose(lam[i], want, rtol=1e-5, atol=1e-6 * np.abs(want).max())
+
+
+def test_robust_scale_weights_and_quality_follow_their_definitions():
+    rng = np.random.default_rng(1)
+    P = 5000
+    r = rng.normal(0.0, 3.0, (3, P))
+    r[1, :1500] += 200.0  # 30 % outliers
+    sig = fit.robust_scale_ref(r, P)
+    for i in range(3):
+        want = fit.MAD_SCALE * np.median(np.abs(r[i]))
+        width = fit.HIST_RANGE * np.sqrt(np.mean(r[i] ** 2)) / fit.HIST_BINS
+        assert abs(sig[i] - want) <= fit.MAD_SCALE * width  # the histogram's median is within one bin
+    assert sig[0] == pytest.approx(3.0, rel=0.1) and sig[1] < 6.0 * 3.0  # the outliers barely move it
+    s = np.array([2.0])
+    x = np.array([[0.0, 1.0, 2.0 * fit.HUBER_K, 10.0, -2.0 * fit.TUKEY_C, -20.0]])
+    k2 = 2 * fit.HUBER_K
+    np.testing.assert_allclose(
+        fit.robust_weights_ref(x, s, "huber"), [[1, 1, 1, k2 / 10, k2 / (2 * fit.TUKEY_C), k2 / 20]]
+    )
+    u = x / (fit.TUKEY_C * 2.0)
+    np.testing.assert_allclose(fit.robust_weights_ref(x, s, "tukey"), np.where(np.abs(u) < 1, (1 - u**2) ** 2, 0.0))
+    with pytest.raises(ValueError):
+        fit.Fitter(trained(), backend="numpy", robust="cauchy")
+
+
+@pytest.mark.parametrize("robust", ["huber", "tukey"])
+def test_robust_fit_holds_under_30_percent_occlusion(robust):
+    model = trained()
+    imgs, truths = held_out()
+    occ = [_occluded(i, s, 0.3, k) for k, (i, s) in enumerate(zip(imgs, truths))]
+    plain = fit.Fitter(model, backend="numpy")
+    rob = fit.Fitter(model, backend="numpy", robust=robust)
+    err = lambda rs: np.mean([landmarks.normalised_error(r.shape, s) for r, s in zip(rs, truths)])  # noqa: E731
+    # unoccluded: as good as least squares
+    assert err(rob.fit_batch(imgs, truths)) < 1.1 * err(plain.fit_batch(imgs, truths))
+    # occluded, from the truth (tracking): the robust fit stays much closer
+    e_plain, e_rob = err(plain.fit_batch(occ, truths)), err(rob.fit_batch(occ, truths))
+    assert e_rob < 0.9 * e_plain
+    r = rob.fit(occ[0], truths[0])
+    assert r.plain_quality is not None and r.quality < r.plain_quality  # the occluder is left out of it
+    assert r.residual.shape == (model.levels[0].n_pixels,) and r.robust_scale > 0

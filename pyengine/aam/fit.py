@@ -79,6 +79,14 @@ from .model import FitLevel, Model, from_level, level_image, to_grey, to_level
 
 BACKENDS = ("numpy", "opencl")
 COMPOSITIONS = ("similarity", "first_order")
+ROBUST = (None, "huber", "tukey")  # robust error functions (Gross, Matthews & Baker 2006); None: least squares
+HUBER_K = 1.345  # Huber's threshold in robust standard deviations (95% efficiency at the Gaussian)
+TUKEY_C = 4.685  # Tukey's biweight cut-off (95% efficiency at the Gaussian)
+MAD_SCALE = 1.4826  # median |r| -> standard deviation of a Gaussian
+HIST_BINS = 64  # the median's histogram: HIST_BINS bins over [0, HIST_RANGE × rms(r))
+HIST_RANGE = 4.0
+ROBUST_MIN_ITERS = 3  # a robust stage stops at the tolerance only after this many iterations
+ROBUST_LEVELS = 1  # by default the finest levels fitted robustly (the coarser ones bring the fit into the basin)
 PAD = 64  # reference pixels are padded to a multiple of this (the warp kernels' local size)
 LOCAL_DOTS = 16  # work-group size of the row_dots reduction (a power of 2)
 KERNEL_FILE = "fit.cl"
@@ -237,6 +245,124 @@ def compose_ref(ld: LevelData, c: np.ndarray, dc: np.ndarray, composition: str =
     return c - a * dc - b * (dc @ ld.rot.T)
 
 
+def residual_ref(e: np.ndarray, qe: np.ndarray, ld: LevelData) -> np.ndarray:
+    """``r = e − Q(Qᵀe)`` (F, P): the error left outside ``span{1, A0, A}`` (the appearance
+    reconstruction's residual), per reference pixel."""
+    return np.asarray(e, dtype=np.float64) - np.asarray(qe, dtype=np.float64) @ ld.Q.T
+
+
+def robust_scale_ref(r: np.ndarray, P: int) -> np.ndarray:
+    """``σ = 1.4826 · median |r|`` (F,) per face, the median read from a histogram of
+    ``HIST_BINS`` bins over ``[0, HIST_RANGE · rms(r))`` (values beyond in one more bin) and
+    interpolated linearly inside its bin, as kernel ``fit_level`` computes it. Floored at
+    ``1e-3 · rms`` (a perfect fit)."""
+    r = np.abs(np.asarray(r, dtype=np.float64))[:, :P]
+    rms = np.sqrt(np.einsum("fp,fp->f", r, r) / P)
+    width = np.maximum(HIST_RANGE * rms / HIST_BINS, 1e-30)
+    out = np.empty(len(r))
+    half = 0.5 * P
+    for f in range(len(r)):
+        b = np.minimum((r[f] / width[f]).astype(np.int64), HIST_BINS)
+        cnt = np.bincount(b, minlength=HIST_BINS + 1).astype(np.float64)
+        cum = np.cumsum(cnt) - cnt  # pixels below each bin
+        k = int(np.argmax(cum + cnt >= half))
+        med = (k + (half - cum[k]) / max(cnt[k], 1.0)) * width[f]
+        out[f] = MAD_SCALE * med
+    return np.maximum(out, 1e-3 * rms + 1e-12)
+
+
+def robust_weights_ref(r: np.ndarray, sigma: np.ndarray, kind: str) -> np.ndarray:
+    """Per-pixel weights ``w = ρ'(r²)`` of the robust error ``Σ ρ(r²)`` (F, P): Huber
+    ``min(1, kσ/|r|)``, Tukey's biweight ``(1 − (r/cσ)²)²`` for ``|r| < cσ``, else 0."""
+    r = np.asarray(r, dtype=np.float64)
+    sig = np.asarray(sigma, dtype=np.float64)[:, None]
+    if kind == "huber":
+        t = HUBER_K * sig
+        a = np.abs(r)
+        return np.where(a <= t, 1.0, t / np.maximum(a, 1e-30))
+    if kind == "tukey":
+        u = r / (TUKEY_C * sig)
+        return np.where(np.abs(u) < 1.0, (1.0 - u * u) ** 2, 0.0)
+    raise ValueError(f"robust must be one of {ROBUST}, got {kind!r}")
+
+
+def robust_step_ref(ld: LevelData, r: np.ndarray, w: np.ndarray, k: int) -> np.ndarray:
+    """The robust Gauss–Newton step ``Δc = H_ρ⁻¹ SDᵀ(w ∘ r)`` (F, K; rows ``k..`` zero) of Gross,
+    Matthews & Baker (2006) with the projected-out steepest-descent images, and their
+    efficient Hessian: the weight taken constant on each mesh triangle ``t`` (its mean
+    ``W_t``), ``H_ρ = Σ_t W_t H_t``, ``H_t = Σ_{x∈t} SD(x) SD(x)ᵀ`` (precomputed,
+    ``LevelData.Ht``). ``k = 4``: the similarity alone."""
+    F = len(r)
+    g = row_dots_ref(ld.SD[:k], w * r)  # (F, k)
+    Wt = triangle_means_ref(w, ld)  # (F, NT)
+    H = (Wt @ ld.Ht.reshape(len(ld.Ht), -1)).reshape(F, ld.K, ld.K)[:, :k, :k]
+    dc = np.zeros((F, ld.K))
+    for f in range(F):
+        dc[f, :k] = _solve_spd(H[f], g[f])
+    return dc
+
+
+def _solve_spd(H: np.ndarray, g: np.ndarray) -> np.ndarray:
+    """``H⁻¹g`` by Cholesky, a tiny ridge (1e-6 of the mean diagonal) against empty triangles
+    (as the kernel)."""
+    n = len(g)
+    H = H + np.eye(n) * (1e-6 * np.trace(H) / n + 1e-30)
+    L = np.linalg.cholesky(H)
+    return np.linalg.solve(L.T, np.linalg.solve(L, g))
+
+
+def triangle_means_ref(w: np.ndarray, ld: LevelData) -> np.ndarray:
+    """The mean weight ``W_t`` (F, NT) of every mesh triangle's reference pixels (0 for a
+    triangle with none)."""
+    tri = np.asarray(ld.level.pixel_tri, dtype=np.int64)
+    NT = len(ld.Ht)
+    out = np.zeros((len(w), NT))
+    for f in range(len(w)):
+        out[f] = np.bincount(tri, weights=w[f, : ld.P], minlength=NT)
+    return out * ld.inv_count
+
+
+def robust_quality_ref(sigma: np.ndarray, qe: np.ndarray, ee: np.ndarray, ld: LevelData) -> np.ndarray:
+    """The robust quality score (F,): ``σ`` (1.4826 median |r|) over the standard deviation
+    of the warped texture ``‖I(W) − mean I(W)‖ / √P`` (as :func:`quality_ref`'s normaliser), at
+    most 1. It equals the quality score for Gaussian residuals and ignores the outliers (an
+    occluder) up to half the pixels."""
+    qe = np.asarray(qe, dtype=np.float64)
+    ee = np.asarray(ee, dtype=np.float64)
+    e_sum = qe @ ld.q_one
+    e_a0 = qe @ ld.q_a0
+    den2 = ee + 2.0 * e_a0 + ld.a0_var - e_sum * (e_sum + 2.0 * ld.a0_sum) / ld.P
+    sd = np.sqrt(np.maximum(den2, 0.0) / ld.P)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        q = np.where(den2 > 1e-9, np.asarray(sigma) / np.maximum(sd, 1e-300), 1.0)
+    return np.minimum(q, 1.0)
+
+
+def robust_appearance_ref(ld: LevelData, e: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """The appearance coefficients in ``Q`` (F, q) by weighted least squares
+    ``(QᵀWQ)⁻¹ QᵀW e`` (Gross, Matthews & Baker 2006's robust normalisation: an occluder
+    must not set the gain, bias and appearance of the visible face), with ``QᵀWQ`` taken
+    per triangle like the Hessian, ``Σ_t W_t Q_tᵀQ_t``."""
+    qwe = row_dots_ref(ld.Q.T, w * e)  # (F, q)
+    Wt = triangle_means_ref(w, ld)
+    G = (Wt @ ld.Gt.reshape(len(ld.Gt), -1)).reshape(len(e), ld.nq, ld.nq)
+    return np.stack([_solve_spd(G[f], qwe[f]) for f in range(len(e))])
+
+
+def robust_eval_ref(ld: LevelData, images, face_of, c: np.ndarray, w_prev: np.ndarray | None = None):
+    """One robust evaluation at parameters ``c`` with the previous iterate's weights
+    ``w_prev`` (F, P; ``None``: all 1): ``(e, Qᵀe, ‖e‖², r, σ)``, ``r = e − Qλ_w`` the residual
+    of the weighted appearance fit (:func:`robust_appearance_ref`)."""
+    e = warp_error_ref(images, face_of, c, ld.x0, ld.J, ld.level.A0)
+    qe = row_dots_ref(ld.Q.T, e)
+    ee = row_sqnorms_ref(e)
+    if w_prev is None:
+        r = residual_ref(e, qe, ld)
+    else:
+        r = residual_ref(e, robust_appearance_ref(ld, e, w_prev), ld)
+    return e, qe, ee, r, robust_scale_ref(r, ld.P)
+
+
 @dataclass
 class LevelResult:
     """What one level's iterations give, per face (:func:`fit_level_ref`, kernel ``fit_level``)."""
@@ -248,6 +374,8 @@ class LevelResult:
     diverged: np.ndarray  # (F,) bool
     qe: np.ndarray | None = None  # (F, q) Qᵀe at the final parameters (final_pass)
     ee: np.ndarray | None = None  # (F,) ‖e‖²
+    sigma: np.ndarray | None = None  # (F,) robust fits, final_pass: the robust scale σ
+    residual: np.ndarray | None = None  # (F, P) robust fits, final_pass: r = e − QQᵀe
 
 
 @dataclass
@@ -286,18 +414,30 @@ def iterate_ref(ld: LevelData, images, c, diverged, iters, sim_only: bool, max_i
     B = ld.level.basis
     k = 4 if sim_only else ld.K
     RQ = ld.RQ4 if sim_only else ld.RQ
+    robust = ld.robust if not sim_only else None  # the similarity-first stage is least squares
+    w_prev = np.ones((F, ld.P)) if robust else None  # robust: the previous iterate's weights
+    stage_it = np.zeros(F, dtype=np.int64)
     for _ in range(max_iters):
         if active.size == 0:
             break
         ca = c[active]
-        e = warp_error_ref(images, active, ca, ld.x0, ld.J, ld.level.A0)
-        out = row_dots_ref(RQ, e)
-        dc = np.zeros((len(active), ld.K))
-        dc[:, :k] = out[:, :k]
-        # safeguard: the residual of the evaluated parameters; keep the best and stop a face
-        # whose residual has not improved for `patience` iterations (project-out IC can
-        # creep uphill when the face's appearance is far from A0)
-        q = quality_ref(out[:, k:], row_sqnorms_ref(e), ld)
+        if robust:
+            # robust (Gross, Matthews & Baker 2006): weights from this iterate's residual and
+            # scale, the weighted step; the safeguard compares robust quality scores
+            _, qe, ee, r, sig = robust_eval_ref(ld, images, active, ca, w_prev[active])
+            w = robust_weights_ref(r, sig, ld.robust)
+            dc = robust_step_ref(ld, r, w, k)
+            q = robust_quality_ref(sig, qe, ee, ld)
+            w_prev[active] = w
+        else:
+            e = warp_error_ref(images, active, ca, ld.x0, ld.J, ld.level.A0)
+            out = row_dots_ref(RQ, e)
+            dc = np.zeros((len(active), ld.K))
+            dc[:, :k] = out[:, :k]
+            # safeguard: the residual of the evaluated parameters; keep the best and stop a face
+            # whose residual has not improved for `patience` iterations (project-out IC can
+            # creep uphill when the face's appearance is far from A0)
+            q = quality_ref(out[:, k:], row_sqnorms_ref(e), ld)
         better = q < best_q[active]
         best_q[active[better]] = q[better]
         best_c[active[better]] = ca[better]
@@ -305,6 +445,7 @@ def iterate_ref(ld: LevelData, images, c, diverged, iters, sim_only: bool, max_i
         stalled = worse[active] >= patience
         cn = compose_ref(ld, ca, dc, composition)
         iters[active] += 1
+        stage_it[active] += 1
         bad = ~np.all(np.isfinite(cn), axis=1)
         with np.errstate(invalid="ignore"):
             d = (cn - ca) @ B.T  # the landmark moves B (c_new − c)
@@ -314,6 +455,8 @@ def iterate_ref(ld: LevelData, images, c, diverged, iters, sim_only: bool, max_i
         diverged[active[bad]] = True
         stop[active[bad]] = "diverged"
         done = (move < tol) & ~bad & ~stalled
+        if robust:  # the weights settle over the first iterations (they start at 1)
+            done &= stage_it[active] >= ROBUST_MIN_ITERS
         stuck = stalled & ~bad
         converged[active[done | stuck]] = True
         stop[active[done]] = "tolerance"
@@ -339,9 +482,12 @@ def fit_level_ref(ld: LevelData, images, c, diverged, sim_iters: int, sim_tol: f
     converged, stop = iterate_ref(ld, images, c, diverged, iters, False, max_iters, tol, patience, composition)
     res = LevelResult(c, iters, stop, converged, diverged)
     if final_pass:
-        e = warp_error_ref(images, np.arange(len(c)), c, ld.x0, ld.J, ld.level.A0)
-        res.qe = row_dots_ref(ld.RQ, e)[:, ld.K :]
-        res.ee = row_sqnorms_ref(e)
+        if ld.robust:
+            _, res.qe, res.ee, res.residual, res.sigma = robust_eval_ref(ld, images, np.arange(len(c)), c)
+        else:
+            e = warp_error_ref(images, np.arange(len(c)), c, ld.x0, ld.J, ld.level.A0)
+            res.qe = row_dots_ref(ld.RQ, e)[:, ld.K :]
+            res.ee = row_sqnorms_ref(e)
     return res
 
 
@@ -608,6 +754,7 @@ class LevelData:
     sim: np.ndarray  # (4, 4): raw similarity coefficients (scale-1, rotation, tx, ty) = sim @ c[:4]
     R4: np.ndarray | None = None  # (4, P) update matrix of the similarity alone (the similarity-first stage)
     device: object = None  # _CLLevel when the OpenCL backend is used
+    robust: str | None = None  # the robust error function (ROBUST), None: least squares
 
     def __post_init__(self):
         a0 = np.asarray(self.level.A0, dtype=np.float64)
@@ -624,6 +771,25 @@ class LevelData:
         omega_b[0::2] = -B[1::2]
         omega_b[1::2] = B[0::2]
         self.rot = B.T @ omega_b  # (K, K)
+        if self.robust is not None:
+            if self.robust not in ROBUST:
+                raise ValueError(f"robust must be one of {ROBUST}, got {self.robust!r}")
+            # per mesh triangle t: H_t = Σ_{x∈t} SD(x) SD(x)ᵀ (Σ_t H_t = H) and 1 / its pixel count
+            tri = np.asarray(self.level.pixel_tri, dtype=np.int64)
+            NT = len(canonical_template().triangles)
+            self.Ht = np.zeros((NT, self.K, self.K))
+            self.Gt = np.zeros((NT, self.nq, self.nq))  # Q_tᵀQ_t (Σ_t = I)
+            order = np.argsort(tri, kind="stable")
+            n = np.bincount(tri, minlength=NT)
+            start = np.concatenate([[0], np.cumsum(n)])
+            for t in np.flatnonzero(n):
+                sd = self.SD[:, order[start[t] : start[t + 1]]]
+                self.Ht[t] = sd @ sd.T
+                qt = self.Q[order[start[t] : start[t + 1]]]
+                self.Gt[t] = qt.T @ qt
+            self.tri_order, self.tri_start = order, start  # pixels grouped by triangle (the kernel's sums)
+            n = n.astype(np.float64)
+            self.inv_count = np.where(n > 0, 1.0 / np.maximum(n, 1.0), 0.0)
 
     @property
     def nq(self) -> int:
@@ -673,9 +839,10 @@ def _inv_hessian(H: np.ndarray) -> np.ndarray:
     return np.linalg.inv(H)
 
 
-def precompute(level: FitLevel, kernels: CLKernels | None = None) -> LevelData:
+def precompute(level: FitLevel, kernels: CLKernels | None = None, robust: str | None = None) -> LevelData:
     """The per-level precompute: numpy references, or the OpenCL kernels when
-    ``kernels`` is given (device buffers in ``.device``, host copies in float64)."""
+    ``kernels`` is given (device buffers in ``.device``, host copies in float64).
+    ``robust``: also the per-triangle Hessians of the robust fit (:func:`robust_step_ref`)."""
     a0img, mask, pix, tri_v = _frame_inputs(level)
     basis = np.asarray(level.basis, dtype=np.float64)
     P, K = level.n_pixels, basis.shape[1]
@@ -691,9 +858,10 @@ def precompute(level: FitLevel, kernels: CLKernels | None = None) -> LevelData:
         H = row_dots_ref(SD, SD)
         R = combine_rows_ref(None, SD, _inv_hessian(H), 0.0)
         R4 = combine_rows_ref(None, SD[:4], _inv_hessian(H[:4, :4]), 0.0)
-        return LevelData(level, P, PP, K, x0, J, SD, H, R, Q, G, R4)
+        return LevelData(level, P, PP, K, x0, J, SD, H, R, Q, G, R4, robust=robust)
     dev = _CLLevel(kernels, level, a0img, mask, pix, tri_v, basis, x0, Q)
-    ld = LevelData(level, P, PP, K, x0, dev.J_host, dev.SD_host, dev.H, dev.R_host, Q, G, dev.R4_host, device=dev)
+    ld = LevelData(level, P, PP, K, x0, dev.J_host, dev.SD_host, dev.H, dev.R_host, Q, G, dev.R4_host, device=dev,
+                   robust=robust)  # fmt: skip
     with kernels.lock:
         dev.consts = kernels.upload(level_consts(ld))
     return ld
@@ -782,6 +950,10 @@ class FitResult:
     diverged: bool = False  # parameters became non-finite
     shape_sigmas: np.ndarray | None = None  # shape_params / shape_sd (the ±3σ test)
     stop: str = ""  # why the fine level stopped: tolerance, stalled, max_iters, diverged
+    # robust fits: ``quality`` is the robust score (robust_quality_ref), ``plain_quality`` the least-squares one
+    plain_quality: float | None = None
+    robust_scale: float | None = None  # σ = 1.4826 median |r| at the fine level (grey levels)
+    residual: np.ndarray | None = None  # (P,) r = e − QQᵀe on the fine level's reference pixels
 
 
 def _crop_box(shape: np.ndarray, img_h: int, img_w: int, margin: float, f: int) -> tuple[int, int, int, int]:
@@ -849,6 +1021,8 @@ class Fitter:
         crop_margin: float = 0.3,
         patience: int = 3,
         similarity_first: bool = True,
+        robust: str | None = None,
+        robust_levels: int = ROBUST_LEVELS,
     ):
         if isinstance(model, FitLevel):
             self.levels = [model]
@@ -869,8 +1043,13 @@ class Fitter:
             cq = get_context(device, required=backend == "opencl")
             if cq is not None:  # else (auto) get_context said once that numpy it is
                 self.kernels = _shared_kernels(*cq)
+        if robust not in ROBUST:
+            raise ValueError(f"robust must be one of {ROBUST}, got {robust!r}")
+        self.robust = robust
         self.backend = "opencl" if self.kernels is not None else "numpy"
-        self.data = [precompute(lv, self.kernels) for lv in self.levels]
+        self.data = [
+            precompute(lv, self.kernels, robust if li < robust_levels else None) for li, lv in enumerate(self.levels)
+        ]
         n = len(self.levels)
         mi = (max_iters,) * n if isinstance(max_iters, int) else tuple(max_iters)
         if len(mi) != n:
@@ -974,8 +1153,20 @@ class Fitter:
                 r = fit_level_ref(self.data[li], [pf[li] for pf in per_face], c, diverged, *self._level_args(li))
                 levels.append(r)
         else:
-            plan = [(self.data[li].device, self._level_args(li), self._transfers[li]) for li in order]
-            levels = self.kernels.fit_levels(plan, [[pf[li] for li in order] for pf in per_face], c, diverged)
+            # robust levels (the finest) run the numpy reference on the host after the device's
+            # levels (the robust kernel is planned)
+            dev = [li for li in order if self.data[li].robust is None]
+            plan = [(self.data[li].device, self._level_args(li), self._transfers[li] if li - 1 in dev else None)
+                    for li in dev]  # fmt: skip
+            levels = (
+                self.kernels.fit_levels(plan, [[pf[li] for li in dev] for pf in per_face], c, diverged) if dev else []
+            )
+            for li in order[len(dev) :]:
+                if levels:
+                    c = self._transfers[li + 1](levels[-1].c)
+                    diverged = levels[-1].diverged
+                r = fit_level_ref(self.data[li], [pf[li] for pf in per_face], c, diverged, *self._level_args(li))
+                levels.append(r)
         iters = np.stack([r.iterations for r in levels[::-1]], axis=1)  # (F, n_levels), fine first
         r = levels[-1]
         c, diverged = r.c, r.diverged
@@ -983,6 +1174,9 @@ class Fitter:
         # final texture parameters and quality at the fine level (the fine level's final pass)
         ld0, lv = self.data[0], self.levels[0]
         lam, qual = r.qe @ ld0.q_A, quality_ref(r.qe, r.ee, ld0)
+        plain = qual
+        if self.robust:
+            qual = robust_quality_ref(r.sigma, r.qe, r.ee, ld0)
         results = []
         for f in range(F):
             sl = self.shape_of(0, c[f])
@@ -999,6 +1193,10 @@ class Fitter:
                 diverged=bool(diverged[f]),
                 stop=str(r.stop[f]),
             )
+            if self.robust:
+                res.plain_quality = float(plain[f])
+                res.robust_scale = float(r.sigma[f])
+                res.residual = r.residual[f]
             with np.errstate(divide="ignore", invalid="ignore"):
                 res.shape_sigmas = np.where(lv.shape_sd > 0, sp / lv.shape_sd, 0.0)
             results.append(res)
