@@ -25,6 +25,7 @@ from .errors import UsageError
 MODES = ("clone", "reshape")
 COLOR_METHODS = ("pca", "mk", "none")
 SKIN_REFERENCES = ("global", "local")
+COLOR_FACES = ("source", "avatar")
 MAX_SMOOTHING = 0.95
 
 
@@ -50,6 +51,9 @@ FIELDS: tuple[Field, ...] = (
           "pca (default), mk (Monge-Kantorovich) or none", "--color"),
     Field("color_reference", None, str, "the colour distribution the components are mapped to: a JSON "
           "mean+covariance or a sample image (default: the bare face's own skin)", "--color-reference"),
+    Field("color_face", "source", COLOR_FACES, "the bare face's own colour: source (default: mapped to the "
+          "person's skin in the frame, so the avatar takes the scene's light) or avatar (kept as trained; "
+          "the components are corrected toward it either way)", "--color-face"),
     Field("smoothing", 0.3, float, "temporal smoothing of the tracked shape, 0 (off) .. 0.95 (default %(default)s)",
           "--smoothing", lo=0.0, hi=MAX_SMOOTHING),
     Field("forehead", True, bool, "draw the source's forehead band above the avatar's brows (default: on)",
@@ -94,6 +98,7 @@ class TransferOptions:
     mode: str = "clone"
     color: str = "pca"
     color_reference: str | None = None
+    color_face: str = "source"
     smoothing: float = 0.3
     forehead: bool = True
     blend: bool = True
@@ -135,6 +140,7 @@ class TransferOptions:
             "forehead": self.forehead,
             "skin": self.skin,
             "scaling": self.scaling,
+            "color_face": self.color_face,
         }
 
 

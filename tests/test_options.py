@@ -32,6 +32,7 @@ def test_table_and_dataclass_agree():
         ({"forehead": "yes"}, "forehead must be true or false"),
         ({"scaling": 1}, "scaling must be true or false"),
         ({"skin": "cheek"}, "skin must be one of global, local"),
+        ({"color_face": "person"}, "color_face must be one of source, avatar"),
         ({"color_reference": ""}, "color_reference must be a non-empty path"),
     ],
 )
@@ -58,11 +59,12 @@ def test_every_option_is_on_the_command_line():
     a = _transfer_args()
     assert TransferOptions.from_args(a) == TransferOptions()
     a = _transfer_args("--mode", "reshape", "--color", "mk", "--color-reference", "r.json", "--smoothing", "0.5",
-                       "--no-forehead", "--no-blend", "--skin", "local", "--no-scaling")  # fmt: skip
+                       "--no-forehead", "--no-blend", "--skin", "local", "--no-scaling",
+                       "--color-face", "avatar")  # fmt: skip
     o = TransferOptions.from_args(a)
     assert o == TransferOptions(
         mode="reshape", color="mk", color_reference="r.json", smoothing=0.5, forehead=False, blend=False,
-        skin="local", scaling=False,
+        skin="local", scaling=False, color_face="avatar",
     )  # fmt: skip
     assert TransferOptions.from_args(_transfer_args("--smooth", "0.2")).smoothing == 0.2  # the old spelling
     # each field of the dataclass is reachable from the transfer command
@@ -123,9 +125,11 @@ def test_engine_takes_the_same_options(small_models, tmp_path):
 
     for name, m in small_models.items():
         save_model(m, tmp_path / f"{name}.npz")
-    e = Engine(tmp_path / "alice.npz", "ogre", scaling=False, smoothing=0.0, mode="reshape")
-    assert e.options == TransferOptions(scaling=False, smoothing=0.0, mode="reshape")
+    e = Engine(tmp_path / "alice.npz", "ogre", scaling=False, smoothing=0.0, mode="reshape", color_face="avatar")
+    assert e.options == TransferOptions(scaling=False, smoothing=0.0, mode="reshape", color_face="avatar")
     assert e.avatar.scaling is False and e.avatar.mode == "reshape" and e.tracker.smoothing == 0.0
+    assert e.avatar.color_face == "avatar" and Engine(tmp_path / "alice.npz", "ogre").avatar.color_face == "source"
+    assert TransferOptions.from_mapping({"color_face": "avatar"}).color_face == "avatar"  # the manifest key
     assert e.stats()["options"]["scaling"] is False
     base = TransferOptions(color="mk")
     assert Engine(tmp_path / "alice.npz", "ogre", options=base, blend=False).options == TransferOptions(

@@ -372,16 +372,21 @@ def test_colour_correction_brings_components_to_the_skin(hybrid, frames, method)
     assert after < 0.6 * before
 
 
-def test_colour_matrices_go_to_the_foreign_components_only(hybrid, frames):
+def test_colour_matrices_go_to_the_foreign_components_only(models, frames):
+    # --color-face avatar: the paper's Eq. 16 alone (the bare face keeps its own colours)
+    hybrid = Avatar(models["alice"], {"face": models["ogre"], "right_eye": models["joker"],
+                                      "left_eye": models["joker"], "nose": models["joker"], "mouth": models["alice"]},
+                    color_face="avatar")  # fmt: skip
     f, pts = frames[0]
     ft = hybrid.analyse(f, pts, colour_method="pca")
     assert ft.colour_matrices["face"] is None and ft.colour_matrices["mouth"] is not None  # alice's mouth is foreign
     assert sum(lay.color is not None for lay in ft.layers) == 4  # both eyes, nose, mouth
-    # after Eq. 16 the joker nose's (dominant) colour is the ogre skin's; its spread is the skin's
-    # except where the gain limit holds it back
+    # after Eq. 16 the joker nose's (dominant) colour at its border is the ogre skin's; its spread
+    # is the skin's except where the gain limit holds it back
     g = colour.template_masks()
     skin = colour.robust_distribution(grid_image(ft.textures["face"], "face")[g.skin])
-    w = g.w_c.reshape(-1)[np.asarray(hybrid.models["nose"].components["nose"].pixel_index)]
+    pix = np.asarray(hybrid.models["nose"].components["nose"].pixel_index)
+    w = g.w_c.reshape(-1)[pix] * g.borders["nose"].reshape(-1)[pix]
     before = colour.robust_distribution(ft.textures["nose"], weights=w)
     after = colour.robust_distribution(colour.apply(ft.colour_matrices["nose"], ft.textures["nose"]), weights=w)
     np.testing.assert_allclose(after.mean, skin.mean, atol=0.5)  # (the skin estimate subsamples its pixels)
@@ -457,12 +462,13 @@ def test_local_skin_reference(models, frames):
     parts = {"face": models["ogre"], "right_eye": models["ogre"], "left_eye": models["ogre"],
              "nose": models["joker"], "mouth": models["ogre"]}
     f, pts = frames[0]
-    local = Avatar(models["alice"], parts, skin="local").analyse(f, pts)
-    glob = Avatar(models["alice"], parts).analyse(f, pts)
+    local = Avatar(models["alice"], parts, skin="local", color_face="avatar").analyse(f, pts)
+    glob = Avatar(models["alice"], parts, color_face="avatar").analyse(f, pts)
     g = colour.template_masks()
     assert g.skin_rings["nose"].sum() > 500 and not np.any(g.skin_rings["nose"] & ~g.skin)
     ring = colour.robust_distribution(grid_image(local.textures["face"], "face")[g.skin_rings["nose"]])
-    w = g.w_c.reshape(-1)[np.asarray(parts["nose"].components["nose"].pixel_index)]
+    pix = np.asarray(parts["nose"].components["nose"].pixel_index)
+    w = g.w_c.reshape(-1)[pix] * g.borders["nose"].reshape(-1)[pix]  # the nose's border meets the ring
     after = colour.robust_distribution(colour.apply(local.colour_matrices["nose"], local.textures["nose"]), weights=w)
     np.testing.assert_allclose(after.mean, ring.mean, atol=0.5)
     assert not np.allclose(local.colour_matrices["nose"], glob.colour_matrices["nose"])

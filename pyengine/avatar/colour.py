@@ -346,6 +346,19 @@ def _affine(a: np.ndarray, mu_i: np.ndarray, mu_j: np.ndarray) -> np.ndarray:
     return m.astype(np.float32)
 
 
+def gain_matrix(src: ColourDistribution, ref: ColourDistribution, max_gain: float = 3.0) -> np.ndarray:
+    """A change of light: ``x'_k = (μ_j,k / μ_i,k) x_k`` per channel (von
+    Kries), gains within ``[1/max_gain, max_gain]``. Maps the mean of ``src``
+    onto ``ref``'s (where no gain is clipped) and keeps the texture's own
+    contrast and saturation, which a full covariance match would stretch
+    when ``src`` is nearly grey."""
+    g = np.clip(np.asarray(ref.mean, dtype=np.float64) / np.maximum(np.asarray(src.mean, dtype=np.float64), 1.0),
+                1.0 / max_gain, max_gain)  # fmt: skip
+    m = np.zeros((3, 4), dtype=np.float32)
+    m[:, :3] = np.diag(g)
+    return m
+
+
 def identity_matrix() -> np.ndarray:
     m = np.zeros((3, 4), dtype=np.float32)
     m[:, :3] = np.eye(3)
@@ -363,6 +376,53 @@ def correction_matrix(
     if method == "mk":
         return mk_matrix(src, ref, max_gain=max_gain)
     raise ValueError(f"unknown colour method {method!r}; choose one of {', '.join(METHODS)}")
+
+
+def compose(outer: np.ndarray | None, inner: np.ndarray | None) -> np.ndarray | None:
+    """The (3, 4) matrix of ``outer ∘ inner`` (``inner`` applied first); None is the identity."""
+    if outer is None or inner is None:
+        return inner if outer is None else outer
+    a, b = np.asarray(outer, dtype=np.float64), np.asarray(inner, dtype=np.float64)
+    m = np.empty((3, 4))
+    m[:, :3] = a[:, :3] @ b[:, :3]
+    m[:, 3] = a[:, :3] @ b[:, 3] + a[:, 3]
+    return m.astype(np.float32)
+
+
+class ColourFilter:
+    """An adaptive exponential filter of colour distributions in time, one
+    state per key (DESIGN §6): ``μ ← μ + a (m − μ)``, ``Σ ← Σ + a (C − Σ)``
+    with ``a = 1 − smoothing · exp(−(|m − μ| / snap)²)``.
+
+    A still scene's statistics wander by a grey level or two from frame to
+    frame (the fit moves, the expression changes what the masks cover); that
+    is averaged away (``smoothing`` 0.6: the frame-to-frame jitter of a
+    stationary noise drops to ~½). A real change of light or a cut moves the
+    mean by far more than ``snap`` (0..255 units) and is followed at once,
+    so the filter never lags behind the scene. ``smoothing=0`` turns it off.
+    """
+
+    def __init__(self, smoothing: float = 0.6, snap: float = 8.0):
+        if not 0.0 <= smoothing < 1.0 or snap <= 0:
+            raise ValueError(f"smoothing must be in [0, 1) and snap > 0, got {smoothing!r}, {snap!r}")
+        self.smoothing = float(smoothing)
+        self.snap = float(snap)
+        self._state: dict = {}
+
+    def reset(self) -> None:
+        """Forget every state (the next frame is taken as it is)."""
+        self._state.clear()
+
+    def __call__(self, key, d: ColourDistribution) -> ColourDistribution:
+        prev = self._state.get(key)
+        if prev is None or self.smoothing == 0.0:
+            out = d
+        else:
+            step = float(np.linalg.norm(d.mean - prev.mean))
+            a = 1.0 - self.smoothing * np.exp(-((step / self.snap) ** 2))
+            out = ColourDistribution(mean=prev.mean + a * (d.mean - prev.mean), cov=prev.cov + a * (d.cov - prev.cov))
+        self._state[key] = out
+        return out
 
 
 def apply(matrix: np.ndarray, rgb: np.ndarray) -> np.ndarray:
@@ -394,6 +454,7 @@ class Masks:
     holes: np.ndarray  # bool coverage of the missing-texture polygons
     skin: np.ndarray  # bool: bare-face pixels away from the components
     skin_rings: dict[str, np.ndarray]  # component -> bool: the bare-face skin around it (the default reference)
+    borders: dict[str, np.ndarray]  # component -> bool: its pixels near the bare face (its statistics for Eq. 16)
 
 
 def blend_weights(component_mask: np.ndarray, ksize: int = 7, inset: int | None = None) -> np.ndarray:
@@ -455,9 +516,14 @@ def template_masks(ksize: int = 7, feather: float = 6.0, skin_margin: int = 4, r
     w_b = (1.0 - w_c).astype(np.float32)
     for m in (w_c, w_b, sil, holes, skin, *comps.values()):
         m.setflags(write=False)
-    rings = {}
+    rings, borders = {}, {}
     disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * ring + 1, 2 * ring + 1))
+    bare = (face & ~inner & ~holes).astype(np.uint8)
+    near_bare = cv2.dilate(bare, disc) > 0
     for c, m in comps.items():
         rings[c] = skin & (cv2.dilate(m.astype(np.uint8), disc) > 0)
         rings[c].setflags(write=False)
-    return Masks(w_c=w_c, w_b=w_b, silhouette=sil, components=comps, holes=holes, skin=skin, skin_rings=rings)
+        borders[c] = m & near_bare & (w_c > 0)
+        borders[c].setflags(write=False)
+    return Masks(w_c=w_c, w_b=w_b, silhouette=sil, components=comps, holes=holes, skin=skin, skin_rings=rings,
+                 borders=borders)  # fmt: skip

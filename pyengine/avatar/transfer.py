@@ -33,7 +33,7 @@ from ..aam.landmarks import COMPONENT_NAMES, COMPONENTS, INNER_COMPONENTS, canon
 from ..aam.model import ComponentModel, Model, component_triangles, similarity_fit
 from ..aam.warp import Raster, rasterize, sample
 from ..errors import AvatarSpecError
-from ..options import MODES
+from ..options import COLOR_FACES, MODES
 from . import colour
 from .render import Layer, composite_reference, premultiply
 from .spec import SOURCE, load_avatar_models, parse_avatar_spec, spec_label
@@ -334,6 +334,9 @@ _CHECKERBOARD_ABOVE = 20000
 # average, at most 1 (measured on the demo). With a user reference the skin
 # is what the whole face is mapped from, and every 3rd pixel is used.
 _SKIN_STRIDE = 9
+# With --color-face source, the source's own skin is sampled on the face's
+# probe pixels (the checkerboard): every 4th of those that are skin (~4k).
+_SOURCE_SKIN_STRIDE = 4
 
 
 class _Blocked:
@@ -390,6 +393,9 @@ class _Part:
     stat_weights: np.ndarray | None  # their weights (inner components: Eq. 17's W_c)
     ring_index: dict = field(default_factory=dict)  # face only: component -> box-flat index of its skin ring
     skin_index: np.ndarray | None = None  # face only: every 3rd skin pixel (as the reference path)
+    probe_skin: np.ndarray | None = None  # face only: probe positions (clone samples) on the skin, subsampled
+    border_index: np.ndarray | None = None  # inner: box-flat index of its pixels near the bare face (Eq. 16 stats)
+    border_weights: np.ndarray | None = None  # their W_c
 
 
 def _position_rows(raster: Raster, triangles: np.ndarray, which: np.ndarray, rows: np.ndarray, n_rows: int):
@@ -400,6 +406,21 @@ def _position_rows(raster: Raster, triangles: np.ndarray, which: np.ndarray, row
     vals = raster.bary[which].astype(np.float32)
     r = np.repeat(np.asarray(rows), 3)
     return sp.csr_matrix((vals.ravel(), (r, cols.ravel())), shape=(n_rows, 68), dtype=np.float32)
+
+
+@lru_cache(maxsize=1)
+def _source_skin_positions() -> np.ndarray:
+    """Raster positions (face) where the source's own skin is measured for
+    ``color_face="source"``: the skin pixels of the face's clone-mode probe
+    (every other pixel, a checkerboard), every ``_SOURCE_SKIN_STRIDE``-th.
+    The same pixels on both paths."""
+    g = _grid()
+    r = g.rasters["face"]
+    py_, px_ = np.divmod(r.pixel_index, g.shape[1])
+    on = g.masks.skin.reshape(-1)[r.pixel_index]
+    if r.n_pixels > _CHECKERBOARD_ABOVE:
+        on &= (py_ + px_) % 2 == 0
+    return _readonly(np.flatnonzero(on)[::_SOURCE_SKIN_STRIDE])
 
 
 def _make_part(c: str) -> _Part:
@@ -443,15 +464,19 @@ def _make_part(c: str) -> _Part:
         py_, px_ = np.divmod(r.pixel_index, ww)
         probe = np.flatnonzero((py_ + px_) % 2 == 0)
     n_pad = -(-len(probe) // _LIST_W) * _LIST_W
+    probe_skin = border_index = border_weights = None
     if c == "face":
         skin = np.flatnonzero(g.masks.skin)
         stat_index, skin_index = local(skin[::_SKIN_STRIDE]), local(skin[::3])
         rings = {k: local(np.flatnonzero(m)) for k, m in g.masks.skin_rings.items()}
         weights = None
+        probe_skin = _readonly(np.searchsorted(probe, _source_skin_positions()))
     else:
         wc = g.masks.w_c.reshape(-1)[r.pixel_index].astype(np.float64)
         keep = wc > 0
         stat_index, weights, rings, skin_index = raster_rows[keep], wc[keep], {}, None
+        near = keep & g.masks.borders[c].reshape(-1)[r.pixel_index]
+        border_index, border_weights = _readonly(raster_rows[near]), _readonly(wc[near])
     return _Part(
         name=c,
         y0=y0,
@@ -471,6 +496,9 @@ def _make_part(c: str) -> _Part:
         stat_weights=weights,
         ring_index=rings,
         skin_index=skin_index,
+        probe_skin=probe_skin,
+        border_index=border_index,
+        border_weights=border_weights,
     )
 
 
@@ -584,6 +612,8 @@ class Avatar:
         forehead: bool = True,
         skin: str = "global",
         scaling: bool = True,
+        color_face: str = "source",
+        colour_smoothing: float = 0.6,
     ):
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
@@ -604,6 +634,12 @@ class Avatar:
         if skin not in ("local", "global"):
             raise ValueError(f"skin must be 'local' or 'global', got {skin!r}")
         self.skin = skin
+        if color_face not in COLOR_FACES:
+            raise ValueError(f"color_face must be one of {COLOR_FACES}, got {color_face!r}")
+        self.color_face = color_face
+        # Eq. 16's statistics filtered in time on the streaming path (layers());
+        # analyse() and analyse_reference() look at one frame alone
+        self.colour_filter = colour.ColourFilter(colour_smoothing)
         self.label = label or spec_label({c: m.name for c, m in models.items()})
         self.scaling = bool(scaling)
         self.pairs = {c: component_transfer(source.components[c], models[c].components[c]) for c in COMPONENT_NAMES}
@@ -745,7 +781,7 @@ class Avatar:
             tex = {c: self.pairs[c].texture(lam[c]) for c in COMPONENT_NAMES}
         else:  # reshape: the source's own texture on the target shape
             tex = dict(src_tex)
-        matrices = self._colour_matrices(tex, mode, method)
+        matrices = self._colour_matrices(tex, mode, method, src_tex)
         ft = FrameTransfer(
             image_points=np.asarray(image_points, dtype=np.float64),
             similarity=sh["similarity"],
@@ -769,7 +805,7 @@ class Avatar:
             cache[c] = _clone_bases(self.pairs[c], _part(c))
         return cache[c]
 
-    def _fast(self, frame_rgb, image_points, mode: str, method: str, blend: bool) -> dict:
+    def _fast(self, frame_rgb, image_points, mode: str, method: str, blend: bool, temporal: bool = False) -> dict:
         """One frame by the fast path: shape transfer, per component the
         sampled source (clone: the raster pixels, for λ_I only; reshape: the
         box, which is the texture), the premultiplied box texture, then
@@ -790,6 +826,8 @@ class Avatar:
                 my = (part.list_map @ py).reshape(-1, _LIST_W)
                 s = cv2.remap(crop, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
                 t = s.reshape(-1)[: 3 * len(part.probe)]
+                if c == "face":
+                    samples["source_skin"] = t.reshape(-1, 3)[part.probe_skin]
                 lam[c] = b.project.apply(t) - b.offset  # λ_I = A_Iᵀ (t − ā_I)
                 coef = np.append(b.texture_map @ lam[c], 1.0)  # Eq. 15, and 1 for the mean row
                 x = b.rebuild.combine(coef, np.empty(b.rebuild.n, dtype=np.float32))  # Eq. 14 on the box
@@ -805,7 +843,7 @@ class Avatar:
                 boxes[c] = s.reshape(-1, 4)
                 texture = cv2.multiply(s.reshape(part.h, part.w * 4), part.alpha4[blend], dtype=cv2.CV_8U)
             textures[c] = texture.reshape(part.h, part.w, 4)
-        matrices = self._fast_colour(boxes, mode, method)
+        matrices = self._fast_colour(boxes, samples.pop("source_skin", None), mode, method, temporal)
         dst = sh["target_points"].astype(np.float32)
         g = _grid()
         layers = [
@@ -823,18 +861,60 @@ class Avatar:
             layers.insert(0, forehead_layer(frame_rgb, pts, dst))
         return {"shape": sh, "samples": samples, "lambda": lam, "matrices": matrices, "layers": layers}
 
-    def _fast_colour(self, boxes: dict, mode: str, method: str) -> dict[str, np.ndarray | None]:
-        """:meth:`_colour_matrices` on the fast path's box textures: each
-        component's pixels weighted by W_c, the bare-face skin's every
-        ``_SKIN_STRIDE``-th pixel (every 3rd with a user reference; the
-        local rings: all their pixels)."""
-        out: dict[str, np.ndarray | None] = dict.fromkeys(COMPONENT_NAMES)
+    def _colour_plan(self, mode: str, method: str) -> tuple[list[str], bool]:
+        """Which inner components Eq. 16 maps to the bare face (those whose
+        texture is not the bare face's subject's: other subjects and
+        ``source`` alike; none in reshape mode, where every texture is the
+        source's), and whether the bare face itself is mapped to the
+        source's own skin (``color_face="source"``, clone mode, no user
+        reference)."""
         if method == "none":
-            return out
+            return [], False
         face_subject = self.models["face"]
         foreign = [c for c in INNER_COMPONENTS if not (mode == "reshape" or self.models[c] is face_subject)]
-        if self.reference is None and not foreign:
-            return out  # nothing to correct
+        to_source = self.reference is None and self.color_face == "source" and mode == "clone"
+        return foreign, to_source
+
+    def _matrices(self, dists: dict, foreign: list[str], to_source: bool, method: str) -> dict:
+        """Eq. 16 per layer from the frame's distributions (DESIGN §6):
+        ``dists["skin"]`` the bare face's skin, ``dists[c]`` each foreign
+        component's border, ``dists[("ring", c)]`` the skin around it
+        (``skin="local"``), ``dists["source"]`` the source's own skin.
+
+        Default reference: each foreign component is mapped to the bare
+        face's skin (the paper's correction, inside the face); with
+        ``to_source`` the whole face is then mapped to the source's skin (the
+        face's matrix, composed after each component's), so the avatar takes
+        the scene's light. A user reference: the face and every foreign
+        component are mapped to it directly."""
+        out: dict[str, np.ndarray | None] = dict.fromkeys(COMPONENT_NAMES)
+        skin = dists.get("skin")
+        if self.reference is not None:
+            out["face"] = colour.correction_matrix(skin, self.reference, method)
+        elif to_source:
+            out["face"] = colour.gain_matrix(skin, dists["source"])
+        for c in INNER_COMPONENTS:
+            if c not in foreign:
+                out[c] = out["face"]
+            elif self.reference is not None:
+                out[c] = colour.correction_matrix(dists[c], self.reference, method)
+            else:
+                inner = colour.correction_matrix(dists[c], dists.get(("ring", c), skin), method)
+                out[c] = colour.compose(out["face"], inner)
+        return out
+
+    def _fast_colour(
+        self, boxes: dict, source_skin, mode: str, method: str, temporal: bool = False
+    ) -> dict[str, np.ndarray | None]:
+        """:meth:`_colour_matrices` on the fast path's box textures: each
+        foreign component's border pixels weighted by W_c, the bare-face
+        skin's every ``_SKIN_STRIDE``-th pixel (every 3rd with a user
+        reference; the local rings: all their pixels), the source's skin on
+        the face's probe pixels. ``temporal``: the distributions go through
+        the avatar's :class:`~pyengine.avatar.colour.ColourFilter` first."""
+        foreign, to_source = self._colour_plan(mode, method)
+        if self.reference is None and not foreign and not to_source:
+            return dict.fromkeys(COMPONENT_NAMES)  # nothing to correct
 
         def pixels(c, index):
             v = np.take(boxes[c], index, axis=0)  # (much faster than fancy indexing)
@@ -843,56 +923,47 @@ class Avatar:
             return v[:, :3]
 
         face = _part("face")
-        skin_index = face.stat_index if self.reference is None else face.skin_index
+        # the whole face is mapped from the skin (a user reference, or the source's skin): every 3rd pixel
+        skin_index = face.stat_index if self.reference is None and not to_source else face.skin_index
         groups = {"skin": (pixels("face", skin_index), None)}
         for c in foreign:
             part = _part(c)
-            groups[c] = (pixels(c, part.stat_index), part.stat_weights)
+            groups[c] = (pixels(c, part.border_index), part.border_weights)
             ring = face.ring_index[c]
             if self.reference is None and self.skin == "local" and len(ring) >= 50:
                 groups[("ring", c)] = (pixels("face", ring), None)
+        if to_source:
+            groups["source"] = (source_skin, None)
         dists = dict(zip(groups, colour.robust_distributions(list(groups.values()))))
-        skin = dists["skin"]
-        if self.reference is not None:
-            out["face"] = colour.correction_matrix(skin, self.reference, method)
-        for c in INNER_COMPONENTS:
-            if c not in foreign:
-                out[c] = out["face"]
-                continue
-            ref = self.reference if self.reference is not None else dists.get(("ring", c), skin)
-            out[c] = colour.correction_matrix(dists[c], ref, method)
-        return out
+        if temporal:
+            dists = {k: self.colour_filter((mode, method, k), d) for k, d in dists.items()}
+        return self._matrices(dists, foreign, to_source, method)
 
-    def _colour_matrices(self, tex: dict, mode: str, method: str) -> dict[str, np.ndarray | None]:
-        """Eq. 16 per layer. Reference: the bare-face skin (default) or the
-        user's distribution. The bare-face skin is, with ``skin="global"``
-        (default, the paper's choice), all the bare-face skin; with
-        ``skin="local"`` the skin in a band around each component, so a
-        component takes the tone of the face where it sits. With the skin reference only
-        components from another subject than the bare face need correcting;
-        with a user reference the face is mapped to it too, and components
-        from the face's subject share the face's matrix."""
+    def _colour_matrices(self, tex: dict, mode: str, method: str, source_tex: dict | None = None) -> dict:
+        """Eq. 16 per layer (reference path; :meth:`_matrices` says which).
+        The bare-face skin is, with ``skin="global"`` (default, the paper's
+        choice), all the bare-face skin; with ``skin="local"`` the skin in a
+        band around each component, so a component takes the tone of the
+        face where it sits. A component's own distribution is that of its
+        pixels near the bare face (its border, weighted by W_c): the skin
+        that has to meet the face's, not its brows or lips."""
         g = _grid()
-        out: dict[str, np.ndarray | None] = {c: None for c in COMPONENT_NAMES}
+        foreign, to_source = self._colour_plan(mode, method)
         if method == "none":
-            return out
+            return dict.fromkeys(COMPONENT_NAMES)
         face_img = grid_image(tex["face"], "face")
-        skin = colour.robust_distribution(face_img[g.masks.skin][::3])  # every 3rd skin pixel is plenty
-        if self.reference is not None:
-            out["face"] = colour.correction_matrix(skin, self.reference, method)
-        face_subject = self.models["face"]
-        for c in INNER_COMPONENTS:
-            same = mode == "reshape" or self.models[c] is face_subject
-            if same:
-                out[c] = out["face"]
-                continue
-            ref = self.reference
-            if ref is None:
+        dists = {"skin": colour.robust_distribution(face_img[g.masks.skin][::3])}  # every 3rd skin pixel is plenty
+        for c in foreign:
+            if self.reference is None:
                 ring = g.masks.skin_rings[c]
-                ref = colour.robust_distribution(face_img[ring]) if self.skin == "local" and ring.sum() >= 50 else skin
-            w = g.masks.w_c.reshape(-1)[g.rasters[c].pixel_index]
-            out[c] = colour.correction_matrix(colour.robust_distribution(tex[c], weights=w), ref, method)
-        return out
+                if self.skin == "local" and ring.sum() >= 50:
+                    dists[("ring", c)] = colour.robust_distribution(face_img[ring])
+            border = g.masks.borders[c].reshape(-1)[g.rasters[c].pixel_index]
+            w = g.masks.w_c.reshape(-1)[g.rasters[c].pixel_index] * border
+            dists[c] = colour.robust_distribution(tex[c], weights=w)
+        if to_source:
+            dists["source"] = colour.robust_distribution(np.asarray(source_tex["face"])[_source_skin_positions()])
+        return self._matrices(dists, foreign, to_source, method)
 
     # --------------------------------------------------------------- layers
     def _layers(self, frame_rgb: np.ndarray, ft: FrameTransfer, blend: bool = True) -> list[Layer]:
@@ -929,7 +1000,7 @@ class Avatar:
     ) -> list[Layer]:
         """The frame's layers (what :meth:`analyse` returns in ``layers``, without the bookkeeping)."""
         mode, method, blend = self._settings(mode, colour_method, blend)
-        return self._fast(frame_rgb, image_points, mode, method, blend)["layers"]
+        return self._fast(frame_rgb, image_points, mode, method, blend, temporal=True)["layers"]
 
     def render(self, frame_rgb: np.ndarray, image_points: np.ndarray, **kw) -> np.ndarray:
         """The frame with the avatar drawn in (RGB uint8), by the reference compositor."""

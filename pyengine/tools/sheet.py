@@ -145,7 +145,9 @@ def _composite(frame_rgba: np.ndarray, layers) -> None:
 
 
 def render_avatar(av: Avatar, rgb: np.ndarray, pts: np.ndarray, **kw) -> np.ndarray:
-    """One frame with the avatar drawn in (RGB), through the compositor."""
+    """One frame with the avatar drawn in (RGB), through the compositor (a
+    frame on its own: the colour statistics are not filtered in time)."""
+    av.colour_filter.reset()
     layers = av.layers(rgb, pts, **kw)
     out = np.empty(rgb.shape[:2] + (4,), dtype=np.uint8)
     out[..., :3] = rgb[..., :3]

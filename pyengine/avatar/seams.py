@@ -1,0 +1,161 @@
+"""A measure of "one face": how much each component's border shows (DESIGN §6).
+
+For every component of a transferred frame — the inner components where they
+meet the bare face, and the bare face (``face``) where its silhouette meets
+the frame — two rings of width ``b`` are laid along the border in the
+output frame's geometry (the avatar's shape ``target_points``): one just
+inside the component, one just outside it. The measure is
+
+* ``de``: ΔE*ab (CIE76, CIELAB by OpenCV, L in 0..100) between the mean
+  colours of the two rings, and
+* ``grad``: the mean magnitude of the lightness gradient |∇L*| (L* units
+  per pixel, central differences) in the band of half-width ``b/2`` across
+  the border,
+
+each computed on the output frame and on the unmodified input frame under
+the same rings: skin meets skin in the input too (brows, lid creases and
+lip lines are part of it), so the input's figures are the yardstick
+(``de`` within +3 of the input's, ``grad`` within 1.3× of it, for a face
+that reads as one). ``b`` is a fraction of the avatar's outer-eye-corner
+distance (``band`` = 0.08: ~5 px on a 640×360 talking head), so the rings
+follow the face's size in the frame. The rings of an inner component lie
+where it touches the bare face only (not at its openings, which the
+source's own pixels fill, nor at the silhouette).
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import cv2
+import numpy as np
+
+from ..aam.landmarks import INNER_COMPONENTS, canonical_template
+from ..aam.model import component_triangles
+
+#: Ring width as a fraction of the outer-eye-corner distance (points 36, 45).
+BAND = 0.08
+#: The targets (issue 16): ΔE at most this much above the input's, gradient at most this factor of it.
+DE_MARGIN = 3.0
+GRAD_RATIO = 1.3
+
+
+@lru_cache(maxsize=1)
+def _meshes() -> dict[str, np.ndarray]:
+    t = canonical_template()
+    out = {c: np.asarray(component_triangles(t, c), dtype=np.int64) for c in ("face",) + INNER_COMPONENTS}
+    out["holes"] = np.concatenate([np.asarray(v) for v in t.hole_triangles.values()]).astype(np.int64)
+    out["all"] = np.asarray(t.triangles, dtype=np.int64)
+    return out
+
+
+def _fill(shape, pts: np.ndarray, tris: np.ndarray) -> np.ndarray:
+    m = np.zeros(shape, dtype=np.uint8)
+    p = np.rint(pts * 16).astype(np.int32)  # 4 fractional bits
+    for tri in tris:
+        cv2.fillConvexPoly(m, p[tri], 1, lineType=cv2.LINE_8, shift=4)
+    return m.astype(bool)
+
+
+def _normal(d_a: np.ndarray, d_b: np.ndarray) -> np.ndarray:
+    """Unit normal field (2, h, w) across the border between regions A and B,
+    from the signed distance ``d_a − d_b`` (points from A into B... either
+    way: only its direction up to sign is used)."""
+    gy, gx = np.gradient(cv2.GaussianBlur((d_a - d_b).astype(np.float32), (0, 0), 1.0))
+    n = np.hypot(gx, gy)
+    n[n == 0] = 1.0
+    return np.stack([gx / n, gy / n])
+
+
+def _dist(mask: np.ndarray) -> np.ndarray:
+    """Distance of every pixel to the nearest pixel of ``mask`` (0 on it)."""
+    return cv2.distanceTransform((~mask).astype(np.uint8), cv2.DIST_L2, 5)
+
+
+def regions(target_points: np.ndarray, shape: tuple[int, int], band: float = BAND) -> dict:
+    """The rings of every component in a frame of ``shape`` (h, w) for the
+    avatar's shape ``target_points`` ((68, 2), frame pixels): per component
+    ``(inside, outside, across)`` boolean masks over the crop ``box``
+    (``(x0, y0, x1, y1)``), in ``"rings"``; the width ``b`` in pixels."""
+    pts = np.asarray(target_points, dtype=np.float64)
+    d_eye = float(np.linalg.norm(pts[45] - pts[36]))
+    b = max(2.0, band * d_eye)
+    h, w = shape[:2]
+    lo = np.clip(np.floor(pts.min(axis=0) - 3 * b - 2), 0, [w - 1, h - 1]).astype(int)
+    hi = np.clip(np.ceil(pts.max(axis=0) + 3 * b + 2), 0, [w - 1, h - 1]).astype(int)
+    cs = (hi[1] - lo[1] + 1, hi[0] - lo[0] + 1)
+    rel = pts - lo
+    mesh = _meshes()
+    face = _fill(cs, rel, mesh["all"])
+    holes = _fill(cs, rel, mesh["holes"])
+    comps = {c: _fill(cs, rel, mesh[c]) & ~holes for c in INNER_COMPONENTS}
+    inner = np.zeros(cs, dtype=bool)
+    for m in comps.values():
+        inner |= m
+    bare = face & ~inner & ~holes
+    d_bare = _dist(bare)
+    rings = {}
+    for c, m in comps.items():
+        d_c = _dist(m)
+        inside = m & (d_bare > 0) & (d_bare <= b)
+        outside = bare & (d_c > 0) & (d_c <= b)
+        across = (m & (d_bare <= 0.5 * b + 1)) | (bare & (d_c <= 0.5 * b + 1))
+        # only where this component meets the bare face: both sides near each other
+        inside &= _dist(outside) <= b + 1
+        across &= (_dist(inside) <= 0.5 * b + 1) & (_dist(outside) <= 0.5 * b + 1)
+        rings[c] = (inside, outside, across, _normal(d_c, d_bare))
+    d_face = _dist(face)
+    d_out = _dist(~face)
+    f_in = face & ~holes & (d_out <= b)
+    f_out = ~face & (d_face > 0) & (d_face <= b)
+    f_across = (face & (d_out <= 0.5 * b + 1)) | (~face & (d_face <= 0.5 * b + 1))
+    rings["face"] = (f_in, f_out, f_across, _normal(d_face, d_out))
+    return {"box": (int(lo[0]), int(lo[1]), int(hi[0]) + 1, int(hi[1]) + 1), "b": b, "rings": rings}
+
+
+def lab(rgb: np.ndarray) -> np.ndarray:
+    """CIELAB of an RGB uint8 image (float32; L 0..100, a/b about −128..127)."""
+    return cv2.cvtColor(np.asarray(rgb[..., :3], dtype=np.float32) / 255.0, cv2.COLOR_RGB2Lab)
+
+
+def _figures(lab_img: np.ndarray, inside, outside, across, normal) -> tuple[float, float]:
+    if inside.sum() < 4 or outside.sum() < 4 or across.sum() < 4:
+        return float("nan"), float("nan")
+    de = float(np.linalg.norm(lab_img[inside].mean(axis=0) - lab_img[outside].mean(axis=0)))
+    gy, gx = np.gradient(lab_img[..., 0])
+    grad = float(np.abs(gx * normal[0] + gy * normal[1])[across].mean())
+    return de, grad
+
+
+def frame_seams(input_rgb: np.ndarray, output_rgb: np.ndarray, target_points: np.ndarray, band: float = BAND) -> dict:
+    """Per component ``{de_out, de_in, grad_out, grad_in}`` for one frame
+    (``input_rgb`` the frame before the transfer, ``output_rgb`` after, the
+    avatar drawn at ``target_points``)."""
+    r = regions(target_points, np.asarray(input_rgb).shape, band)
+    x0, y0, x1, y1 = r["box"]
+    li = lab(np.asarray(input_rgb)[y0:y1, x0:x1])
+    lo = lab(np.asarray(output_rgb)[y0:y1, x0:x1])
+    out = {}
+    for c, (inside, outside, across, normal) in r["rings"].items():
+        de_o, g_o = _figures(lo, inside, outside, across, normal)
+        de_i, g_i = _figures(li, inside, outside, across, normal)
+        out[c] = {"de_out": de_o, "de_in": de_i, "grad_out": g_o, "grad_in": g_i}
+    return out
+
+
+def summarise(per_frame: list[dict]) -> dict:
+    """Means over frames per component, with the targets' verdicts:
+    ``de_excess`` = ΔE_out − ΔE_in (target ≤ :data:`DE_MARGIN`),
+    ``grad_ratio`` = grad_out / grad_in (target ≤ :data:`GRAD_RATIO`)."""
+    out = {}
+    comps = [c for c in ("face",) + INNER_COMPONENTS if any(c in f for f in per_frame)]
+    for c in comps:
+        vals = {k: [f[c][k] for f in per_frame if c in f and np.isfinite(f[c][k])] for k in per_frame[0][c]}
+        if not all(vals.values()):
+            continue
+        m = {k: float(np.mean(v)) for k, v in vals.items()}
+        m["de_excess"] = m["de_out"] - m["de_in"]
+        m["grad_ratio"] = m["grad_out"] / m["grad_in"] if m["grad_in"] > 0 else float("inf")
+        m["ok"] = bool(m["de_excess"] <= DE_MARGIN and m["grad_ratio"] <= GRAD_RATIO)
+        out[c] = {k: (round(v, 3) if isinstance(v, float) else v) for k, v in m.items()}
+    return out

@@ -1,0 +1,185 @@
+"""Issue 16: hybrids that read as one face — Eq. 16 for every component that
+is not the bare face's subject (``source`` included), the bare face mapped
+to the person's own skin (``color_face="source"``), the colour statistics
+filtered in time, and the ring measure of "one face" (``avatar.seams``)."""
+
+import cv2
+import numpy as np
+import pytest
+
+from pyengine.aam.landmarks import COMPONENT_NAMES, INNER_COMPONENTS
+from pyengine.avatar import colour, seams
+from pyengine.avatar.transfer import Avatar, _source_skin_positions
+
+
+@pytest.fixture(scope="module")
+def models(subject_models):
+    return {n: subject_models[n] for n in ("alice", "ogre", "joker", "goblin")}
+
+
+@pytest.fixture(scope="module")
+def frames(alice_performance):
+    return alice_performance[0:30:10]
+
+
+def _parts(models, **kw):
+    p = dict.fromkeys(COMPONENT_NAMES, models["ogre"])
+    p.update({k: models[v] for k, v in kw.items()})
+    return p
+
+
+# ------------------------------------------------------------ the colour maths
+
+
+def test_compose_is_applying_one_matrix_after_the_other():
+    rng = np.random.default_rng(0)
+    a, b = rng.normal(size=(3, 4)).astype(np.float32), rng.normal(size=(3, 4)).astype(np.float32)
+    x = rng.uniform(0, 255, size=(50, 3))
+    np.testing.assert_allclose(colour.apply(colour.compose(a, b), x), colour.apply(a, colour.apply(b, x)), rtol=1e-4,
+                               atol=1e-2)  # fmt: skip
+    assert colour.compose(None, b) is b and colour.compose(a, None) is a and colour.compose(None, None) is None
+
+
+def test_gain_matrix_is_a_change_of_light():
+    src = colour.ColourDistribution(np.array([100.0, 80.0, 60.0]), np.diag([50.0, 40.0, 30.0]))
+    ref = colour.ColourDistribution(np.array([150.0, 100.0, 30.0]), np.diag([10.0, 10.0, 10.0]))
+    m = colour.gain_matrix(src, ref)
+    np.testing.assert_allclose(colour.apply(m, src.mean), ref.mean, rtol=1e-5)  # the mean goes to the mean
+    assert np.count_nonzero(m[:, :3] - np.diag(np.diag(m[:, :3]))) == 0 and not m[:, 3].any()  # per channel, no offset
+    dark = colour.ColourDistribution(np.array([10.0, 80.0, 60.0]), src.cov)
+    assert colour.gain_matrix(dark, ref)[0, 0] == pytest.approx(3.0)  # gains stay within [1/3, 3]
+
+
+def test_colour_filter_smooths_jitter_and_follows_a_change_at_once():
+    rng = np.random.default_rng(1)
+    f = colour.ColourFilter(smoothing=0.6, snap=8.0)
+    cov = np.diag([30.0, 20.0, 10.0])
+    raw, out = [], []
+    for _ in range(200):
+        m = np.array([120.0, 90.0, 70.0]) + rng.normal(0, 1.0, 3)  # a still scene: stats jitter by ~1 level
+        raw.append(m)
+        out.append(f("skin", colour.ColourDistribution(m, cov)).mean)
+    jr, jo = np.diff(raw, axis=0).std(), np.diff(out, axis=0).std()
+    assert jo < 0.6 * jr, (jr, jo)
+    # the definition: mu <- mu + a (m - mu), a = 1 - s exp(-(|m - mu| / snap)^2)
+    prev = out[-1]
+    new = np.array([160.0, 90.0, 70.0])  # the light changes by 40 levels
+    got = f("skin", colour.ColourDistribution(new, 2 * cov))
+    a = 1 - 0.6 * np.exp(-((np.linalg.norm(new - prev) / 8.0) ** 2))
+    np.testing.assert_allclose(got.mean, prev + a * (new - prev))
+    assert np.linalg.norm(got.mean - new) < 0.01  # followed at once, no lag
+    assert f("other", colour.ColourDistribution(new, cov)).mean is not None  # keys are independent
+    f.reset()
+    first = colour.ColourDistribution(np.zeros(3), cov)
+    assert f("skin", first) is first  # after a reset the frame is taken as it is
+
+
+# ------------------------------------------------------------ the avatar
+
+
+def test_colour_face_source_maps_the_bare_face_to_the_persons_skin(models, frames):
+    f, pts = frames[0]
+    av = Avatar(models["alice"], _parts(models))  # default: color_face="source"
+    ft = av.analyse(f, pts)
+    assert ft.colour_matrices["face"] is not None
+    # independent expectation: alice's skin mean, sampled from the frame on the grid, is where the ogre skin goes
+    g = colour.template_masks()
+    src_skin = colour.robust_distribution(np.asarray(ft.source_textures["face"])[_source_skin_positions()])
+    face_img = np.zeros(g.skin.shape + (3,))
+    face_img[np.unravel_index(av.models["face"].components["face"].pixel_index, g.skin.shape)] = ft.textures["face"]
+    ogre_skin = colour.robust_distribution(face_img[g.skin])
+    after = colour.apply(ft.colour_matrices["face"], ogre_skin.mean)
+    assert np.linalg.norm(ogre_skin.mean - src_skin.mean) > 30  # the green ogre on alice
+    assert np.linalg.norm(after - src_skin.mean) < 0.05 * np.linalg.norm(ogre_skin.mean - src_skin.mean) + 2
+    # the same-subject components share the face's matrix; --color-face avatar keeps the face as trained
+    assert ft.colour_matrices["nose"] is ft.colour_matrices["face"]
+    assert Avatar(models["alice"], _parts(models), color_face="avatar").analyse(f, pts).colour_matrices["face"] is None
+    # reshape: the texture is alice's own, nothing to map; --color none: nothing at all
+    assert all(m is None for m in av.analyse(f, pts, mode="reshape").colour_matrices.values())
+    assert all(m is None for m in av.analyse(f, pts, colour_method="none").colour_matrices.values())
+
+
+def test_source_components_are_colour_corrected_toward_the_bare_face(models, frames):
+    f, pts = frames[0]
+    av = Avatar(models["alice"], _parts(models, right_eye="alice", left_eye="alice"), color_face="avatar")
+    ft = av.analyse(f, pts)
+    for c in ("right_eye", "left_eye"):  # alice's own eyes (the spec name `source`) on the ogre's face
+        assert ft.colour_matrices[c] is not None
+        g = colour.template_masks()
+        pix = np.asarray(models["alice"].components[c].pixel_index)
+        w = g.w_c.reshape(-1)[pix] * g.borders[c].reshape(-1)[pix]
+        before = colour.robust_distribution(ft.textures[c], weights=w)
+        after = colour.robust_distribution(colour.apply(ft.colour_matrices[c], ft.textures[c]), weights=w)
+        face_img = np.zeros(g.skin.shape + (3,))
+        face_img[np.unravel_index(models["ogre"].components["face"].pixel_index, g.skin.shape)] = ft.textures["face"]
+        skin = colour.robust_distribution(face_img[g.skin])
+        assert np.linalg.norm(before.mean - skin.mean) > 20
+        assert np.linalg.norm(after.mean - skin.mean) < 3
+    # with the face mapped to alice's skin, each component's matrix is the face's after its own Eq. 16
+    src = Avatar(models["alice"], _parts(models, right_eye="alice", left_eye="alice")).analyse(f, pts)
+    np.testing.assert_allclose(src.colour_matrices["right_eye"],
+                               colour.compose(src.colour_matrices["face"], ft.colour_matrices["right_eye"]),
+                               atol=0.06)  # fmt: skip  (the two estimate the skin on other subsamples)
+
+
+def test_layers_filter_the_colour_in_time_and_analyse_does_not(models, frames):
+    av = Avatar(models["alice"], _parts(models, nose="joker"))
+    (f0, p0), (f1, p1) = frames[0], frames[1]
+    own = {k: av.analyse(f, p).colour_matrices for k, (f, p) in enumerate(((f0, p0), (f1, p1)))}
+    assert np.abs(own[0]["nose"] - own[1]["nose"]).max() > 1e-4  # the statistics move between the frames
+    av.colour_filter.reset()
+    nose = 1 + int(av.forehead) + INNER_COMPONENTS.index("nose")  # layers: forehead, face, the inner ones, ...
+    first = [lay.color for lay in av.layers(f0, p0)]
+    second = [lay.color for lay in av.layers(f1, p1)]
+    np.testing.assert_allclose(first[nose], own[0]["nose"], atol=1e-3)  # a first frame is its own
+    # the second frame's nose matrix is pulled toward the first's: between the two frames' own
+    d_own = np.abs(second[nose] - own[1]["nose"]).max()
+    assert 1e-5 < d_own < np.abs(own[0]["nose"] - own[1]["nose"]).max()
+    assert np.abs(av.analyse(f1, p1).colour_matrices["nose"] - own[1]["nose"]).max() == 0  # analyse: one frame alone
+    av.colour_filter.reset()
+    av.layers(f1, p1)
+    third = [lay.color for lay in av.layers(f1, p1)]
+    np.testing.assert_allclose(third[nose], own[1]["nose"], atol=1e-3)  # the same frame again: no change
+
+
+# ------------------------------------------------------------ the ring measure
+
+
+def _face_points(models):
+    return models["alice"].mean_shape * 1.6 + np.array([120.0, 60.0])
+
+
+def test_ring_measure_reads_a_step_at_a_border(models):
+    pts = _face_points(models)
+    h, w = 480, 640
+    base = np.full((h, w, 3), (180, 140, 120), np.uint8)
+    r = seams.regions(pts, (h, w))
+    x0, y0, x1, y1 = r["box"]
+    out = base.copy()
+    inside, outside, _, _ = r["rings"]["nose"]
+    # paint the nose component (everything inside its rings' side) a different colour
+    nose = np.zeros((h, w), bool)
+    tri_mask = seams._fill((y1 - y0, x1 - x0), pts - [x0, y0], seams._meshes()["nose"])
+    nose[y0:y1, x0:x1] = tri_mask
+    out[nose] = (90, 110, 150)
+    res = seams.frame_seams(base, out, pts)
+    lab = lambda c: cv2.cvtColor(np.array([[c]], np.float32) / 255, cv2.COLOR_RGB2Lab)[0, 0]  # noqa: E731
+    expect = np.linalg.norm(lab((180, 140, 120)) - lab((90, 110, 150)))
+    assert res["nose"]["de_in"] == pytest.approx(0.0, abs=0.01)  # a flat input: no contrast
+    assert res["nose"]["de_out"] == pytest.approx(expect, rel=0.02)
+    assert res["nose"]["grad_out"] > 0.3 and res["nose"]["grad_in"] == pytest.approx(0.0, abs=1e-6)
+    for c in ("mouth", "right_eye", "left_eye", "face"):  # untouched borders read nothing
+        assert res[c]["de_out"] == pytest.approx(0.0, abs=0.01)
+    assert inside.sum() > 20 and outside.sum() > 20 and not np.any(inside & outside)
+    s = seams.summarise([res, res])
+    assert s["nose"]["ok"] is False and s["mouth"]["de_excess"] == 0.0
+    assert r["b"] == pytest.approx(seams.BAND * np.linalg.norm(pts[45] - pts[36]))
+
+
+def test_ring_measure_of_an_unchanged_frame_is_the_input(models):
+    pts = _face_points(models)
+    rng = np.random.default_rng(2)
+    img = cv2.GaussianBlur(rng.integers(0, 255, (480, 640, 3), dtype=np.uint8), (0, 0), 3)
+    res = seams.summarise([seams.frame_seams(img, img, pts)])
+    for c in ("face",) + INNER_COMPONENTS:
+        assert res[c]["de_excess"] == 0.0 and res[c]["grad_ratio"] == 1.0 and res[c]["ok"]
