@@ -58,7 +58,9 @@ def composite(
     ``frame``: C-contiguous, writeable ``(H, W, 4) uint8`` RGBA. ``layers``: a
     sequence of ``(texture, src, dst, triangles, color[, keep])`` tuples (see
     ``_Layer``), drawn in order with source-over. ``backend``: one of
-    ``backends()`` (None: ``DEFAULT_BACKEND``). ``threads``: 0 = one per core.
+    ``backends()`` (None: ``DEFAULT_BACKEND``). ``threads``: 0 = automatic
+    (fused: one thread per 150k shaded pixels, at most one per core;
+    tiny-skia: one per core).
     The GIL is released while drawing.
     """
 

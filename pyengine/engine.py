@@ -64,7 +64,7 @@ class Engine:
         compositor: str = "native",
         backend: str = "auto",
         device: str | None = None,
-        compositor_threads: int = 1,
+        compositor_threads: int = 0,
         **option_fields,
     ):
         unknown = sorted(set(option_fields) - set(option_names()))

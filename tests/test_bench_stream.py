@@ -40,8 +40,8 @@ def test_bench_children_import_this_pyengine_not_the_current_directorys(checkout
 
 def test_bench_stream_reports_its_figures(work, checkout_cwd, capsys):
     # run from a directory with a stray pyengine/ package: the measured children must not import it
-    rc = main(["bench", "stream", "--frames", "10", "--long-factor", "2", "--workdir", str(work), "--json",
-               "--quiet"])  # fmt: skip
+    rc = main(["bench", "stream", "--frames", "10", "--long-factor", "2", "--hd-frames", "4", "--streams", "2",
+               "--workdir", str(work), "--json", "--quiet"])  # fmt: skip
     assert rc == 0
     out = json.loads(capsys.readouterr().out)
     for k in ("fps_end_to_end", "fps_codec_only", "ratio_to_ceiling", "peak_rss_mb", "stages_ms"):
@@ -55,14 +55,26 @@ def test_bench_stream_reports_its_figures(work, checkout_cwd, capsys):
     assert out["long"]["frames_tracked"] == 20
     assert out["fit_backend"] in ("numpy", "opencl")
     assert out["fit_backend"] == ("opencl" if opencl.list_devices() else "numpy")
+    # the hd entry: the same figures at 1920x1080, a face of at least 400 px, every frame tracked
+    hd = out["hd"]
+    assert hd["size"] == [1920, 1080] and hd["face_px"] >= 400 and hd["frames"] == 4
+    for k in ("fps_end_to_end", "fps_codec_only", "ratio_to_ceiling", "peak_rss_mb", "stages_ms"):
+        assert k in hd
+    assert hd["ratio_to_ceiling"] == round(hd["fps_end_to_end"] / hd["fps_codec_only"], 4)
+    assert set(hd["stages_ms"]) == set(out["stages_ms"]) and hd["frames_tracked"] == 4
+    # two streams in one process against two processes: every frame of both, the aggregate fps
+    st = out["streams"]
+    assert st["n"] == 2 and st["one_process"]["frames_tracked"] == 20
+    assert len(st["one_process"]["fps_per_stream"]) == 2 and st["separate_processes"]["frames_out"] == 20
+    assert st["ratio_one_process_to_separate"] == round(st["one_process"]["fps"] / st["separate_processes"]["fps"], 4)
 
 
 def test_bench_stream_child_errors_keep_their_exit_code(work, monkeypatch, capsys):
     """``--backend opencl`` where no OpenCL device matches: the measured child's OpenCLDeviceError
     reaches the command line as exit 17 with its message."""
     monkeypatch.setenv(opencl.ENV_DEVICE, "nosuch")
-    rc = main(["bench", "stream", "--frames", "10", "--long-factor", "1", "--workdir", str(work), "--backend",
-               "opencl", "--json", "--quiet"])  # fmt: skip
+    rc = main(["bench", "stream", "--frames", "10", "--long-factor", "1", "--hd-frames", "0", "--workdir", str(work),
+               "--backend", "opencl", "--json", "--quiet"])  # fmt: skip
     err = capsys.readouterr().err
     assert rc == 17, err
     assert "bench stream: engine run: " in err and "nosuch" in err and "Traceback" not in err
@@ -73,6 +85,10 @@ def test_bench_compose_json(capsys):
     out = json.loads(capsys.readouterr().out)
     assert out["speedup_vs_reference"] > 0
     assert all("ms_per_face" in v for v in out["backends"].values())
+    hd = out["hd"]
+    assert hd["frame"] == [1080, 1920] and min(hd["face_px"]) >= 400
+    assert all("ms_per_face" in v for v in hd["backends"].values())
+    assert hd["backends"][hd["default_backend"]]["mean_abs_diff_vs_reference"] <= 0.05
 
 
 def test_bench_transfer_json(tmp_path, capsys):

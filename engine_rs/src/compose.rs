@@ -59,7 +59,8 @@ impl Backend {
 }
 
 /// Composite `layers` onto `frame` in place with `backend`, on up to
-/// `threads` threads (0 = one per core).
+/// `threads` threads (0 = automatic: the fused backend takes one thread per
+/// 150k shaded pixels, at most one per core; tiny-skia one per core).
 pub fn composite(
     frame: &mut Frame<'_>,
     layers: &[Layer<'_>],
@@ -67,13 +68,12 @@ pub fn composite(
     threads: usize,
 ) -> Result<(), ComposeError> {
     validate(frame, layers)?;
-    let threads = resolve_threads(threads);
     match backend {
         Backend::Fused => {
             crate::raster::composite(frame, layers, threads);
             Ok(())
         }
-        Backend::TinySkia => crate::skia::composite(frame, layers, threads),
+        Backend::TinySkia => crate::skia::composite(frame, layers, resolve_threads(threads)),
         #[cfg(feature = "wgpu")]
         Backend::Wgpu => crate::gpu::composite(frame, layers),
     }
@@ -81,8 +81,8 @@ pub fn composite(
 
 /// The fused backend with its per-pixel kernel chosen: `portable` forces the
 /// plain-Rust kernel even where a SIMD one exists (the two are bit-identical;
-/// tests compare them). Validates like [`composite`]; `threads` 0 = one per
-/// core. Use [`composite`] with [`Backend::Fused`] otherwise.
+/// tests compare them). Validates like [`composite`]; `threads` 0 =
+/// automatic, as there. Use [`composite`] with [`Backend::Fused`] otherwise.
 pub fn composite_fused(
     frame: &mut Frame<'_>,
     layers: &[Layer<'_>],
@@ -90,7 +90,7 @@ pub fn composite_fused(
     portable: bool,
 ) -> Result<(), ComposeError> {
     validate(frame, layers)?;
-    crate::raster::composite_with(frame, layers, resolve_threads(threads), portable);
+    crate::raster::composite_with(frame, layers, threads, portable);
     Ok(())
 }
 

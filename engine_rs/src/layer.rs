@@ -194,6 +194,8 @@ pub struct Tri {
     /// Inclusive frame rows whose centres may be covered (unclamped).
     pub row_lo: i64,
     pub row_hi: i64,
+    /// Twice the area on the sub-pixel grid (`SUBPIXEL²` units, > 0).
+    pub area2: i64,
 }
 
 /// Snap a frame coordinate to the sub-pixel grid (round half away from zero).
@@ -236,6 +238,7 @@ pub fn setup_triangle(layer: &Layer<'_>, t: usize) -> Option<Tri> {
         return None;
     }
     let mut order = [0usize, 1, 2];
+    let area2_abs = area2.abs();
     if area2 < 0 {
         v.swap(1, 2);
         order.swap(1, 2);
@@ -274,6 +277,7 @@ pub fn setup_triangle(layer: &Layer<'_>, t: usize) -> Option<Tri> {
         affine: [ua, ub, uc, va, vb, vc],
         row_lo: ceil_div(ymin, SUBPIXEL),
         row_hi: floor_div(ymax, SUBPIXEL),
+        area2: area2_abs,
     })
 }
 
@@ -347,6 +351,82 @@ pub fn bands(lo: usize, hi: usize, n: usize, min_rows: usize) -> Vec<(usize, usi
     (0..n)
         .map(|i| (lo + rows * i / n, lo + rows * (i + 1) / n))
         .collect()
+}
+
+/// Shaded pixels below which another thread is not worth its start and its
+/// share of the caches (a 640x480 frame's face, ~100k pixels, stays on one
+/// thread; a 1080p face, ~270k, takes two).
+pub const PIXELS_PER_THREAD: f64 = 150_000.0;
+
+/// The estimated pixels each frame row in `[lo, hi)` shades: every
+/// triangle's area spread evenly over the rows it spans.
+pub fn row_work(tris: &[Vec<Tri>], lo: usize, hi: usize) -> Vec<f64> {
+    let n = hi.saturating_sub(lo);
+    // a difference array: +w at a triangle's first row, −w after its last
+    let mut diff = vec![0f64; n + 1];
+    let area_px = 1.0 / (2.0 * (SUBPIXEL * SUBPIXEL) as f64);
+    for t in tris.iter().flatten() {
+        let rows = (t.row_hi - t.row_lo + 1).max(1);
+        let w = t.area2 as f64 * area_px / rows as f64;
+        let a = t.row_lo.max(lo as i64);
+        let b = (t.row_hi + 1).min(hi as i64);
+        if a < b {
+            diff[(a - lo as i64) as usize] += w;
+            diff[(b - lo as i64) as usize] -= w;
+        }
+    }
+    let mut acc = 0.0;
+    diff.truncate(n);
+    for d in &mut diff {
+        acc += *d;
+        *d = acc.max(0.0);
+    }
+    diff
+}
+
+/// Threads worth using on these triangles: one per [`PIXELS_PER_THREAD`]
+/// estimated shaded pixels, at least 1, at most `max`.
+pub fn threads_for_work(tris: &[Vec<Tri>], lo: usize, hi: usize, max: usize) -> usize {
+    let total: f64 = row_work(tris, lo, hi).iter().sum();
+    ((total / PIXELS_PER_THREAD).ceil() as usize).clamp(1, max.max(1))
+}
+
+/// Split rows `[lo, hi)` into at most `n` contiguous bands of about equal
+/// estimated work ([`row_work`]), each of at least `min_rows` rows.
+pub fn balanced_bands(
+    tris: &[Vec<Tri>],
+    lo: usize,
+    hi: usize,
+    n: usize,
+    min_rows: usize,
+) -> Vec<(usize, usize)> {
+    let rows = hi.saturating_sub(lo);
+    if rows == 0 {
+        return Vec::new();
+    }
+    let work = row_work(tris, lo, hi);
+    let total: f64 = work.iter().sum();
+    let n = n.max(1).min(rows.div_ceil(min_rows.max(1))).max(1);
+    if n == 1 || total <= 0.0 {
+        return bands(lo, hi, n, min_rows);
+    }
+    let mut out = Vec::with_capacity(n);
+    let (mut start, mut acc, mut k) = (lo, 0.0, 1usize);
+    for (i, w) in work.iter().enumerate() {
+        acc += w;
+        let r = lo + i + 1; // rows [start, r) so far
+        if k < n
+            && acc >= total * k as f64 / n as f64
+            && r - start >= min_rows
+            && hi - r >= min_rows
+        {
+            out.push((start, r));
+            start = r;
+            k += 1;
+        }
+    }
+    out.push((start, hi));
+    out
 }
 
 /// `c' = M[:, :3]·c + M[:, 3]·a`, clamped to `[0, a]`; alpha unchanged.

@@ -193,7 +193,8 @@ fn layer_arrays<'py>(item: &Bound<'py, PyAny>, li: usize) -> PyResult<LayerArray
 /// `(h, w) uint8` occlusion mask (sampled like the texture, scales the
 /// sample by keep/255) or None.
 /// `backend`: one of `backends()` (default `DEFAULT_BACKEND`); `threads`:
-/// 0 = one per core. The GIL is released while drawing. Bad arguments raise
+/// 0 = automatic (fused: a thread per 150k shaded pixels, at most one per
+/// core; tiny-skia: one per core). The GIL is released while drawing. Bad arguments raise
 /// `ValueError`.
 #[pyfunction]
 #[pyo3(signature = (frame, layers, backend=None, threads=0))]

@@ -1,10 +1,14 @@
 //! The fused half-space rasteriser: exact fixed-point edge functions with
 //! the top-left rule give each row's covered span directly; bilinear
 //! sampling, the colour matrix and source-over are fused per pixel. Rows are
-//! split into bands, one thread each; every band draws all layers in order,
-//! so no pixel is touched by two threads.
+//! split into bands of about equal work (the triangles' areas per row), one
+//! thread each (`threads` 0: one per 150k shaded pixels, at most one per
+//! core); every band draws all
+//! layers in order, so no pixel is touched by two threads.
 
-use crate::layer::{apply_color, bands, covered_rows, setup_layers, Frame, Layer, Tri};
+use crate::layer::{
+    apply_color, balanced_bands, covered_rows, setup_layers, threads_for_work, Frame, Layer, Tri,
+};
 
 /// Rows per band below which another thread is not worth starting.
 const MIN_BAND_ROWS: usize = 16;
@@ -157,6 +161,15 @@ fn shade_row_sse2<const COLOR: bool>(
         let inv255 = _mm_set1_ps(1.0 / 255.0);
         let one = _mm_set1_ps(1.0);
         let half = _mm_set1_ps(0.5);
+        // the colour matrix by columns; the alpha lane is 1·a
+        let cols = tex.color.map(|m| {
+            [
+                _mm_setr_ps(m[0], m[4], m[8], 0.0),
+                _mm_setr_ps(m[1], m[5], m[9], 0.0),
+                _mm_setr_ps(m[2], m[6], m[10], 0.0),
+                _mm_setr_ps(m[3], m[7], m[11], 1.0),
+            ]
+        });
         for (k, px) in row.chunks_exact_mut(4).enumerate() {
             let kf = k as f32;
             let (i, fx, fy) = tex.footprint(u0 + du * kf, v0 + dv * kf);
@@ -174,10 +187,16 @@ fn shade_row_sse2<const COLOR: bool>(
             let bot = _mm_add_ps(p10, _mm_mul_ps(_mm_sub_ps(p11, p10), fxv));
             let mut s = _mm_add_ps(top, _mm_mul_ps(_mm_sub_ps(bot, top), _mm_set1_ps(fy)));
             if COLOR {
-                if let Some(m) = &tex.color {
-                    let mut v = [0f32; 4];
-                    _mm_storeu_ps(v.as_mut_ptr(), s);
-                    s = _mm_loadu_ps(apply_color(m, v).as_ptr());
+                if let Some(cols) = &cols {
+                    // apply_color's sums in its order, one lane per channel
+                    let r = _mm_shuffle_ps::<0x00>(s, s);
+                    let g = _mm_shuffle_ps::<0x55>(s, s);
+                    let b = _mm_shuffle_ps::<0xAA>(s, s);
+                    let a = _mm_shuffle_ps::<0xFF>(s, s);
+                    let v = _mm_add_ps(_mm_mul_ps(cols[0], r), _mm_mul_ps(cols[1], g));
+                    let v = _mm_add_ps(v, _mm_mul_ps(cols[2], b));
+                    let v = _mm_add_ps(v, _mm_mul_ps(cols[3], a));
+                    s = _mm_min_ps(_mm_max_ps(v, _mm_setzero_ps()), a);
                 }
             }
             if let Some(k) = tex.keep_factor(i, fx, fy) {
@@ -267,7 +286,8 @@ fn draw_band(band: &mut [u8], lo: usize, hi: usize, ctx: Ctx<'_, '_>) {
     }
 }
 
-/// Composite (arguments already validated).
+/// Composite (arguments already validated); `threads` 0 = as many as the
+/// work is worth ([`threads_for_work`]), at most one per core.
 pub fn composite(frame: &mut Frame<'_>, layers: &[Layer<'_>], threads: usize) {
     composite_with(frame, layers, threads, false)
 }
@@ -284,7 +304,12 @@ pub fn composite_with(frame: &mut Frame<'_>, layers: &[Layer<'_>], threads: usiz
         layers,
         tris: &tris,
     };
-    let bands = bands(lo, hi, threads, MIN_BAND_ROWS);
+    let threads = if threads == 0 {
+        threads_for_work(&tris, lo, hi, crate::compose::default_threads())
+    } else {
+        threads
+    };
+    let bands = balanced_bands(&tris, lo, hi, threads, MIN_BAND_ROWS);
     if bands.len() <= 1 {
         if let Some(&(a, b)) = bands.first() {
             draw_band(&mut frame.data[a * stride..b * stride], a, b, ctx);

@@ -923,3 +923,56 @@ fn wgpu_keep_mask_matches_fused() {
         assert!(mean <= 1.0, "mean abs diff {mean}");
     }
 }
+
+#[test]
+fn row_work_and_balanced_bands() {
+    use engine_rs::layer::{balanced_bands, row_work, setup_layers, threads_for_work};
+    let mut rng = Rng(41);
+    // a big mesh in the lower half, a small one at the top: equal rows are unequal work
+    let big = grid_mesh(8, 8, [10.0, 100.0, 380.0, 290.0], 3.0, (2, 2), &mut rng);
+    let small = grid_mesh(2, 2, [10.0, 5.0, 40.0, 60.0], 0.0, (2, 2), &mut rng);
+    let tex = counting_texture(2, 2, 1);
+    let layers = [
+        layer(&tex, 2, 2, &big, None),
+        layer(&tex, 2, 2, &small, None),
+    ];
+    let tris = setup_layers(&layers);
+    let (lo, hi) = (0usize, 400usize);
+    let work = row_work(&tris, lo, hi);
+    // the estimate sums to the meshes' areas (exact coverage differs by edge pixels only)
+    let total: f64 = work.iter().sum();
+    let want = 380.0 * 290.0 + 40.0 * 60.0;
+    assert!((total - want).abs() < 1e-6 * want, "{total} vs {want}");
+    // and the pixels each row really shades (counting texture) are close to it
+    // (each triangle's area is spread evenly over its rows: an estimate)
+    let out = render(400, 400, [0; 4], &layers, Backend::Fused, 1);
+    for r in [20usize, 150, 300] {
+        let got = (0..400).map(|c| out[(r * 400 + c) * 4] as f64).sum::<f64>();
+        assert!(
+            (got - work[r]).abs() <= 0.1 * got + 4.0,
+            "row {r}: {got} vs {}",
+            work[r]
+        );
+    }
+    for n in 1..=5 {
+        let b = balanced_bands(&tris, lo, hi, n, 16);
+        assert_eq!(b.len(), n);
+        assert_eq!(b[0].0, lo);
+        assert_eq!(b[n - 1].1, hi);
+        assert!(b.windows(2).all(|w| w[0].1 == w[1].0), "contiguous: {b:?}");
+        assert!(b.iter().all(|&(a, z)| z - a >= 16), "min rows: {b:?}");
+        let share: Vec<f64> = b.iter().map(|&(a, z)| work[a..z].iter().sum()).collect();
+        let worst = share.iter().cloned().fold(0.0, f64::max);
+        // balanced to within a row's work (~380 px) of the ideal share
+        assert!(worst <= total / n as f64 + 400.0, "n={n}: {share:?}");
+        // the same picture on every band split
+        let many = render(400, 400, [0; 4], &layers, Backend::Fused, n);
+        assert!(many == out, "threads {n} differ");
+    }
+    assert_eq!(threads_for_work(&tris, lo, hi, 8), 1); // ~113k px: one thread
+    assert_eq!(threads_for_work(&tris, lo, hi, 0), 1);
+    let huge = grid_mesh(4, 4, [0.0, 0.0, 1900.0, 1000.0], 0.0, (2, 2), &mut rng);
+    let t2 = setup_layers(&[layer(&tex, 2, 2, &huge, None)]);
+    assert_eq!(threads_for_work(&t2, 0, 1080, 64), 13); // 1.9M px
+    assert_eq!(threads_for_work(&t2, 0, 1080, 2), 2);
+}

@@ -69,7 +69,8 @@ def composite(frame: np.ndarray, layers: list[Layer], backend: str = NATIVE, thr
 
     ``backend``: ``"native"`` (the native default), a name from
     :func:`native_backends`, or ``"reference"``. ``threads`` (native only):
-    0 = one per core. Bad arguments raise ``ValueError``.
+    0 = automatic (the fused backend: a thread per 150k shaded pixels, at
+    most one per core). Bad arguments raise ``ValueError``.
     """
     if backend == REFERENCE:
         composite_reference(frame, layers)

@@ -498,15 +498,26 @@ def _print_fit(out: dict) -> None:
 
 
 def _compose_args(p):
+    p.add_argument("--no-hd", action="store_true", help="leave out the hd entry (a 620 px face in a 1920x1080 frame)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.add_argument("--quiet", action="store_true")
 
 
-@bench("compose", "compositor ms per face (native backends vs the numpy reference, one run)", _compose_args)
+#: bench compose's hd scene: a 440x620 px face (the size of a face filling a
+#: third of the frame's height) in a 1920x1080 frame
+HD_FRAME, HD_FACE = (1080, 1920), (440, 620)
+
+
+@bench("compose", "compositor ms per face (native backends vs the numpy reference, one run; 480p and 1080p)",
+       _compose_args)  # fmt: skip
 def bench_compose(args) -> dict:
     out = compose_timings()
+    if not args.no_hd:
+        out["hd"] = compose_timings(repeats=20, reference_repeats=1, frame_shape=HD_FRAME, face_size=HD_FACE)
     if not args.json:
         print(format_compose(out))
+        if "hd" in out:
+            print(format_compose(out["hd"]))
     return out
 
 
@@ -524,34 +535,77 @@ def _stream_args(p):
     p.add_argument("--crf", type=int, default=23)
     p.add_argument("--compositor", default="native")
     p.add_argument("--backend", default="auto", help="fitting backend (default auto)")
+    p.add_argument("--hd-frames", type=int, default=150, help="frames of the 1920x1080 video of the hd entry "
+                   "(default 150; 0: no hd entry)")  # fmt: skip
+    p.add_argument("--streams", type=int, default=1, help="also run N streams at once, in one process and in N "
+                   "processes (default 1: no streams entry)")  # fmt: skip
     p.add_argument("--workdir", default=None, help="keep the generated videos and models here (default: a temp dir)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.add_argument("--quiet", action="store_true")
 
 
-def _stream_child(spec: dict) -> dict:
-    """One measured run, in its own process so its peak RSS is its own."""
+def _stream_processor(spec: dict):
     from ..engine import Engine
     from ..video.pipeline import IdentityProcessor
-    from ..video.pipeline import run as run_pipeline
 
     if spec["kind"] == "codec":
-        proc = IdentityProcessor()
-    else:
-        proc = Engine(
-            spec["source"], spec["avatar"], subject_dir=spec["models"], compositor=spec["compositor"],
-            backend=spec["backend"],
-        )  # fmt: skip
+        return IdentityProcessor()
+    return Engine(
+        spec["source"], spec["avatar"], subject_dir=spec["models"], compositor=spec["compositor"],
+        backend=spec["backend"],
+    )  # fmt: skip
+
+
+def _stream_run(spec: dict, proc, output: str) -> dict:
+    from ..video.pipeline import run as run_pipeline
+
     t0 = time.perf_counter()
     st = run_pipeline(
-        spec["input"], spec["output"], proc, codec=spec["codec"], preset=spec["preset"], crf=spec["crf"],
-        progress=False,
+        spec["input"], output, proc, codec=spec["codec"], preset=spec["preset"], crf=spec["crf"], progress=False,
     )  # fmt: skip
     wall = time.perf_counter() - t0
     d = st.as_dict()
     d["fps"] = round(d["frames_out"] / wall, 3)
-    d["peak_rss_mb"] = _peak_rss_mb()
+    d["wall_s"] = round(wall, 4)
     return d
+
+
+def _stream_child(spec: dict) -> dict:
+    """One measured run, in its own process so its peak RSS is its own.
+    ``spec["streams"]`` > 1: that many streams of ``spec["input"]`` at once in
+    this process (an engine each, one thread per stream), the aggregate fps."""
+    n = int(spec.get("streams", 1))
+    if n <= 1:
+        d = _stream_run(spec, _stream_processor(spec), spec["output"])
+        d["peak_rss_mb"] = _peak_rss_mb()
+        return d
+    import threading
+
+    procs = [_stream_processor(spec) for _ in range(n)]
+    results: list = [None] * n
+    errors: list = []
+
+    def one(k):
+        try:
+            results[k] = _stream_run(spec, procs[k], f"{spec['output']}.{k}.mp4")
+        except BaseException as e:  # re-raised below, in this thread
+            errors.append(e)
+
+    t0 = time.perf_counter()
+    threads = [threading.Thread(target=one, args=(k,)) for k in range(n)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    wall = time.perf_counter() - t0
+    if errors:
+        raise errors[0]
+    frames = sum(r["frames_out"] for r in results)
+    return {
+        "streams": n, "frames_out": frames, "wall_s": round(wall, 4), "fps": round(frames / wall, 3),
+        "fps_per_stream": [r["fps"] for r in results], "peak_rss_mb": _peak_rss_mb(),
+        "frames_tracked": sum(r.get("frames_tracked") or 0 for r in results),
+    }  # fmt: skip
 
 
 def _peak_rss_mb() -> float:
@@ -644,6 +698,75 @@ def _loop_video(src: str, dst: str, times: int) -> None:
                 span = last
 
 
+def _separate_processes(spec: dict, n: int) -> dict:
+    """``n`` single-stream children started together: their aggregate fps
+    (all frames over the wall time from the first start to the last end)."""
+    import threading
+
+    results: list = [None] * n
+    errors: list = []
+
+    def one(k):
+        try:
+            results[k] = _run_child({**spec, "output": f"{spec['output']}.{k}.mp4"})
+        except BaseException as e:
+            errors.append(e)
+
+    t0 = time.perf_counter()
+    threads = [threading.Thread(target=one, args=(k,)) for k in range(n)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    wall = time.perf_counter() - t0  # includes each child's start (imports, model loading)
+    if errors:
+        raise errors[0]
+    frames = sum(r["frames_out"] for r in results)
+    # the children's own pipeline walls exclude their start-up: the fair aggregate is frames over the longest
+    inner = max(r["wall_s"] for r in results)
+    return {
+        "processes": n, "frames_out": frames, "fps": round(frames / inner, 3),
+        "fps_including_start": round(frames / wall, 3), "fps_per_stream": [r["fps"] for r in results],
+        "peak_rss_mb_sum": round(sum(r["peak_rss_mb"] for r in results), 1),
+    }  # fmt: skip
+
+
+def _hd_video(args, work: str) -> tuple[str, float]:
+    """A 1920x1080 30 fps performance of ``args.source`` (cached in ``work``) and its face size in pixels
+    (the larger side of the landmarks' bounding box, median over the frames)."""
+    import os
+
+    import numpy as np
+
+    from .synth import write_performance
+
+    path = os.path.join(work, f"source_hd_{args.hd_frames}.mp4")
+    truth = path + ".jsonl"
+    if not os.path.exists(path) or not os.path.exists(truth):
+        _log(args, f"rendering a {args.hd_frames}-frame 1920x1080 30 fps performance of {args.source}")
+        write_performance(path, truth, args.source, n_frames=args.hd_frames, fps=30, seed=1, crf=18,
+                          size=(1080, 1920))  # fmt: skip
+    sizes = []
+    with open(truth, encoding="utf-8") as f:
+        for line in f:
+            pts = np.asarray(json.loads(line)["pts"], dtype=np.float64)
+            sizes.append(float(np.ptp(pts, axis=0).max()))
+    return path, round(float(np.median(sizes)), 1)
+
+
+def _stream_entry(codec: dict, e2e: dict) -> dict:
+    return {
+        "fps_codec_only": codec["fps"],
+        "fps_end_to_end": e2e["fps"],
+        "ratio_to_ceiling": round(e2e["fps"] / codec["fps"], 4) if codec["fps"] else None,
+        "peak_rss_mb": e2e["peak_rss_mb"],
+        "peak_rss_mb_codec_only": codec["peak_rss_mb"],
+        "stages_ms": {k: v["ms_per_frame"] for k, v in e2e["stages_ms"].items()},
+        "frames_tracked": e2e.get("frames_tracked"),
+        "fit_backend": e2e.get("fit_backend"),
+    }
+
+
 def _synthetic_models(args, work: str) -> str:
     """Train (once, cached in ``work/models``) the synthetic subjects that
     ``args.source`` and ``args.avatar`` name; returns the models directory."""
@@ -692,14 +815,7 @@ def bench_stream(args) -> dict:
     codec = _run_child({**base, "kind": "codec", "input": short, "output": os.path.join(work, "codec.mp4")})
     _log(args, "end to end (track + transfer + composite)")
     e2e = _run_child({**base, "kind": "engine", "input": short, "output": os.path.join(work, "e2e.mp4")})
-    out["fps_codec_only"] = codec["fps"]
-    out["fps_end_to_end"] = e2e["fps"]
-    out["ratio_to_ceiling"] = round(e2e["fps"] / codec["fps"], 4) if codec["fps"] else None
-    out["peak_rss_mb"] = e2e["peak_rss_mb"]
-    out["peak_rss_mb_codec_only"] = codec["peak_rss_mb"]
-    out["stages_ms"] = {k: v["ms_per_frame"] for k, v in e2e["stages_ms"].items()}
-    out["frames_tracked"] = e2e.get("frames_tracked")
-    out["fit_backend"] = e2e.get("fit_backend")
+    out.update(_stream_entry(codec, e2e))
     if args.long_factor > 1:
         _log(args, f"end to end on the {args.long_factor}x longer video (peak RSS)")
         lg = _run_child({**base, "kind": "engine", "input": long, "output": os.path.join(work, "e2e_long.mp4")})
@@ -708,6 +824,25 @@ def bench_stream(args) -> dict:
             "peak_rss_mb": lg["peak_rss_mb"],
         }  # fmt: skip
         out["peak_rss_ratio_long_to_short"] = round(lg["peak_rss_mb"] / e2e["peak_rss_mb"], 3)
+    if args.hd_frames > 0:
+        hd, face_px = _hd_video(args, work)
+        _log(args, "hd: codec-only ceiling and end to end at 1920x1080")
+        hd_codec = _run_child({**base, "kind": "codec", "input": hd, "output": os.path.join(work, "codec_hd.mp4")})
+        hd_e2e = _run_child({**base, "kind": "engine", "input": hd, "output": os.path.join(work, "e2e_hd.mp4")})
+        out["hd"] = {"frames": args.hd_frames, "size": [1920, 1080], "face_px": face_px,
+                     **_stream_entry(hd_codec, hd_e2e)}  # fmt: skip
+    if args.streams > 1:
+        n = args.streams
+        _log(args, f"{n} streams at once: in one process, then in {n} processes")
+        spec = {**base, "kind": "engine", "input": short, "output": os.path.join(work, "e2e_streams")}
+        one = _run_child({**spec, "streams": n})
+        sep = _separate_processes(spec, n)
+        out["streams"] = {
+            "n": n, "frames_per_stream": args.frames, "fits_batched": False,
+            "one_process": {k: one[k] for k in ("fps", "fps_per_stream", "peak_rss_mb", "frames_tracked")},
+            "separate_processes": sep,
+            "ratio_one_process_to_separate": round(one["fps"] / sep["fps"], 4) if sep["fps"] else None,
+        }  # fmt: skip
     out["workdir"] = work
     if not args.json:
         print(json.dumps(out, indent=2))
@@ -1010,7 +1145,8 @@ def compose_timings(
         "layers": len(layers),
         "triangles": int(sum(len(ly.triangles) for ly in layers)),
         "face_triangles": int(len(layers[0].triangles)),
-        "threads": int(threads) if threads else _cpu_count(),
+        "threads": int(threads) if threads else "auto",
+        "cpus": _cpu_count(),
         "backends": {},
     }
     names = native_backends()
@@ -1023,7 +1159,7 @@ def compose_timings(
             "mean_abs_diff_vs_reference": round(float(diff.mean()), 4),
             "max_abs_diff_vs_reference": int(diff.max()),
         }
-        if name != "wgpu" and out["threads"] > 1:  # the GPU backend has no CPU threads
+        if name != "wgpu" and out["cpus"] > 1 and threads != 1:  # the GPU backend has no CPU threads
             out["backends"][name]["ms_per_face_1_thread"] = round(_time_ms(runner(name, 1), repeats, 0.5), 4)
     out["backends"][REFERENCE] = {"ms_per_face": round(_time_ms(runner(REFERENCE), reference_repeats, 0.0), 3)}
     ref_ms = out["backends"][REFERENCE]["ms_per_face"]
@@ -1050,7 +1186,7 @@ def format_compose(result: dict) -> str:
     lines = [
         f"compose: {result['face_px'][0]}x{result['face_px'][1]} px face, {result['layers']} layers, "
         f"{result['triangles']} triangles ({result['face_triangles']} in the face mesh), "
-        f"{result['frame'][1]}x{result['frame'][0]} frame, {result['threads']} thread(s)"
+        f"{result['frame'][1]}x{result['frame'][0]} frame, threads {result['threads']} of {result['cpus']} CPUs"
     ]
     for name, r in result["backends"].items():
         extra = ""
