@@ -292,3 +292,409 @@ __kernel __attribute__((reqd_work_group_size(LS, 1, 1))) void fit_level(
         o[NR + 4] = (float)st_diverged;
     }
 }
+
+#if ROBUST
+// ------------------------------------------------------------------ robust fitting
+// Robust project-out IC (Gross, Matthews & Baker 2006), compiled with -DROBUST=1 (Huber) or
+// 2 (Tukey) and -DNT (mesh triangles) -DNTP (NT padded to 8) -DNB (histogram bins).
+// Its numpy reference is fit_level_ref with LevelData.robust set (iterate_ref's robust branch:
+// robust_eval_ref, robust_appearance_ref, robust_scale_ref, robust_weights_ref,
+// robust_step_ref, robust_quality_ref). Per iteration of the full stage (the similarity-first
+// stage is least squares, as fit_level):
+//   A: e = I(W) - A0 (kept in scratch), Q^T (w_prev e), Q^T e, |e|^2;
+//   work-item 0: lambda_w = (sum_t W_t G_t)^-1 Q^T (w_prev e)   (G_t = Q_t^T Q_t per triangle);
+//   B: r = e - Q lambda_w (in scratch), sum r^2;  C: histogram of |r| -> sigma = 1.4826 median;
+//   D: w = psi(r / sigma) (in scratch), g = SD^T (w r);  E: W_t = mean w per triangle;
+//   H_rho = sum_t W_t H_t; work-item 0: dc = H_rho^-1 g, the robust quality, the update.
+// Extra per-face output after the plain kernel's: sigma (final_pass). scratch: per face
+// 2 PP floats (r, then w); the final pass leaves r there for the host.
+#define RW (2 * NQ + 1)
+#define RED_W (RW > NB + 1 ? (RW > NK ? RW : NK) : (NB + 1 > NK ? NB + 1 : NK))
+#define ROUTW (OUTW + 1)
+#define TOT_W (RW + NK > RED_W ? (RW + NK > NS ? RW + NK : NS) : (RED_W > NS ? RED_W : NS))
+#define HUBER_K 1.345f
+#define TUKEY_C 4.685f
+#define MAD_SCALE 1.4826f
+#define HIST_RANGE 4.0f
+
+// in-place Cholesky solve of the n x n block of A (row stride ld) with a ridge; x = A^-1 b
+#define CHOL_SOLVE(A, ld, n, b, x)                                                   \
+    do {                                                                             \
+        float tr_ = 0.0f;                                                            \
+        for (int i_ = 0; i_ < (n); ++i_) tr_ += A[i_ * (ld) + i_];                   \
+        const float ridge_ = 1e-6f * tr_ / (float)(n) + 1e-30f;                      \
+        for (int i_ = 0; i_ < (n); ++i_) A[i_ * (ld) + i_] += ridge_;                \
+        for (int j_ = 0; j_ < (n); ++j_) {                                           \
+            float d_ = A[j_ * (ld) + j_];                                            \
+            for (int k_ = 0; k_ < j_; ++k_) d_ -= A[j_ * (ld) + k_] * A[j_ * (ld) + k_]; \
+            d_ = sqrt(fmax(d_, 1e-30f));                                             \
+            A[j_ * (ld) + j_] = d_;                                                  \
+            for (int i_ = j_ + 1; i_ < (n); ++i_) {                                  \
+                float s_ = A[i_ * (ld) + j_];                                        \
+                for (int k_ = 0; k_ < j_; ++k_) s_ -= A[i_ * (ld) + k_] * A[j_ * (ld) + k_]; \
+                A[i_ * (ld) + j_] = s_ / d_;                                         \
+            }                                                                        \
+        }                                                                            \
+        for (int i_ = 0; i_ < (n); ++i_) {                                           \
+            float s_ = b[i_];                                                        \
+            for (int k_ = 0; k_ < i_; ++k_) s_ -= A[i_ * (ld) + k_] * x[k_];         \
+            x[i_] = s_ / A[i_ * (ld) + i_];                                          \
+        }                                                                            \
+        for (int i_ = (n) - 1; i_ >= 0; --i_) {                                      \
+            float s_ = x[i_];                                                        \
+            for (int k_ = i_ + 1; k_ < (n); ++k_) s_ -= A[k_ * (ld) + i_] * x[k_];   \
+            x[i_] = s_ / A[i_ * (ld) + i_];                                          \
+        }                                                                            \
+    } while (0)
+
+// The warp of 8 reference pixels at chunk j (as partial_sums): e = I(W) - A0, 0 in the padding.
+#define WARP8(j, e_out)                                                                       \
+    do {                                                                                      \
+        float8 dx = (float8)(0.0f), dy = (float8)(0.0f);                                      \
+        for (int k = 0; k < NK; ++k) {                                                        \
+            dx += LOAD8(J + (2 * k) * PP, j) * c_l[k];                                        \
+            dy += LOAD8(J + (2 * k + 1) * PP, j) * c_l[k];                                    \
+        }                                                                                     \
+        dx = FINITE8(dx) ? dx : (float8)(0.0f);                                               \
+        dy = FINITE8(dy) ? dy : (float8)(0.0f);                                               \
+        const float8 px = LOAD8(x0, j), py = LOAD8(x0 + PP, j);                               \
+        const float8 xs = px + dx, ys = py + dy;                                              \
+        const float8 xc = xs > wm1 ? (float8)(wm1) : (xs < 0.0f ? (float8)(0.0f) : xs);      \
+        const float8 yc = ys > hm1 ? (float8)(hm1) : (ys < 0.0f ? (float8)(0.0f) : ys);      \
+        int8 ix = convert_int8(xc), iy = convert_int8(yc);                                    \
+        ix = ix > w - 2 ? (int8)(w - 2) : ix;                                                 \
+        iy = iy > h - 2 ? (int8)(h - 2) : iy;                                                 \
+        float8 fx = (px - convert_float8(ix)) + dx;                                           \
+        float8 fy = (py - convert_float8(iy)) + dy;                                           \
+        fx = xs <= 0.0f ? (float8)(0.0f) : (xs >= wm1 ? (float8)(1.0f) : fx);                 \
+        fy = ys <= 0.0f ? (float8)(0.0f) : (ys >= hm1 ? (float8)(1.0f) : fy);                 \
+        const int8 i00 = iy * w + ix;                                                         \
+        const int8 i10 = i00 + w;                                                             \
+        const float8 v00 = GATHER8(im, i00);                                                  \
+        const float8 v01 = GATHER8(im, (i00 + 1));                                            \
+        const float8 v10 = GATHER8(im, i10);                                                  \
+        const float8 v11 = GATHER8(im, (i10 + 1));                                            \
+        const float8 top = v00 + (v01 - v00) * fx;                                            \
+        const float8 bot = v10 + (v11 - v10) * fx;                                            \
+        e_out = top + (bot - top) * fy - LOAD8(A0, j);                                        \
+        e_out = (lane + 8 * j) < P ? e_out : (float8)(0.0f);                                  \
+    } while (0)
+
+// sum the NR_ partial rows red[r * LS + l] into tot[r] (all work-items; barriers around)
+#define REDUCE(NR_)                                                  \
+    do {                                                             \
+        barrier(CLK_LOCAL_MEM_FENCE);                                \
+        for (int r_ = lid; r_ < (NR_); r_ += LS) {                   \
+            float s_ = 0.0f;                                         \
+            for (int l_ = 0; l_ < LS; ++l_) s_ += red[r_ * LS + l_]; \
+            tot[r_] = s_;                                            \
+        }                                                            \
+        barrier(CLK_LOCAL_MEM_FENCE);                                \
+    } while (0)
+
+#define HSUM8(v) ((v).s0 + (v).s1 + (v).s2 + (v).s3 + (v).s4 + (v).s5 + (v).s6 + (v).s7)
+
+__kernel __attribute__((reqd_work_group_size(LS, 1, 1))) void fit_level_robust(
+    __global float *buf, const int hdr_off, const int st_off, const int st_w, const int img_off,
+    __global const float *x0, __global const float *J, __global const float *A0, __global const float *RQ,
+    __global const float *RQ4, __global const float *cs, const int P, const int PP, const int sim_iters,
+    const float sim_tol, const int max_iters, const float tol, const int patience, const int first_order,
+    const int final_pass, __global const float *xf, const int kn, __global float *out, const int out_off,
+    __global const float *SD,     // (NK, PP) projected-out steepest-descent images
+    __global const float *Qr,     // (NQ, PP) Q^T
+    __global const float *Ht,     // (NK * NK, NTP) per-triangle Hessians, transposed
+    __global const float *Gt,     // (NQ * NQ, NTP) per-triangle Q_t^T Q_t, transposed
+    __global const float *invn,   // (NTP) 1 / pixels per triangle (0: none)
+    __global const int *perm,     // (P) reference pixels grouped by triangle
+    __global const int *tstart,   // (NT + 1) each triangle's first entry in perm
+    __global float *scratch,      // (F, 2 PP)
+    const int min_iters) {
+    const int f = get_group_id(0);
+    const int lid = get_local_id(0);
+    __local float red[(NS > RED_W ? NS : RED_W) * LS];
+    __local float tot[TOT_W];
+    __local float c_l[NK];
+    __local float best_c[NK];
+    __local float Wt_l[NTP];
+    __local float M_l[(NK > NQ ? NK : NQ) * (NK > NQ ? NK : NQ)];
+    __local float lam_l[NQ];
+    __local float misc[4];  // bin width | sigma | - | rms(r)
+    __local float st_best_q;
+    __local int st_worse, st_it, st_stop, st_run, st_diverged, st_converged, st_iters, st_phase;
+#if LS > 1
+    __local int hist[NB + 1];
+#endif
+
+    __global const float *hd = buf + hdr_off + 4 * f;
+    __global const float *im = buf + img_off + as_int(hd[0]);
+    const int w = as_int(hd[1]), h = as_int(hd[2]);
+    __global float *state = buf + st_off + f * st_w;
+    __global float *sr = scratch + (size_t)f * 2 * PP;  // e, then r
+    __global float *sw = sr + PP;                       // w
+    const int n8 = PP / 8;
+    const float wm1 = (float)(w - 1), hm1 = (float)(h - 1);
+    const int8 lane = (int8)(0, 1, 2, 3, 4, 5, 6, 7);
+    if (lid == 0) {
+        for (int k = 0; k < NK; ++k) c_l[k] = state[1 + k];
+        for (int r = 0; r < NS; ++r) tot[r] = 0.0f;
+        st_diverged = state[0] != 0.0f;
+        st_iters = 0;
+        st_phase = sim_iters > 0 ? PH_SIM : PH_FULL;
+        START_STAGE(st_phase == PH_SIM ? sim_iters : max_iters);
+        SETTLE;
+        misc[1] = 0.0f;
+    }
+    // the weights start at 1 (a robust stage's first evaluation is the least-squares one)
+    for (int j = lid; j < n8; j += LS) ((__global float8 *)sw)[j] = (lane + 8 * j) < P ? (float8)(1.0f) : (float8)(0.0f);
+    for (int t = lid; t < NTP; t += LS) Wt_l[t] = invn[t] > 0.0f ? 1.0f : 0.0f;
+    barrier(CLK_LOCAL_MEM_FENCE | CLK_GLOBAL_MEM_FENCE);
+    while (st_phase != PH_DONE) {
+        const int phase = st_phase;
+        if (phase == PH_SIM) {  // least squares, as fit_level
+            partial_sums(im, w, h, x0, J, A0, RQ4, P, PP, c_l, red);
+            REDUCE(NS);
+        } else {
+            // A: e, Q^T (w e), Q^T e, |e|^2
+            {
+                float8 acc[RW];
+                for (int r = 0; r < RW; ++r) acc[r] = (float8)(0.0f);
+                for (int j = lid; j < n8; j += LS) {
+                    float8 e;
+                    WARP8(j, e);
+                    ((__global float8 *)sr)[j] = e;
+                    const float8 we = LOAD8(sw, j) * e;
+                    for (int q = 0; q < NQ; ++q) {
+                        const float8 qv = LOAD8(Qr + q * PP, j);
+                        acc[q] += qv * we;
+                        acc[NQ + q] += qv * e;
+                    }
+                    acc[2 * NQ] += e * e;
+                }
+                for (int r = 0; r < RW; ++r) red[r * LS + lid] = HSUM8(acc[r]);
+            }
+            REDUCE(RW);
+            // lambda_w = (sum_t W_t G_t)^-1 Q^T (w e)
+            for (int idx = lid; idx < NQ * NQ; idx += LS) {
+                float s = 0.0f;
+                for (int t = 0; t < NTP; ++t) s += Wt_l[t] * Gt[idx * NTP + t];
+                M_l[idx] = s;
+            }
+            barrier(CLK_LOCAL_MEM_FENCE);
+            if (lid == 0) CHOL_SOLVE(M_l, NQ, NQ, tot, lam_l);
+            barrier(CLK_LOCAL_MEM_FENCE);
+            // B: r = e - Q lambda_w, sum r^2 (the plain statistics stay in tot[NQ .. 2 NQ])
+            {
+                float8 acc = (float8)(0.0f);
+                float lam[NQ];
+                for (int q = 0; q < NQ; ++q) lam[q] = lam_l[q];
+                for (int j = lid; j < n8; j += LS) {
+                    float8 r = LOAD8(sr, j);
+                    for (int q = 0; q < NQ; ++q) r -= LOAD8(Qr + q * PP, j) * lam[q];
+                    r = (lane + 8 * j) < P ? r : (float8)(0.0f);
+                    ((__global float8 *)sr)[j] = r;
+                    acc += r * r;
+                }
+                red[lid] = HSUM8(acc);
+            }
+            barrier(CLK_LOCAL_MEM_FENCE | CLK_GLOBAL_MEM_FENCE);
+            if (lid == 0) {
+                float s = 0.0f;
+                for (int l = 0; l < LS; ++l) s += red[l];
+                misc[0] = fmax(HIST_RANGE * sqrt(s / (float)P) / (float)NB, 1e-30f);
+                misc[3] = sqrt(s / (float)P);
+            }
+#if LS > 1
+            for (int b = lid; b <= NB; b += LS) hist[b] = 0;
+#endif
+            barrier(CLK_LOCAL_MEM_FENCE);
+            // C: the histogram of |r| (bins of width misc[0], the last one open)
+            {
+                const float inv = 1.0f / misc[0];
+#if LS == 1
+                int hst[NB + 1];
+                for (int b = 0; b <= NB; ++b) hst[b] = 0;
+#endif
+                for (int p = lid; p < P; p += LS) {
+                    const int b = min((int)(fabs(sr[p]) * inv), NB);
+#if LS == 1
+                    hst[b] += 1;
+#else
+                    atomic_inc(&hist[b]);
+#endif
+                }
+#if LS == 1
+                for (int b = 0; b <= NB; ++b) red[b] = (float)hst[b];
+#endif
+            }
+            barrier(CLK_LOCAL_MEM_FENCE);
+            if (lid == 0) {
+                const float hp = 0.5f * (float)P;
+                float cum = 0.0f, med = 0.0f;
+                for (int b = 0; b <= NB; ++b) {
+#if LS == 1
+                    const float cnt = red[b];
+#else
+                    const float cnt = (float)hist[b];
+#endif
+                    if (cum + cnt >= hp) {
+                        med = ((float)b + (hp - cum) / fmax(cnt, 1.0f)) * misc[0];
+                        break;
+                    }
+                    cum += cnt;
+                }
+                misc[1] = fmax(MAD_SCALE * med, 1e-3f * misc[3] + 1e-12f);
+            }
+            barrier(CLK_LOCAL_MEM_FENCE);
+            if (phase != PH_FINAL) {
+                // D: w = psi(r / sigma), g = SD^T (w r)
+                const float sig = misc[1];
+                float8 acc[NK];
+                for (int k = 0; k < NK; ++k) acc[k] = (float8)(0.0f);
+                for (int j = lid; j < n8; j += LS) {
+                    const float8 r = LOAD8(sr, j);
+#if ROBUST == 1
+                    const float8 a = fabs(r);
+                    float8 wv = a <= HUBER_K * sig ? (float8)(1.0f) : (HUBER_K * sig) / fmax(a, (float8)(1e-30f));
+#else
+                    const float8 u = r / (TUKEY_C * sig);
+                    const float8 om = 1.0f - u * u;
+                    float8 wv = fabs(u) < 1.0f ? om * om : (float8)(0.0f);
+#endif
+                    wv = (lane + 8 * j) < P ? wv : (float8)(0.0f);
+                    ((__global float8 *)sw)[j] = wv;
+                    const float8 wr = wv * r;
+                    for (int k = 0; k < NK; ++k) acc[k] += LOAD8(SD + k * PP, j) * wr;
+                }
+                for (int k = 0; k < NK; ++k) red[k * LS + lid] = HSUM8(acc[k]);
+                barrier(CLK_LOCAL_MEM_FENCE | CLK_GLOBAL_MEM_FENCE);
+                // E: the mean weight of every triangle
+                for (int t = lid; t < NTP; t += LS) {
+                    float s = 0.0f;
+                    if (t < NT)
+                        for (int i = tstart[t]; i < tstart[t + 1]; ++i) s += sw[perm[i]];
+                    Wt_l[t] = s * invn[t];
+                }
+                // g into tot[2 NQ + 1 ..] (tot[NQ .. 2 NQ] keeps the plain statistics)
+                for (int k = lid; k < NK; k += LS) {
+                    float s = 0.0f;
+                    for (int l = 0; l < LS; ++l) s += red[k * LS + l];
+                    tot[RW + k] = s;
+                }
+                barrier(CLK_LOCAL_MEM_FENCE);
+                for (int idx = lid; idx < NK * NK; idx += LS) {
+                    float s = 0.0f;
+                    for (int t = 0; t < NTP; ++t) s += Wt_l[t] * Ht[idx * NTP + t];
+                    M_l[idx] = s;
+                }
+                barrier(CLK_LOCAL_MEM_FENCE);
+            }
+        }
+        if (lid == 0) {
+            if (phase == PH_FINAL) {
+                st_phase = PH_DONE;
+            } else {
+                float q;
+                float dcv[NK];
+                for (int k = 0; k < NK; ++k) dcv[k] = 0.0f;
+                if (phase == PH_SIM) {
+                    q = quality(tot, cs);
+                    for (int k = 0; k < 4; ++k) dcv[k] = tot[k];
+                } else {
+                    // the robust quality: sigma over the warped texture's standard deviation
+                    float es = 0.0f, ea = 0.0f;
+                    for (int j = 0; j < NQ; ++j) {
+                        es += tot[NQ + j] * cs[C_QONE + j];
+                        ea += tot[NQ + j] * cs[C_QA0 + j];
+                    }
+                    const float ee = tot[2 * NQ];
+                    const float den2 = ee + 2.0f * ea + cs[C_A0VAR] - es * (es + 2.0f * cs[C_A0SUM]) / cs[C_P];
+                    const float sd = sqrt(fmax(den2, 0.0f) / cs[C_P]);
+                    q = den2 > 1e-9f ? fmin(misc[1] / fmax(sd, 1e-30f), 1.0f) : 1.0f;
+                    CHOL_SOLVE(M_l, NK, NK, (tot + RW), dcv);
+                }
+                // from here as fit_level: the safeguard, the composition, the tests
+                if (q < st_best_q) {
+                    st_best_q = q;
+                    for (int k = 0; k < NK; ++k) best_c[k] = c_l[k];
+                    st_worse = 0;
+                } else {
+                    st_worse += 1;
+                }
+                const int stalled = st_worse >= patience;
+                float cn[NK];
+                if (first_order) {
+                    for (int k = 0; k < NK; ++k) cn[k] = c_l[k] - dcv[k];
+                } else {
+                    float a = 1.0f, b = 0.0f;
+                    for (int k = 0; k < 4; ++k) {
+                        a += cs[C_SIM + k] * c_l[k];
+                        b += cs[C_SIM + 4 + k] * c_l[k];
+                    }
+                    for (int i = 0; i < NK; ++i) {
+                        float rd = 0.0f;
+                        for (int k = 0; k < NK; ++k) rd += cs[C_ROT + i * NK + k] * dcv[k];
+                        cn[i] = c_l[i] - a * dcv[i] - b * rd;
+                    }
+                }
+                st_iters += 1;
+                st_it += 1;
+                int bad = 0;
+                for (int k = 0; k < NK; ++k) bad |= !isfinite(cn[k]);
+                float move2 = 0.0f;
+                if (!bad) {
+                    float d[NK];
+                    for (int k = 0; k < NK; ++k) d[k] = cn[k] - c_l[k];
+                    for (int v = 0; v < 68; ++v) {
+                        float mx = 0.0f, my = 0.0f;
+                        for (int k = 0; k < NK; ++k) {
+                            mx += cs[C_B + (2 * v) * NK + k] * d[k];
+                            my += cs[C_B + (2 * v + 1) * NK + k] * d[k];
+                        }
+                        move2 = fmax(move2, mx * mx + my * my);
+                    }
+                }
+                if (bad) {
+                    st_diverged = 1;
+                    st_stop = STOP_DIVERGED;
+                    st_run = 0;
+                } else if (stalled) {
+                    st_converged = 1;
+                    st_stop = STOP_STALLED;
+                    st_run = 0;
+                } else {
+                    for (int k = 0; k < NK; ++k) c_l[k] = cn[k];
+                    if (sqrt(move2) < (phase == PH_SIM ? sim_tol : tol) && (phase == PH_SIM || st_it >= min_iters)) {
+                        st_converged = 1;
+                        st_stop = STOP_TOL;
+                        st_run = 0;
+                    }
+                }
+                if (st_it >= (phase == PH_SIM ? sim_iters : max_iters)) st_run = 0;
+                if (!st_run) SETTLE;
+            }
+        }
+        barrier(CLK_LOCAL_MEM_FENCE);
+    }
+    if (lid == 0) {
+        state[0] = (float)st_diverged;
+        if (kn > 0) {
+            for (int i = 0; i < kn; ++i) {
+                float v = xf[kn * NK + i];
+                for (int k = 0; k < NK; ++k) v += xf[i * NK + k] * c_l[k];
+                state[1 + i] = v;
+            }
+        } else {
+            for (int k = 0; k < NK; ++k) state[1 + k] = c_l[k];
+        }
+        __global float *o = out + out_off + f * ROUTW;
+        for (int k = 0; k < NK; ++k) o[k] = c_l[k];
+        for (int j = 0; j < NQ; ++j) o[NK + j] = final_pass ? tot[NQ + j] : 0.0f;
+        o[NK + NQ] = final_pass ? tot[2 * NQ] : 0.0f;
+        o[NR + 1] = (float)st_iters;
+        o[NR + 2] = (float)st_stop;
+        o[NR + 3] = (float)st_converged;
+        o[NR + 4] = (float)st_diverged;
+        o[OUTW] = final_pass ? misc[1] : 0.0f;
+    }
+}
+#endif

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from .aam.model import Model, load_model
+from .aam.occlusion import OcclusionTracker
 from .aam.track import DEFAULT_MAX_QUALITY, Tracker, record
 from .avatar import compose
 from .avatar.colour import load_reference
@@ -29,6 +30,9 @@ from .video.io import Reader, frame_to_rgb, frame_to_rgba, rgba_to_frame
 
 # --------------------------------------------------------------------------
 # The engine: source model + avatar -> avatar replacement, frame by frame
+
+
+OCCLUSION_ROBUST = "tukey"  # the robust error function of the fit when occlusion handling is on
 
 
 class Engine:
@@ -90,7 +94,10 @@ class Engine:
         self.compositor = compositor
         self.compositor_threads = compositor_threads
         self._compose = compose.composite
-        self.tracker = Tracker(source, backend=backend, device=device, smoothing=self.options.smoothing)
+        occ = self.options.occlusion  # robust fit + occlusion mask (pyengine.aam.occlusion)
+        self.tracker = Tracker(source, backend=backend, device=device, smoothing=self.options.smoothing,
+                               **({"robust": OCCLUSION_ROBUST} if occ else {}))  # fmt: skip
+        self.occlusion = OcclusionTracker() if occ else None
         self.frames = 0
         self.tracked = 0
         self.redetected = 0
@@ -107,14 +114,21 @@ class Engine:
         if not r.tracked:
             why = re.sub(r"[-+]?\d+(\.\d+)?", "N", r.reason)  # "quality 0.71 > 0.6" -> "quality N > N"
             self.failures[why] = self.failures.get(why, 0) + 1
+            if self.occlusion is not None:
+                self.occlusion.reset()
             return None
         self.tracked += 1
         if r.source == "detect":
             self.redetected += 1
-        return r.shape
+        keep = None
+        if self.occlusion is not None:
+            occ = self.occlusion.update(r.fit, self.source.levels[0])
+            keep = None if occ is None else occ.keep_grid(self.source.levels[0])
+        return r.shape, keep
 
-    def _transfer(self, rgba, index, shape):
-        return self.avatar.layers(rgba, shape)
+    def _transfer(self, rgba, index, tracked):
+        shape, keep = tracked
+        return self.avatar.layers(rgba, shape, keep=keep)
 
     def _composite(self, rgba, index, layers):
         return self.render(rgba, layers)
@@ -122,8 +136,8 @@ class Engine:
     def analyse(self, rgb, index=None):
         """Track the face and transfer it: the layers to draw, or ``None``
         when no face is tracked in this frame."""
-        shape = self._track(rgb, index, None)
-        return None if shape is None else self._transfer(rgb, index, shape)
+        tracked = self._track(rgb, index, None)
+        return None if tracked is None else self._transfer(rgb, index, tracked)
 
     def render(self, frame, layers):
         """Composite ``layers`` into ``frame``: an RGBA (H, W, 4) uint8

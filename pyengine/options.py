@@ -64,6 +64,8 @@ FIELDS: tuple[Field, ...] = (
           "bare face, default) or local (a ring around each component)", "--skin"),
     Field("scaling", True, bool, "Eq. 9's size scaling of the transferred motion (off: alpha = 1, "
           "the Theobald et al. comparison of the paper's Fig. 10; default: on)", "--scaling"),
+    Field("occlusion", True, bool, "keep what covers the face (a hand, a microphone) in front of the avatar: "
+          "robust fit + occlusion mask from its residual (default: on)", "--occlusion"),
 )  # fmt: skip
 BY_NAME = {f.name: f for f in FIELDS}
 
@@ -104,6 +106,7 @@ class TransferOptions:
     blend: bool = True
     skin: str = "global"
     scaling: bool = True
+    occlusion: bool = True
 
     def __post_init__(self):
         for f in fields(self):

@@ -395,3 +395,52 @@ def test_cache_dirs(monkeypatch, tmp_path):
 
     assert os.environ["POCL_CACHE_DIR"] == str(tmp_path / "x" / "pyengine" / "pocl")
     assert os.path.isdir(os.environ["POCL_CACHE_DIR"])
+
+
+# ---------------------------------------------------------------------------
+# the robust kernel (fit_level_robust) against its numpy reference
+
+
+@needs_cl
+@pytest.mark.parametrize("robust,ls", [("huber", None), ("tukey", None), ("tukey", 16)])
+def test_robust_fit_level_kernel_matches_the_numpy_loop(robust, ls):
+    from .test_fit import _occluded
+
+    model = trained()
+    imgs, truths = held_out()
+    imgs = [_occluded(i, s, 0.3, k) if k % 2 else i for k, (i, s) in enumerate(zip(imgs, truths))]
+    fc = fit.Fitter(model, backend="opencl", robust=robust)
+    kern = fc.kernels
+    if ls is not None:  # a wide work-group: the histogram by local atomics, sums reduced in local memory
+        kern = fit.CLKernels(kern.ctx, kern.queue)
+        kern.level_ls = ls
+    rng = np.random.default_rng(12)
+    shapes = np.stack([perturb(model, s, rng, 0.03, 3.0, 0.02) for s in truths])
+    per_face, origins = fc._level_images(imgs, shapes)
+    F = len(imgs)
+    ld, lv = fc.data[0], fc.levels[0]
+    assert ld.robust == robust and fc.data[1].robust is None  # the fine level only (ROBUST_LEVELS)
+    c = fc.project(0, M.to_level(shapes - origins[:, None, :], lv.image_scale))
+    div = np.zeros(F, dtype=bool)
+    div[-1] = True
+    args = (0, 0.2, 30, 0.05, 3, "similarity", True)
+    want = fit.fit_level_ref(ld, [pf[0] for pf in per_face], c, div, *args)
+    got = kern.fit_levels([(ld.device, args, None)], [[pf[0]] for pf in per_face], c, div)[0]
+    moved = np.abs(fc.shape_of(0, got.c) - fc.shape_of(0, want.c)).max(axis=(1, 2))
+    assert moved.max() < 0.05
+    assert np.mean(got.iterations == want.iterations) >= 0.8 and np.mean(got.stop == want.stop) >= 0.8
+    assert got.diverged[-1] and got.iterations[-1] == 0
+    ok = ~div
+    np.testing.assert_allclose(got.sigma[ok], want.sigma[ok], rtol=2e-3)
+    np.testing.assert_allclose(got.ee[ok], want.ee[ok], rtol=1e-4)
+    scale = np.abs(want.residual[ok]).max()
+    assert np.abs(got.residual[ok] - want.residual[ok]).max() < 2e-3 * scale
+    # the whole fit: the same answer on both backends, robust quality and residual included
+    fn = fit.Fitter(model, backend="numpy", robust=robust)
+    a, b = fn.fit_batch(imgs, truths), fc.fit_batch(imgs, truths)
+    for x, y in zip(a, b):
+        assert np.abs(x.shape - y.shape).max() < 0.05
+        assert y.quality == pytest.approx(x.quality, abs=1e-3) and y.plain_quality == pytest.approx(
+            x.plain_quality, abs=1e-3
+        )
+        assert y.robust_scale == pytest.approx(x.robust_scale, rel=2e-3)

@@ -403,7 +403,8 @@ def iterate_ref(ld: LevelData, images, c, diverged, iters, sim_only: bool, max_i
                 patience: int, composition: str):  # fmt: skip
     """One stage of a level on the faces not yet diverged (numpy, batched over the active
     faces); updates ``c`` (F, K), ``diverged`` and ``iters`` (F,) in place and returns
-    ``(converged, stop)``. ``images[f]`` is face ``f``'s level image."""
+    ``(converged, stop, w)`` (``w``: robust stages, the weights of the last evaluation, else
+    ``None``). ``images[f]`` is face ``f``'s level image."""
     F = len(c)
     best_c = c.copy()
     best_q = np.full(F, np.inf)
@@ -465,7 +466,7 @@ def iterate_ref(ld: LevelData, images, c, diverged, iters, sim_only: bool, max_i
     # faces that stalled or ran out of iterations end at their best evaluated parameters
     back = ((stop == "stalled") | (stop == "max_iters")) & np.isfinite(best_q)
     c[back] = best_c[back]
-    return converged, stop
+    return converged, stop, w_prev
 
 
 def fit_level_ref(ld: LevelData, images, c, diverged, sim_iters: int, sim_tol: float, max_iters: int, tol: float,
@@ -479,11 +480,12 @@ def fit_level_ref(ld: LevelData, images, c, diverged, sim_iters: int, sim_tol: f
     iters = np.zeros(len(c), dtype=np.int64)
     if sim_iters > 0:
         iterate_ref(ld, images, c, diverged, iters, True, sim_iters, sim_tol, patience, composition)
-    converged, stop = iterate_ref(ld, images, c, diverged, iters, False, max_iters, tol, patience, composition)
+    converged, stop, w_last = iterate_ref(ld, images, c, diverged, iters, False, max_iters, tol, patience,
+                                          composition)  # fmt: skip
     res = LevelResult(c, iters, stop, converged, diverged)
     if final_pass:
         if ld.robust:
-            _, res.qe, res.ee, res.residual, res.sigma = robust_eval_ref(ld, images, np.arange(len(c)), c)
+            _, res.qe, res.ee, res.residual, res.sigma = robust_eval_ref(ld, images, np.arange(len(c)), c, w_last)
         else:
             e = warp_error_ref(images, np.arange(len(c)), c, ld.x0, ld.J, ld.level.A0)
             res.qe = row_dots_ref(ld.RQ, e)[:, ld.K :]
@@ -641,14 +643,18 @@ class CLKernels:
         )
 
     # -- the whole-level kernel (fit_level.cl, specialised per K, q and work-group size)
-    def level_program(self, K: int, q: int):
-        """``fit_level.cl`` built for ``K`` parameters and ``q`` span columns (cached)."""
-        key = (K, q, self.level_ls)
+    def level_program(self, K: int, q: int, robust: str | None = None, nt: int = 0):
+        """``fit_level.cl`` built for ``K`` parameters and ``q`` span columns (cached); with
+        ``robust`` also kernel ``fit_level_robust`` for ``nt`` mesh triangles."""
+        key = (K, q, self.level_ls, robust, nt)
         prg = self._level_programs.get(key)
         if prg is None:
             from .opencl import build_program
 
             opts = (f"-DNK={K}", f"-DNQ={q}", f"-DLS={self.level_ls}")
+            if robust is not None:
+                ntp = -(-nt // 8) * 8
+                opts += (f"-DROBUST={ROBUST.index(robust)}", f"-DNT={nt}", f"-DNTP={ntp}", f"-DNB={HIST_BINS}")
             prg = self._level_programs[key] = build_program(self.ctx, LEVEL_KERNEL_FILE, options=opts)
         return prg
 
@@ -693,7 +699,10 @@ class CLKernels:
                 o += im.size
         buf = self.buffer("stage", 4 * total)
         self.write(buf, host[:total])
-        widths = [dev.K + dev.q + 5 for dev, _, _ in levels]
+        widths = [dev.K + dev.q + 5 + (dev.robust is not None) for dev, _, _ in levels]
+        rob = [li for li, (dev, _, _) in enumerate(levels) if dev.robust is not None]
+        if rob:
+            scratch = self.buffer("robust", 4 * F * 2 * max(levels[li][0].PP for li in rob))
         out_offs = np.concatenate([[0], np.cumsum([F * w for w in widths])])
         obuf = self.buffer("out", 4 * int(out_offs[-1]))
         i32, f32 = np.int32, np.float32
@@ -701,7 +710,16 @@ class CLKernels:
             sim_iters, sim_tol, max_iters, tol, patience, composition, final_pass = args
             kernel = dev.k_level.get(self.level_ls)
             if kernel is None:  # one kernel object per level: its arguments stay set between fits
-                kernel = dev.k_level[self.level_ls] = self.cl.Kernel(self.level_program(dev.K, dev.q), "fit_level")
+                if dev.robust is None:
+                    kernel = self.cl.Kernel(self.level_program(dev.K, dev.q), "fit_level")
+                else:
+                    prg = self.level_program(dev.K, dev.q, dev.robust, dev.NT)
+                    kernel = self.cl.Kernel(prg, "fit_level_robust")
+                dev.k_level[self.level_ls] = kernel
+            extra = ()
+            if dev.robust is not None:
+                extra = (dev.SD, dev.Qrows, dev.Ht, dev.Gt, dev.invn, dev.perm, dev.tstart, scratch,
+                         i32(ROBUST_MIN_ITERS))  # fmt: skip
             if xf is None:
                 xbuf, kn = dev.consts, 0  # (unused)
             else:
@@ -714,12 +732,13 @@ class CLKernels:
                 dev.x0, dev.J, dev.A0, dev.RQ, dev.RQ4z, dev.consts, i32(dev.P), i32(dev.PP),
                 i32(sim_iters), f32(sim_tol), i32(max_iters), f32(tol), i32(patience),
                 i32(composition == "first_order"), i32(bool(final_pass)), xbuf, i32(kn), obuf, i32(out_offs[li]),
+                *extra,
             )  # fmt: skip
         out = self.read(obuf, (int(out_offs[-1]),)).astype(np.float64)
         results = []
         for li, (dev, args, _) in enumerate(levels):
             K, q = dev.K, dev.q
-            o = out[out_offs[li] : out_offs[li + 1]].reshape(F, K + q + 5)
+            o = out[out_offs[li] : out_offs[li + 1]].reshape(F, widths[li])
             res = LevelResult(
                 o[:, :K].copy(),
                 o[:, K + q + 1].astype(np.int64),
@@ -729,6 +748,10 @@ class CLKernels:
             )
             if args[-1]:  # final_pass
                 res.qe, res.ee = o[:, K : K + q].copy(), o[:, K + q].copy()
+                if dev.robust is not None:  # σ, and the residual r left in the scratch buffer
+                    res.sigma = o[:, K + q + 5].copy()
+                    r = self.read(scratch, (F, 2, dev.PP))
+                    res.residual = r[:, 0, : dev.P].astype(np.float64)
             results.append(res)
         return results
 
@@ -864,6 +887,8 @@ def precompute(level: FitLevel, kernels: CLKernels | None = None, robust: str | 
                    robust=robust)  # fmt: skip
     with kernels.lock:
         dev.consts = kernels.upload(level_consts(ld))
+        if robust is not None:
+            dev.robust_buffers(kernels, ld)
     return ld
 
 
@@ -928,7 +953,31 @@ class _CLLevel:
             kern.cl.enqueue_copy(kern.queue, self.RQ4z, R4, byte_count=4 * 4 * PP)
             kern.cl.enqueue_copy(kern.queue, self.RQ4z, Qrows, byte_count=4 * q * PP, dst_offset=4 * K * PP)
             self.R4_host = kern.read(R4, (4, PP))[:, :P].astype(np.float64)
+            self.Qrows = Qrows
             self._keep = (Qrows, R4)
+        self.robust = None
+
+    def robust_buffers(self, kern: CLKernels, ld: LevelData) -> None:
+        """The robust kernel's constants (``ld.robust`` set): per-triangle Hessians and
+        ``Q_tᵀQ_t`` transposed to (entries, triangles padded to 8), 1 / pixel counts, the
+        pixels grouped by triangle."""
+        NT = len(ld.Ht)
+        NTP = -(-NT // 8) * 8
+
+        def cols(a):  # (NT, n, n) -> (n * n, NTP)
+            out = np.zeros((a.shape[1] * a.shape[2], NTP), dtype=np.float32)
+            out[:, :NT] = a.reshape(NT, -1).T
+            return out
+
+        invn = np.zeros(NTP, dtype=np.float32)
+        invn[:NT] = ld.inv_count
+        self.NT, self.NTP = NT, NTP
+        self.Ht = kern.upload(cols(ld.Ht))
+        self.Gt = kern.upload(cols(ld.Gt))
+        self.invn = kern.upload(invn)
+        self.perm = kern.upload(_i32(ld.tri_order))
+        self.tstart = kern.upload(_i32(ld.tri_start))
+        self.robust = ld.robust
 
 
 # ============================================================================
@@ -1153,20 +1202,8 @@ class Fitter:
                 r = fit_level_ref(self.data[li], [pf[li] for pf in per_face], c, diverged, *self._level_args(li))
                 levels.append(r)
         else:
-            # robust levels (the finest) run the numpy reference on the host after the device's
-            # levels (the robust kernel is planned)
-            dev = [li for li in order if self.data[li].robust is None]
-            plan = [(self.data[li].device, self._level_args(li), self._transfers[li] if li - 1 in dev else None)
-                    for li in dev]  # fmt: skip
-            levels = (
-                self.kernels.fit_levels(plan, [[pf[li] for li in dev] for pf in per_face], c, diverged) if dev else []
-            )
-            for li in order[len(dev) :]:
-                if levels:
-                    c = self._transfers[li + 1](levels[-1].c)
-                    diverged = levels[-1].diverged
-                r = fit_level_ref(self.data[li], [pf[li] for pf in per_face], c, diverged, *self._level_args(li))
-                levels.append(r)
+            plan = [(self.data[li].device, self._level_args(li), self._transfers[li]) for li in order]
+            levels = self.kernels.fit_levels(plan, [[pf[li] for li in order] for pf in per_face], c, diverged)
         iters = np.stack([r.iterations for r in levels[::-1]], axis=1)  # (F, n_levels), fine first
         r = levels[-1]
         c, diverged = r.c, r.diverged

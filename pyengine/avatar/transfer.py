@@ -805,7 +805,8 @@ class Avatar:
             cache[c] = _clone_bases(self.pairs[c], _part(c))
         return cache[c]
 
-    def _fast(self, frame_rgb, image_points, mode: str, method: str, blend: bool, temporal: bool = False) -> dict:
+    def _fast(self, frame_rgb, image_points, mode: str, method: str, blend: bool, temporal: bool = False,
+              keep=None) -> dict:  # fmt: skip
         """One frame by the fast path: shape transfer, per component the
         sampled source (clone: the raster pixels, for λ_I only; reshape: the
         box, which is the texture), the premultiplied box texture, then
@@ -853,6 +854,7 @@ class Avatar:
                 dst=dst,
                 triangles=_part(c).triangles,
                 color=matrices.get(c),
+                keep=None if keep is None else _box(keep, _part(c)),  # occlusion (pyengine.aam.occlusion)
             )
             for c in ("face",) + INNER_COMPONENTS  # the bare face first, then the inner components over it
         ]
@@ -966,7 +968,9 @@ class Avatar:
         return self._matrices(dists, foreign, to_source, method)
 
     # --------------------------------------------------------------- layers
-    def _layers(self, frame_rgb: np.ndarray, ft: FrameTransfer, blend: bool = True) -> list[Layer]:
+    def _layers(self, frame_rgb: np.ndarray, ft: FrameTransfer, blend: bool = True, keep=None) -> list[Layer]:
+        """The layers of the reference path; ``keep``: the occlusion keep mask on the whole
+        canonical grid (:meth:`pyengine.aam.occlusion.Occlusion.keep_grid`) or ``None``."""
         g = _grid()
         dst = ft.target_points.astype(np.float32)
         layers = []
@@ -983,6 +987,7 @@ class Avatar:
                     dst=dst,
                     triangles=g.triangles[c],
                     color=ft.colour_matrices.get(c),
+                    keep=keep,
                 )
             )
         layers.append(missing_texture_layer(frame_rgb, ft.image_points, dst, g.hole_triangles))
@@ -997,10 +1002,13 @@ class Avatar:
         mode: str | None = None,
         colour_method: str | None = None,
         blend: bool | None = None,
+        keep: np.ndarray | None = None,
     ) -> list[Layer]:
-        """The frame's layers (what :meth:`analyse` returns in ``layers``, without the bookkeeping)."""
+        """The frame's layers (what :meth:`analyse` returns in ``layers``, without the bookkeeping).
+        ``keep``: the occlusion keep mask on the canonical grid (uint8, 255 = draw the avatar;
+        :meth:`pyengine.aam.occlusion.Occlusion.keep_grid`), given to the avatar's layers."""
         mode, method, blend = self._settings(mode, colour_method, blend)
-        return self._fast(frame_rgb, image_points, mode, method, blend, temporal=True)["layers"]
+        return self._fast(frame_rgb, image_points, mode, method, blend, temporal=True, keep=keep)["layers"]
 
     def render(self, frame_rgb: np.ndarray, image_points: np.ndarray, **kw) -> np.ndarray:
         """The frame with the avatar drawn in (RGB uint8), by the reference compositor."""
@@ -1011,6 +1019,11 @@ class Avatar:
         out[..., 3] = 255
         composite_reference(out, layers)
         return out[..., :3].copy()
+
+
+def _box(grid: np.ndarray, part: _Part) -> np.ndarray:
+    """A part's box of a canonical-grid image."""
+    return np.ascontiguousarray(grid[part.y0 : part.y0 + part.h, part.x0 : part.x0 + part.w])
 
 
 def missing_texture_layer(

@@ -1390,3 +1390,4 @@ def bench_live(args) -> dict:
     if not args.json:
         print(json.dumps(out, indent=2))
     return out
+from . import bench_look  # noqa: E402, F401  (registers `bench look`)

@@ -1,0 +1,415 @@
+"""``pyengine bench look``: what a viewer sees — occluders kept in front, jitter and lag, seams.
+
+Synthetic scenes with exact ground truth (:mod:`pyengine.tools.synth`: alice's
+performance at 320×240, her tracking model, the avatar ``ogre``), with
+occluders pasted here (a hand-like blob, a microphone bar, hair strands; the
+mask of each is exact), and the real clip ``tests/data/face_clip.mp4`` with
+a real occluder: a patch of real skin cut from ``tests/data/man_clip.mp4``
+(an ellipse of the man's cheek and nose), sliding across the lower half of
+her face (the mask is exact). Figures:
+
+* ``occluder_kept``: of the occluder pixels the avatar covers without
+  occlusion handling (``--no-occlusion``), the fraction left unchanged
+  (every channel within 8 levels) with it; ``avatar_frames``: the fraction
+  of frames with the avatar drawn (tracked);
+* ``fit_error_ratio``: the mean normalised landmark error (by the outer-eye-
+  corner distance) of the tracker on frames with a 30 % occluder over the
+  lower face, over the same frames unoccluded (robust fit, and least squares);
+* ``jitter``: the RMS of the second temporal difference of (tracked − truth),
+  over the eye-corner distance, on the performance; ``lag_frames`` on a fast
+  sideways head move (the landmarks' centroid, 0.2 eye-corner distances per
+  frame for 20 frames): the mean of (truth − drawn) / speed over the move,
+  for the One Euro filter at the default ``smoothing``, the old EMA and
+  ``--smooth 0``;
+* ``seam``: the mean gradient magnitude in a 5-pixel band across the
+  avatar's outline, output over input;
+* ``ms``: the occlusion mask (scoring, cleaning, the keep mask on the grid)
+  and the filter, per frame, and the track step with and without the robust fit.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from .bench import _log, bench
+
+DATA = Path(__file__).resolve().parents[2] / "tests" / "data"
+
+
+def _look_args(p):
+    p.add_argument("--frames", type=int, default=60, help="synthetic performance frames (default 60)")
+    p.add_argument("--real-model", default=None, help="model of the person in face_clip.mp4 (default: train one "
+                   "with `pyengine train --from-video` into the cache)")  # fmt: skip
+    p.add_argument("--real-frames", type=int, default=120, help="real-clip frames with the pasted occluder (120)")
+    p.add_argument("--no-real", action="store_true", help="skip the real clip")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.add_argument("--quiet", action="store_true")
+
+
+# ----------------------------------------------------------------- occluders
+
+
+def _hand(shape, pts, t: float, rng):
+    """A hand-like blob (palm + four fingers) over the lower face, sliding with ``t`` in [0, 1]."""
+    import cv2
+    import numpy as np
+
+    h, w = shape
+    eye = float(np.linalg.norm(pts[45] - pts[36]))
+    cx = pts[48, 0] + (pts[54, 0] - pts[48, 0]) * (t * 1.6 - 0.3)
+    cy = pts[57, 1] + 0.1 * eye
+    m = np.zeros((h, w), np.uint8)
+    cv2.ellipse(m, (int(cx), int(cy)), (int(0.45 * eye), int(0.35 * eye)), 15, 0, 360, 255, -1)
+    for k in range(4):
+        x = cx - 0.3 * eye + k * 0.2 * eye
+        cv2.line(m, (int(x), int(cy)), (int(x + 0.1 * eye), int(cy - 0.75 * eye)), 255, max(2, int(0.13 * eye)))
+    return m, np.array([205, 150, 125], np.float32)
+
+
+def _mic(shape, pts, t: float, rng):
+    import cv2
+    import numpy as np
+
+    h, w = shape
+    eye = float(np.linalg.norm(pts[45] - pts[36]))
+    x = pts[62, 0] + (t - 0.5) * 0.8 * eye
+    m = np.zeros((h, w), np.uint8)
+    cv2.line(m, (int(x), h - 1), (int(x), int(pts[57, 1] + 0.2 * eye)), 255, max(3, int(0.18 * eye)))
+    cv2.circle(m, (int(x), int(pts[57, 1] + 0.15 * eye)), int(0.22 * eye), 255, -1)
+    return m, np.array([40, 40, 45], np.float32)
+
+
+def _hair(shape, pts, t: float, rng):
+    import cv2
+    import numpy as np
+
+    h, w = shape
+    eye = float(np.linalg.norm(pts[45] - pts[36]))
+    m = np.zeros((h, w), np.uint8)
+    for k in range(5):
+        x0 = pts[17, 0] + k * 0.35 * eye + (t - 0.5) * 0.3 * eye
+        ys = np.linspace(pts[19, 1] - 0.3 * eye, pts[30, 1], 12)
+        xs = x0 + 0.25 * eye * np.sin(ys / eye * 2.0 + k)
+        cv2.polylines(m, [np.stack([xs, ys], 1).astype(np.int32)], False, 255, max(2, int(0.07 * eye)))
+    return m, np.array([60, 40, 25], np.float32)
+
+
+def _paste(rgb, mask, colour, rng):
+    """``rgb`` with a textured occluder of ``colour`` where ``mask`` (exact: the pasted pixels)."""
+    import numpy as np
+
+    out = rgb.copy()
+    sel = mask > 0
+    tex = colour + rng.normal(0, 10, (int(sel.sum()), 3))
+    out[sel] = np.clip(tex, 0, 255).astype(np.uint8)
+    return out
+
+
+def _bar30(rgb, pts, rng):
+    """A flat bar over the lower 30 % of the face's box (the fit-error scene)."""
+    import numpy as np
+
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    m = np.zeros(rgb.shape[:2], np.uint8)
+    y0 = int(hi[1] - 0.3 * (hi[1] - lo[1]))
+    m[y0 : int(hi[1]) + 1, int(lo[0]) : int(hi[0]) + 1] = 255
+    return _paste(rgb, m, np.array([120, 90, 160], np.float32), rng), m
+
+
+# ----------------------------------------------------------------- measures
+
+
+def _kept(outs_on, outs_off, frames, masks) -> tuple[float, int]:
+    """Occluder pixels the avatar covers without handling (changed), and the fraction of them
+    unchanged with it."""
+    import numpy as np
+
+    n_cov = n_kept = 0
+    for on, off, f, m in zip(outs_on, outs_off, frames, masks):
+        occ = m > 0
+        covered = occ & (np.abs(off.astype(np.int16) - f.astype(np.int16)).max(axis=2) > 8)
+        kept = covered & (np.abs(on.astype(np.int16) - f.astype(np.int16)).max(axis=2) <= 8)
+        n_cov += int(covered.sum())
+        n_kept += int(kept.sum())
+    return (n_kept / n_cov if n_cov else float("nan")), n_cov
+
+
+def _seam(outs, frames) -> float:
+    import cv2
+    import numpy as np
+
+    num = den = 0.0
+    for o, f in zip(outs, frames):
+        changed = (np.abs(o.astype(np.int16) - f.astype(np.int16)).max(axis=2) > 8).astype(np.uint8)
+        if changed.sum() < 100:
+            continue
+        changed = cv2.morphologyEx(changed, cv2.MORPH_CLOSE, np.ones((5, 5), np.uint8))
+        band = cv2.morphologyEx(changed, cv2.MORPH_GRADIENT, np.ones((5, 5), np.uint8)) > 0
+
+        def grad(img):
+            g = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY).astype(np.float32)
+            return np.hypot(cv2.Sobel(g, cv2.CV_32F, 1, 0), cv2.Sobel(g, cv2.CV_32F, 0, 1))
+
+        num += float(grad(o)[band].mean())
+        den += float(grad(f)[band].mean())
+    return num / den if den else float("nan")
+
+
+def _engine(model, avatar, occlusion: bool, smoothing: float = 0.0):
+    from ..engine import Engine
+
+    return Engine(model, avatar, smoothing=smoothing, occlusion=occlusion)
+
+
+def _run(engine, frames):
+    outs = [engine.process(f) for f in frames]
+    return outs, engine.tracked / max(engine.frames, 1)
+
+
+def _track_errors(tracker, frames, truths):
+    import numpy as np
+
+    from ..aam.landmarks import normalised_error
+
+    errs = []
+    for f, s in zip(frames, truths):
+        r = tracker.step(f)
+        errs.append(normalised_error(r.shape, s) if r.tracked else np.nan)
+    return np.array(errs)
+
+
+def _trajectory(tracker, frames):
+    import numpy as np
+
+    out = []
+    for f in frames:
+        r = tracker.step(f)
+        out.append(r.shape if r.tracked else np.full((68, 2), np.nan))
+    return np.array(out)
+
+
+def _jitter(traj, truth) -> float:
+    import numpy as np
+
+    eye = np.linalg.norm(truth[:, 45] - truth[:, 36], axis=1)
+    d = traj - truth
+    dd = d[2:] - 2 * d[1:-1] + d[:-2]  # (n-2, 68, 2)
+    v = np.sqrt((dd**2).sum(axis=2).mean(axis=1)) / eye[1:-1]
+    return float(np.sqrt(np.nanmean(v**2)))
+
+
+@bench("look", "what a viewer sees: occluders in front, fit under occlusion, jitter and lag, seams, costs",
+       _look_args)  # fmt: skip
+def bench_look(args) -> dict:
+    import numpy as np
+
+    from ..aam.model import train
+    from ..aam.track import Tracker
+    from ..avatar.transfer import Avatar
+    from ..engine import OCCLUSION_ROBUST
+    from . import synth
+
+    rng = np.random.default_rng(0)
+    t0 = time.perf_counter()
+    size = (240, 320)
+    ts = synth.training_set("alice", 16, 0, size=size)
+    model = train([a for a, _ in ts], [b for _, b in ts], progress=False)
+    from ..aam.model import TrainingConfig
+
+    og = synth.training_set("ogre", 8, 0)
+    ogre = train([a for a, _ in og], [b for _, b in og], TrainingConfig(n_levels=1, target_pixels=2000),
+                 name_hint="ogre", progress=False)  # fmt: skip
+    avatar = Avatar(model, {c: ogre for c in ("face", "right_eye", "left_eye", "nose", "mouth")})
+    perf = list(synth.performance("alice", n_frames=args.frames, seed=1, size=size))
+    frames = [f for f, _ in perf]
+    truths = np.array([p for _, p in perf])
+    _log(args, f"trained, {len(frames)} frames ({time.perf_counter() - t0:.1f} s)")
+    out: dict = {"synthetic": {}, "frames": len(frames)}
+
+    # occluders on the synthetic performance
+    kinds = {"hand": _hand, "mic": _mic, "hair": _hair}
+    for name, make in kinds.items():
+        occ_frames, masks = [], []
+        for i, (f, p) in enumerate(perf):
+            m, col = make(size, p, i / max(len(perf) - 1, 1), rng)
+            occ_frames.append(_paste(f, m, col, rng))
+            masks.append(m)
+        on, tracked_on = _run(_engine(model, avatar, True), occ_frames)
+        off, tracked_off = _run(_engine(model, avatar, False), occ_frames)
+        kept, n = _kept(on, off, occ_frames, masks)
+        out["synthetic"][name] = {"occluder_kept": round(kept, 4), "covered_px": n,
+                                  "avatar_frames": round(tracked_on, 4), "avatar_frames_no_occlusion":
+                                  round(tracked_off, 4)}  # fmt: skip
+        _log(args, f"{name}: kept {kept:.3f} of {n} px, avatar frames {tracked_on:.3f}")
+
+    # fit error under a 30 % occluder, relative to the same frames unoccluded
+    bar = [_bar30(f, p, rng)[0] for f, p in perf]
+    fe = {}
+    for label, kw in (("robust", {"robust": OCCLUSION_ROBUST}), ("least_squares", {})):
+        clean = _track_errors(Tracker(model, **kw), frames, truths)
+        occl = _track_errors(Tracker(model, **kw), bar, truths)
+        fe[label] = {"clean": round(float(np.nanmean(clean)), 5), "occluded": round(float(np.nanmean(occl)), 5),
+                     "ratio": round(float(np.nanmean(occl) / np.nanmean(clean)), 3),
+                     "tracked_occluded": round(float(np.mean(np.isfinite(occl))), 4)}  # fmt: skip
+    out["fit_error_30pct"] = fe
+    _log(args, f"fit error ratio under 30 % occlusion: {fe}")
+
+    # jitter and lag
+    import cv2
+
+    eye0 = float(np.linalg.norm(truths[0, 45] - truths[0, 36]))
+    speed = 0.2 * eye0
+    shift = np.concatenate([np.zeros(10), speed * np.arange(1, 21), np.full(10, 20 * speed)])
+    n_lag = min(len(shift), len(frames))
+    moved = []
+    for i in range(n_lag):
+        M = np.float32([[1, 0, shift[i] - 10 * speed], [0, 1, 0]])
+        moved.append(cv2.warpAffine(frames[i], M, (size[1], size[0]), borderMode=cv2.BORDER_REPLICATE))
+    moved_truth = truths[:n_lag].copy()
+    moved_truth[..., 0] += (shift[:n_lag] - 10 * speed)[:, None]
+    from ..options import TransferOptions
+
+    default_s = TransferOptions().smoothing
+    jl = {}
+    for label, kw in (("one_euro", {"smoothing": default_s}), ("ema", {"smoothing": default_s, "smoother": "ema"}),
+                      ("smooth_0", {"smoothing": 0.0})):  # fmt: skip
+        traj = _trajectory(Tracker(model, **kw), frames)
+        tl = _trajectory(Tracker(model, **kw), moved)
+        ramp = slice(12, 30)  # on the move (after its first frames)
+        lag = (moved_truth[ramp, :, 0].mean(axis=1) - tl[ramp, :, 0].mean(axis=1)) / speed
+        jl[label] = {"jitter": round(_jitter(traj, truths), 5), "lag_frames": round(float(np.nanmean(lag)), 3)}
+    jl["jitter_ratio_one_euro_vs_smooth_0"] = round(jl["one_euro"]["jitter"] / jl["smooth_0"]["jitter"], 3)
+    jl["smoothing"] = default_s
+    out["jitter_lag"] = jl
+    _log(args, f"jitter/lag: {jl}")
+
+    # seam and costs on the clean performance
+    eng = _engine(model, avatar, True, default_s)
+    outs, _ = _run(eng, frames)
+    out["seam"] = round(_seam(outs, frames), 3)
+    out["ms"] = _costs(model, frames, default_s)
+    _log(args, f"seam {out['seam']}, ms {out['ms']}")
+
+    if not args.no_real:
+        out["real"] = _real(args, rng)
+    out["seconds"] = round(time.perf_counter() - t0, 1)
+    return out
+
+
+def _costs(model, frames, smoothing) -> dict:
+    import numpy as np
+
+    from ..aam.filter import OneEuroFilter, cutoff_for_alpha
+    from ..aam.occlusion import OcclusionTracker
+    from ..aam.track import Tracker
+    from ..engine import OCCLUSION_ROBUST
+
+    tr = Tracker(model, robust=OCCLUSION_ROBUST)
+    plain = Tracker(model)
+    occ = OcclusionTracker()
+    lv = model.levels[0]
+    t_mask, t_filter, t_rob, t_plain = [], [], [], []
+    flt = OneEuroFilter([slice(0, 4), slice(4, lv.basis.shape[1])], cutoff_for_alpha(1 - smoothing, 1 / 30), 4.0)
+    for f in frames:
+        a = time.perf_counter()
+        r = tr.step(f)
+        t_rob.append(time.perf_counter() - a)
+        a = time.perf_counter()
+        plain.step(f)
+        t_plain.append(time.perf_counter() - a)
+        if not r.tracked:
+            continue
+        a = time.perf_counter()
+        o = occ.update(r.fit, lv)
+        if o is not None:
+            o.keep_grid(lv)
+        t_mask.append(time.perf_counter() - a)
+        c = tr.fitter.project(0, r.shape)
+        a = time.perf_counter()
+        tr.fitter.shape_of(0, flt(c, 60.0))
+        tr.fitter.project(0, r.shape)
+        t_filter.append(time.perf_counter() - a)
+    ms = lambda v: round(1000 * float(np.median(v)), 3) if len(v) else None  # noqa: E731
+    return {"mask": ms(t_mask), "filter": ms(t_filter), "mask_plus_filter": ms(np.add(t_mask, t_filter)) if
+            len(t_mask) == len(t_filter) else None, "track_robust": ms(t_rob), "track_least_squares": ms(t_plain),
+            "fit_backend": tr.backend}  # fmt: skip
+
+
+def _real(args, rng) -> dict:
+    """face_clip.mp4 with a real skin patch from man_clip.mp4 pasted over the lower face."""
+    import cv2
+    import numpy as np
+
+    from ..aam import detect
+    from ..aam.model import load_model
+    from ..avatar.transfer import Avatar
+    from ..video.io import Reader, frame_to_rgb
+
+    path = args.real_model
+    if path is None:
+        raise SystemExit("bench look: --real-model MODEL.npz (the person of tests/data/face_clip.mp4) or --no-real")
+    model = load_model(path)
+
+    def read(p, n):
+        out = []
+        rd = Reader(p)
+        try:
+            for fr in rd.frames():
+                out.append(np.ascontiguousarray(frame_to_rgb(fr)))
+                if len(out) >= n:
+                    break
+        finally:
+            rd.close()
+        return out
+
+    man = read(DATA / "man_clip.mp4", 10)[5]
+    boxes = detect.detect(man)
+    x, y, w, h = (int(v) for v in boxes[0][:4])
+    patch = man[y + h // 3 : y + h * 5 // 6, x + w // 5 : x + w * 4 // 5].copy()
+    ph, pw = patch.shape[:2]
+    pm = np.zeros((ph, pw), np.uint8)
+    cv2.ellipse(pm, (pw // 2, ph // 2), (pw // 2 - 1, ph // 2 - 1), 0, 0, 360, 255, -1)
+    frames = read(DATA / "face_clip.mp4", args.real_frames)
+    from ..aam.track import Tracker
+
+    tr = Tracker(model)
+    occ_frames, masks = [], []
+    ok = 0
+    for i, f in enumerate(frames):
+        r = tr.step(f)
+        m = np.zeros(f.shape[:2], np.uint8)
+        g = f.copy()
+        if r.tracked:
+            ok += 1
+            p = r.shape
+            eye = float(np.linalg.norm(p[45] - p[36]))
+            s = 1.1 * eye / pw  # the patch ~ 1.1 eye-corner distances wide
+            pt = cv2.resize(patch, None, fx=s, fy=s)
+            mm = cv2.resize(pm, (pt.shape[1], pt.shape[0]), interpolation=cv2.INTER_NEAREST)
+            t = i / max(len(frames) - 1, 1)
+            cx = p[48, 0] + (p[54, 0] - p[48, 0]) * (t * 1.4 - 0.2)
+            cy = p[57, 1]
+            x0, y0 = int(cx - pt.shape[1] / 2), int(cy - pt.shape[0] / 2)
+            x1, y1 = min(x0 + pt.shape[1], f.shape[1]), min(y0 + pt.shape[0], f.shape[0])
+            if x0 >= 0 and y0 >= 0:
+                sel = mm[: y1 - y0, : x1 - x0] > 0
+                g[y0:y1, x0:x1][sel] = pt[: y1 - y0, : x1 - x0][sel]
+                m[y0:y1, x0:x1][sel] = 255
+        occ_frames.append(g)
+        masks.append(m)
+    from ..aam.model import TrainingConfig, train
+    from . import synth
+
+    og = synth.training_set("ogre", 8, 0)
+    ogre = train([a for a, _ in og], [b for _, b in og], TrainingConfig(n_levels=1, target_pixels=2000),
+                 name_hint="ogre", progress=False)  # fmt: skip
+    avatar = Avatar(model, {c: ogre for c in ("face", "right_eye", "left_eye", "nose", "mouth")})
+    on, tracked_on = _run(_engine(model, avatar, True), occ_frames)
+    off, tracked_off = _run(_engine(model, avatar, False), occ_frames)
+    kept, n = _kept(on, off, occ_frames, masks)
+    res = {"frames": len(frames), "tracked_unoccluded": round(ok / max(len(frames), 1), 4),
+           "occluder_kept": round(kept, 4), "covered_px": n, "avatar_frames": round(tracked_on, 4),
+           "avatar_frames_no_occlusion": round(tracked_off, 4), "seam": round(_seam(on, occ_frames), 3)}  # fmt: skip
+    _log(args, f"real: {res}")
+    return res

@@ -1,0 +1,126 @@
+"""Occlusion masks from the robust fit (pyengine.aam.occlusion) and their use in compositing:
+what covers the face stays in front of the avatar (Layer.keep)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pyengine.aam import fit, occlusion
+from pyengine.aam.landmarks import canonical_template
+
+from .test_fit import _occluded, held_out, trained
+
+
+def _residual_fit(level, score, sigma=2.0):
+    """A stand-in FitResult carrying a residual of |r| = score · σ on the reference pixels."""
+    return fit.FitResult(shape=np.zeros((68, 2)), params=np.zeros(1), shape_params=np.zeros(0),
+                         appearance=np.zeros(0), quality=0.1, iterations=1, residual=score * sigma,
+                         robust_scale=sigma)  # fmt: skip
+
+
+def test_mask_scores_cleans_and_is_stable_in_time():
+    lv = trained().levels[0]
+    h, w = lv.frame_shape
+    ys, xs = np.divmod(np.asarray(lv.pixel_index), w)
+    block = (ys > 0.6 * h) & (xs > 0.3 * w) & (xs < 0.7 * w)  # an occluder over the lower face
+    rng = np.random.default_rng(0)
+    score = np.abs(rng.normal(0, 1, lv.n_pixels))  # inliers: |r| ~ σ
+    score[block] = 8.0
+    speck = np.zeros(lv.n_pixels, dtype=bool)
+    speck[rng.choice(np.flatnonzero(~block), 5, replace=False)] = True  # isolated outliers
+    score[speck] = 9.0
+    ot = occlusion.OcclusionTracker()
+    o = ot.update(_residual_fit(lv, score), lv)
+    m = o.mask.ravel()[lv.pixel_index]
+    inner = block & (ys > 0.65 * h) & (xs > 0.35 * w) & (xs < 0.65 * w)
+    assert m[inner].min() > 0.9  # the occluder's inside
+    far = ~block & (ys < 0.5 * h)
+    assert m[far & ~speck].max() < 0.05 and m[speck & far].max() < 0.5  # specks opened away
+    assert o.fraction == pytest.approx(m.mean())
+    # time: a rising score is taken at once, a falling one decays (no flash of avatar over the hand)
+    o2 = ot.update(_residual_fit(lv, np.abs(rng.normal(0, 1, lv.n_pixels))), lv)
+    m2 = o2.mask.ravel()[lv.pixel_index]
+    assert 0.3 < m2[inner].mean() < 0.8
+    for _ in range(10):
+        o3 = ot.update(_residual_fit(lv, np.abs(rng.normal(0, 1, lv.n_pixels))), lv)
+    assert o3 is None  # decayed below min_fraction: nothing to do downstream
+    assert ot.update(None, lv) is None and ot._prev is None
+
+
+def test_keep_grid_maps_the_reference_frame_onto_the_canonical_grid():
+    lv = trained().levels[0]
+    t = canonical_template()
+    h, w = lv.frame_shape
+    mask = np.zeros((h, w), np.float32)
+    # occlude the reference frame's right half (x beyond the mean of s0)
+    xm = float(lv.s0[:, 0].mean())
+    mask[:, int(np.ceil(xm)) + 1 :] = 1.0
+    o = occlusion.Occlusion(mask, 0.5, id(lv))
+    keep = o.keep_grid(lv)
+    assert keep.shape == t.grid_shape and keep.dtype == np.uint8
+    # the template's landmarks left of the centre stay drawn, those right of it are kept out
+    n = 0
+    for i in range(27, 68):  # inner landmarks (the outline's lie on the raster's edge)
+        x, y = t.points[i]
+        sx = lv.s0[i, 0]
+        if sx < xm - 3:
+            assert keep[int(round(y)), int(round(x))] == 255
+            n += 1
+        elif sx > xm + 3:
+            assert keep[int(round(y)), int(round(x))] == 0
+            n += 1
+    assert n > 20
+    # outside the face: drawn (nothing to keep out)
+    assert keep[0, 0] == 255
+
+
+def test_robust_fit_gives_a_mask_over_the_occluder():
+    model = trained()
+    imgs, truths = held_out()
+    lv = model.levels[0]
+    f = fit.Fitter(model, backend="numpy", robust="tukey")
+    T = canonical_template().triangles
+    hits, falses = [], []
+    for k in range(4):
+        img = _occluded(imgs[k], truths[k], 0.3, k)
+        r = f.fit(img, truths[k])
+        o = occlusion.OcclusionTracker().update(r, lv)
+        assert o is not None
+        # the reference pixels under the bar, by the true shape
+        pos = (lv.pixel_bary[:, :, None] * truths[k][T[lv.pixel_tri]]).sum(axis=1)
+        lo, hi = truths[k].min(axis=0), truths[k].max(axis=0)
+        under = pos[:, 1] > hi[1] - 0.3 * (hi[1] - lo[1]) + 2
+        clear = pos[:, 1] < hi[1] - 0.3 * (hi[1] - lo[1]) - 6
+        m = o.mask.ravel()[lv.pixel_index]
+        hits.append(np.mean(m[under] > 0.5))
+        falses.append(np.mean(m[clear] > 0.5))
+    assert np.mean(hits) > 0.6 and np.mean(falses) < 0.1
+
+
+def test_engine_keeps_an_occluder_in_front(subject_models, tracking_model):
+    from pyengine.avatar.transfer import Avatar
+    from pyengine.engine import Engine
+    from pyengine.options import TransferOptions
+    from pyengine.tools import bench_look, synth
+
+    from .conftest import TRACK_SIZE
+
+    ogre = subject_models["ogre"]
+    avatar = Avatar(tracking_model, {c: ogre for c in ("face", "right_eye", "left_eye", "nose", "mouth")})
+    rng = np.random.default_rng(0)
+    scene = []
+    for i, (f, p) in enumerate(synth.performance("alice", n_frames=6, seed=1, size=TRACK_SIZE)):
+        m, col = bench_look._mic(TRACK_SIZE, p, i / 5, rng)
+        scene.append((bench_look._paste(f, m, col, rng), m))
+    kept = {}
+    for on in (True, False):
+        eng = Engine(tracking_model, avatar, occlusion=on, smoothing=0.0)
+        outs = [eng.process(img) for img, _ in scene]
+        kept[on] = outs
+        if on:  # the robust fit holds every frame (least squares loses some under the microphone)
+            assert eng.tracked == len(scene)
+    frac, covered = bench_look._kept(kept[True], kept[False], [s[0] for s in scene], [s[1] for s in scene])
+    assert covered > 500  # without occlusion handling the avatar covers the microphone
+    assert frac > 0.8  # with it, the microphone stays in front
+    assert TransferOptions().occlusion is True and TransferOptions(occlusion=False).occlusion is False
