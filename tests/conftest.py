@@ -174,3 +174,29 @@ def alice_performance():
     indexed. (A shorter performance of seed 1, e.g. 12 or 24 frames, has
     the same first frames: its script is a prefix of this one.)"""
     return LazyFrames(synth.performance("alice", n_frames=PERFORMANCE_FRAMES, seed=1), PERFORMANCE_FRAMES)
+
+
+@pytest.fixture(scope="session")
+def real_models(tmp_path_factory):
+    """The two real people of ``tests/data`` as models, trained from their
+    clips once per session as ``pyengine train --from-video`` does
+    (:func:`pyengine.tools.real_people.train_person`: dlib's landmarks on 16
+    frames, refined by a first AAM), with a small config (two levels, 4000
+    reference pixels: ~5 s each here): ``{"woman": Model, "man": Model}``,
+    plus ``"dir"``, the directory that holds both as ``NAME.npz`` (a subject
+    directory for avatar specs). Skips, saying why, without the landmark
+    detector (``pyengine[annotate]``) or the clips."""
+    from pyengine.aam.model import TrainingConfig
+    from pyengine.tools import real_people
+
+    why = real_people.available()
+    if why is not None:
+        pytest.skip(why)
+    d = tmp_path_factory.mktemp("real_people")
+    cfg = TrainingConfig(n_levels=2, target_pixels=4000)
+    out = {name: real_people.train_person(name, d, cfg=cfg) for name in real_people.CLIPS}
+    for m in out.values():
+        _freeze(m)
+    before = {n: digest(m) for n, m in out.items()}
+    yield {**out, "dir": d}
+    assert {n: digest(out[n]) for n in before} == before, "a test changed a shared real model: copy it instead"

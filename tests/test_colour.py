@@ -168,9 +168,9 @@ def _coverage(tris):
     return rasterize(t.points, tris, t.grid_shape).mask()
 
 
-def _gaussian7(img):
-    """The 7×7 Gaussian (OpenCV's 7-tap kernel, zero outside the image) by scipy's separable convolution."""
-    k = cv2.getGaussianKernel(7, 0).ravel()
+def _gaussian(img, n):
+    """The n×n Gaussian (OpenCV's n-tap kernel, zero outside the image) by scipy's separable convolution."""
+    k = cv2.getGaussianKernel(n, 0).ravel()
     g = ndimage.convolve1d(img.astype(np.float64), k, axis=0, mode="constant", cval=0.0)
     return ndimage.convolve1d(g, k, axis=1, mode="constant", cval=0.0)
 
@@ -179,16 +179,20 @@ def test_component_weight_is_the_gaussian_of_the_component_mask():
     """Eq. 17's W_c recomputed with scipy from the template mesh: the binary
     mask of the components (the openings and the outside of the face count
     as component: the ramp is only where a component meets bare face), inset
-    by the kernel's radius, 7×7 Gaussian, normalised to [0, 1], faded with
-    the silhouette, kept inside the components' own coverage."""
+    by the kernel's radius, the paper's 7×7 Gaussian scaled from its faces' 220 px
+    to the template's 256 px jaw width (the next odd size), normalised to
+    [0, 1], faded with the silhouette, kept inside the components' own coverage."""
     t = canonical_template()
+    jaw = np.linalg.norm(t.points[16] - t.points[0])
+    n = int(np.ceil(7 * jaw / 220)) | 1
+    assert colour.BLEND_KSIZE == n == 9
     m = colour.template_masks()
     inner = np.any([_coverage(t.component_triangles[c]) for c in INNER_COMPONENTS], axis=0)
     holes = np.any([_coverage(tris) for tris in t.hole_triangles.values()], axis=0)
     face = _coverage(t.triangles)
     region = inner | holes | ~face
-    ellipse = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (7, 7)).astype(bool)
-    g = _gaussian7(ndimage.binary_erosion(region, structure=ellipse, border_value=1))
+    ellipse = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (n, n)).astype(bool)
+    g = _gaussian(ndimage.binary_erosion(region, structure=ellipse, border_value=1), n)
     assert g.min() == 0.0 and g.max() == pytest.approx(1.0)  # bare-face pixels far from any component, and deep inside
     g = (g - g.min()) / (g.max() - g.min())
     d = ndimage.distance_transform_edt(np.pad(face, 1))[1:-1, 1:-1]  # to the nearest pixel outside the face
@@ -205,11 +209,11 @@ def test_component_weight_is_the_gaussian_of_the_component_mask():
     assert m.w_c.dtype == np.float32 and m.w_c.min() == 0.0 and m.w_c.max() == pytest.approx(1.0)
     assert np.all(m.w_c[~inner | holes] == 0.0)
     inside = ndimage.distance_transform_edt(inner | holes)  # to the nearest pixel of neither
-    assert np.all(m.w_c[inner & (inside > 8)] > 0.99)
+    assert np.all(m.w_c[inner & (inside > n + 1)] > 0.99)
     assert m.w_c[inner & ~holes & (inside <= 1.5) & off].max() < 0.15  # ramped down where the bare face begins
     # the bare face's weight W_b is the rest: all of it on the skin, none deep inside a component
     np.testing.assert_allclose(m.w_b[m.skin], 1.0)
-    assert np.all(m.w_b[inner & (inside > 8)] < 0.01)
+    assert np.all(m.w_b[inner & (inside > n + 1)] < 0.01)
     # skin reference excludes the components and is well inside the silhouette
     assert not np.any(m.skin & inner) and np.all(m.silhouette[m.skin] == 1.0)
 
@@ -232,7 +236,7 @@ def test_blend_weights_literal_recipe():
     w3 = colour.blend_weights(mask)
     core = np.zeros_like(mask)
     core[13:27, 13:27] = True  # a square eroded by the ellipse (its rows and columns reach 3 px) is 3 px smaller
-    g = _gaussian7(core)
+    g = _gaussian(core, 7)
     np.testing.assert_allclose(w3, np.where(mask, g / g.max(), 0.0), atol=1e-6)
     assert w3[20, 10] == pytest.approx(1 / 32, abs=1e-6) and w3[20, 16] == pytest.approx(1.0, abs=1e-6)
 

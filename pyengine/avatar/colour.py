@@ -16,7 +16,8 @@ Distributions (:class:`ColourDistribution`) are kept in 0..255 units.
 Masks
 -----
 On the canonical template grid (``landmarks.canonical_template()``):
-``W_c`` is the 7×7 Gaussian of the binary mask of all inner components,
+``W_c`` is the :data:`BLEND_KSIZE` ² Gaussian (the paper's 7×7 at its
+face size, scaled to the template's) of the binary mask of all inner components,
 normalised to [0, 1] and kept inside the components' own coverage;
 ``W_b = 1 − W_c``; the ramp is where a component meets the bare face (not
 at the openings, nor at the silhouette, where the component fades with the
@@ -488,8 +489,18 @@ def silhouette_alpha(face_mask: np.ndarray, feather: float = 6.0) -> np.ndarray:
     return (t * t * (3.0 - 2.0 * t)).astype(np.float32) * (m > 0)
 
 
+#: Eq. 17's Gaussian on the canonical grid: the paper's 7×7 at its faces'
+#: ~220 px width, scaled to the template's 256 px jaw width (7 · 256/220 ≈ 8.1,
+#: the next odd size). The masks live on the grid and are drawn at the face's
+#: size, so the ramp in the output follows each component's size in the frame
+#: (DESIGN §6). Wider kernels were measured (15, 21): they lower the border
+#: gradient a little but uncover the bare face's own features under the
+#: components (ΔE up), so the paper's width, scaled, is kept.
+BLEND_KSIZE = 9
+
+
 @lru_cache(maxsize=4)
-def template_masks(ksize: int = 7, feather: float = 6.0, skin_margin: int = 4, ring: int = 14) -> Masks:
+def template_masks(ksize: int = BLEND_KSIZE, feather: float = 6.0, skin_margin: int = 4, ring: int = 14) -> Masks:
     """The masks of the canonical template (computed once)."""
     t = canonical_template()
     comps = {c: coverage(t.component_triangles[c]) for c in INNER_COMPONENTS}

@@ -6,6 +6,11 @@ the frame — two rings of width ``b`` are laid along the border in the
 output frame's geometry (the avatar's shape ``target_points``): one just
 inside the component, one just outside it. The measure is
 
+The silhouette's rings are kept where the face meets the person's own skin
+(the forehead, ears, neck: outside pixels whose input colour is the skin's,
+by Mahalanobis distance to the input under the bare face); where it meets
+hair or the background a step of colour is no seam.
+
 * ``de``: ΔE*ab (CIE76, CIELAB by OpenCV, L in 0..100) between the mean
   colours of the two rings, and
 * ``grad``: the mean magnitude of the lightness gradient |∇L*| (L* units
@@ -110,7 +115,7 @@ def regions(target_points: np.ndarray, shape: tuple[int, int], band: float = BAN
     f_out = ~face & (d_face > 0) & (d_face <= b)
     f_across = (face & (d_out <= 0.5 * b + 1)) | (~face & (d_face <= 0.5 * b + 1))
     rings["face"] = (f_in, f_out, f_across, _normal(d_face, d_out))
-    return {"box": (int(lo[0]), int(lo[1]), int(hi[0]) + 1, int(hi[1]) + 1), "b": b, "rings": rings}
+    return {"box": (int(lo[0]), int(lo[1]), int(hi[0]) + 1, int(hi[1]) + 1), "b": b, "rings": rings, "bare": bare}
 
 
 def lab(rgb: np.ndarray) -> np.ndarray:
@@ -130,17 +135,42 @@ def _figures(lab_img: np.ndarray, inside, outside, across, normal) -> tuple[floa
 def frame_seams(input_rgb: np.ndarray, output_rgb: np.ndarray, target_points: np.ndarray, band: float = BAND) -> dict:
     """Per component ``{de_out, de_in, grad_out, grad_in}`` for one frame
     (``input_rgb`` the frame before the transfer, ``output_rgb`` after, the
-    avatar drawn at ``target_points``)."""
+    avatar drawn at ``target_points``). The silhouette's rings are kept
+    where the face meets the person's own skin (:func:`_skin_side`)."""
     r = regions(target_points, np.asarray(input_rgb).shape, band)
     x0, y0, x1, y1 = r["box"]
-    li = lab(np.asarray(input_rgb)[y0:y1, x0:x1])
+    crop = np.asarray(input_rgb)[y0:y1, x0:x1, :3]
+    li = lab(crop)
     lo = lab(np.asarray(output_rgb)[y0:y1, x0:x1])
+    rings = dict(r["rings"])
+    rings["face"] = _skin_side(crop, r["bare"], *rings["face"], r["b"])
     out = {}
-    for c, (inside, outside, across, normal) in r["rings"].items():
+    for c, (inside, outside, across, normal) in rings.items():
         de_o, g_o = _figures(lo, inside, outside, across, normal)
         de_i, g_i = _figures(li, inside, outside, across, normal)
         out[c] = {"de_out": de_o, "de_in": de_i, "grad_out": g_o, "grad_in": g_i}
     return out
+
+
+def _skin_side(crop, bare, inside, outside, across, normal, b: float, cutoff: float = 9.0):
+    """The silhouette's rings where the face meets the person's own skin
+    (forehead, ears, neck): the outside pixels whose input colour is within
+    Mahalanobis distance² ``cutoff`` of the person's skin (the input under
+    the bare face), and the inside and across pixels next to them. Where the
+    face meets hair or the background, a step of colour is no seam."""
+    from .colour import robust_distribution
+
+    px = crop[bare].reshape(-1, 3)
+    if len(px) < 20:
+        return inside & False, outside & False, across & False, normal
+    d = robust_distribution(px)
+    li = np.linalg.inv(np.linalg.cholesky(d.cov + np.eye(3) * max(1e-6, 1e-6 * np.trace(d.cov))))
+    z = (crop.reshape(-1, 3).astype(np.float64) - d.mean) @ li.T
+    skin = ((z * z).sum(axis=1) <= cutoff).reshape(bare.shape)
+    out = outside & skin
+    near_out = _dist(out) <= b + 1
+    ins = inside & near_out
+    return ins, out, across & near_out & (_dist(ins) <= 0.5 * b + 1), normal
 
 
 def summarise(per_frame: list[dict]) -> dict:

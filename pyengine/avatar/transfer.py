@@ -335,8 +335,8 @@ _CHECKERBOARD_ABOVE = 20000
 # is what the whole face is mapped from, and every 3rd pixel is used.
 _SKIN_STRIDE = 9
 # With --color-face source, the source's own skin is sampled on the face's
-# probe pixels (the checkerboard): every 4th of those that are skin (~4k).
-_SOURCE_SKIN_STRIDE = 4
+# probe pixels (the checkerboard): every 6th of those that are skin (~2.7k).
+_SOURCE_SKIN_STRIDE = 6
 
 
 class _Blocked:
@@ -925,8 +925,7 @@ class Avatar:
             return v[:, :3]
 
         face = _part("face")
-        # the whole face is mapped from the skin (a user reference, or the source's skin): every 3rd pixel
-        skin_index = face.stat_index if self.reference is None and not to_source else face.skin_index
+        skin_index = face.stat_index if self.reference is None else face.skin_index
         groups = {"skin": (pixels("face", skin_index), None)}
         for c in foreign:
             part = _part(c)
@@ -954,7 +953,10 @@ class Avatar:
         if method == "none":
             return dict.fromkeys(COMPONENT_NAMES)
         face_img = grid_image(tex["face"], "face")
-        dists = {"skin": colour.robust_distribution(face_img[g.masks.skin][::3])}  # every 3rd skin pixel is plenty
+        # every 3rd skin pixel is plenty; with the face mapped to the source's skin, the fast path's every
+        # _SKIN_STRIDE-th (the same pixels: the whole face moves with their mean)
+        stride = _SKIN_STRIDE if to_source else 3
+        dists = {"skin": colour.robust_distribution(face_img[g.masks.skin][::stride])}
         for c in foreign:
             if self.reference is None:
                 ring = g.masks.skin_rings[c]

@@ -858,11 +858,21 @@ def _transfer_args(p):
     p.add_argument("--source", default="alice", help="synthetic source subject (default alice)")
     p.add_argument("--avatar", default="face=ogre,mouth=goblin,nose=ogre,eyes=joker", help="avatar spec")
     p.add_argument("--workdir", default=None, help="keep the trained models here (default: a temp dir)")
+    p.add_argument("--seam-frames", type=int, default=8,
+                   help="frames per avatar spec of the one-face measure (default 8; 0: no seams section)")
+    p.add_argument("--no-real", dest="real", action="store_false",
+                   help="no real-people hybrids in the seams section (they train two models from tests/data)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.add_argument("--quiet", action="store_true")
 
 
-@bench("transfer", "per-frame transfer ms (clone, reshape) vs the float64 reference path, one run", _transfer_args)
+#: The avatar specs of the seams section (``REAL``: the other real person; ``OTHER``: a synthetic subject).
+REAL_SPECS = ("REAL", "face=REAL,mouth=ogre,eyes=joker,nose=goblin", "face=REAL,eyes=source")
+SYNTH_SPECS = ("face=ogre,mouth=goblin,nose=ogre,eyes=joker", "face=goblin,eyes=REAL,nose=joker,mouth=REAL")
+
+
+@bench("transfer", "per-frame transfer ms (clone, reshape) vs the float64 reference path, one run; "
+                   "the one-face measure of real and synthetic hybrids (seams)", _transfer_args)  # fmt: skip
 def bench_transfer(args) -> dict:
     import os
     import tempfile
@@ -877,8 +887,125 @@ def bench_transfer(args) -> dict:
     out = transfer_timings(frames, points, source, args.avatar, subject_dir=models)
     out["landmarks"] = "ground truth of the synthetic performance"
     out["fit_backend"] = None  # driven by the ground truth: nothing is fitted
+    if args.seam_frames > 0:
+        out["seams"] = seams_section(args, work, models, frames, points, source)
     if not args.json:
         print(json.dumps(out, indent=2))
+    return out
+
+
+def seams_section(args, work: str, models: str, frames, points, source) -> dict:
+    """The one-face measure (``pyengine.avatar.seams``) per avatar spec and
+    component: on the synthetic source's performance with :data:`SYNTH_SPECS`,
+    and on each real person of ``tests/data`` driving the other with
+    :data:`REAL_SPECS` (models trained from the clips, cached in ``work``)."""
+    import os
+    import shutil
+
+    from ..avatar import seams
+    from . import real_people
+    from .synth import training_set
+
+    out = {"band": seams.BAND, "targets": {"de_excess_max": seams.DE_MARGIN, "grad_ratio_max": seams.GRAD_RATIO},
+           "synthetic": {}, "real": {}}  # fmt: skip
+    for name in ("ogre", "goblin", "joker"):  # the synthetic subjects the specs name
+        if not os.path.exists(os.path.join(models, f"{name}.npz")):
+            from ..aam.model import TrainingConfig, save_model, train
+
+            data = training_set(name, 16, 0)
+            save_model(train([d[0] for d in data], [d[1] for d in data], TrainingConfig(), name_hint=name,
+                             progress=False), os.path.join(models, f"{name}.npz"))  # fmt: skip
+    why = real_people.available() if args.real else "--no-real"
+    real = {}
+    if why is None:
+        for who in real_people.CLIPS:
+            _log(args, f"seams: the real {who} (trained from tests/data, cached in {work})")
+            real[who] = real_people.train_person(who, os.path.join(work, "real"))
+            shutil.copyfile(os.path.join(work, "real", f"{who}.npz"), os.path.join(models, f"{who}.npz"))
+    else:
+        out["real"] = {"skipped": why}
+    n = args.seam_frames
+    sel = real_people.spread(range(len(frames)), n)
+    for spec in SYNTH_SPECS:
+        if "REAL" in spec and not real:
+            continue
+        spec = spec.replace("REAL", "man")
+        out["synthetic"][f"{source.name}:{spec}"] = seam_measure(
+            source, spec, models, [frames[i] for i in sel], [points[i] for i in sel])
+    if real:
+        from .sheet import read_video_frames
+
+        for who, model in real.items():
+            other = next(o for o in real if o != who)
+            marks = real_people.track_person(model, who)
+            idx = real_people.spread(marks, n)
+            got = read_video_frames(real_people.clip(who), idx)
+            for spec in REAL_SPECS:
+                spec = spec.replace("REAL", other)
+                out["real"][f"{who}:{spec}"] = seam_measure(model, spec, models, [got[i] for i in idx],
+                                                            [marks[i] for i in idx])  # fmt: skip
+            out["real"][f"{who}:flicker"] = colour_flicker(model, other, models, who)
+    return out
+
+
+def seam_measure(source, spec: str, subject_dir, frames, points, **avatar_kw) -> dict:
+    """:func:`pyengine.avatar.seams.summarise` of ``spec`` on ``frames`` (each
+    frame on its own: the colour filter is reset), composited by the native
+    compositor; each component marked ``seam`` (its border joins two
+    subjects' textures: the silhouette, and the components not from the bare
+    face's subject) or ``own`` (the bare face's own subject on both sides)."""
+    import numpy as np
+
+    from ..avatar import seams
+    from ..avatar.transfer import Avatar
+    from .sheet import render_avatar
+
+    av = Avatar.from_spec(spec, source, subject_dir=subject_dir, **avatar_kw)
+    per = []
+    for rgb, pts in zip(frames, points):
+        rgb = np.asarray(rgb)[..., :3]
+        drawn = render_avatar(av, rgb, pts)
+        per.append(seams.frame_seams(rgb, drawn, av.transfer_shape(pts)["target_points"]))
+    res = seams.summarise(per)
+    face = av.models["face"]
+    for c, r in res.items():
+        r["border"] = "seam" if c == "face" or av.models[c] is not face else "own"
+    return {"frames": len(per), "components": res}
+
+
+def colour_flicker(source, avatar: str, subject_dir, who: str, n: int = 40) -> dict:
+    """How much the avatar's colour moves from frame to frame on the first
+    ``n`` tracked frames of ``who``'s clip (person-to-person, ``color_face``
+    source): the mean ΔE*ab between consecutive frames of the bare face's
+    skin mean after its colour matrix, with the temporal filter (the
+    streaming path) and without it."""
+    import numpy as np
+
+    from ..avatar import colour, seams
+    from ..avatar.transfer import Avatar
+    from . import real_people
+    from .sheet import read_video_frames
+
+    marks = real_people.track_person(source, who, max_frames=4 * n)
+    idx = sorted(marks)[:n]
+    got = read_video_frames(real_people.clip(who), idx)
+    out = {}
+    for label, smoothing in (("filtered", 0.6), ("unfiltered", 0.0)):
+        av = Avatar.from_spec(avatar, source, subject_dir=subject_dir, colour_smoothing=smoothing)
+        mu = None
+        labs = []
+        for i in idx:
+            layers = av.layers(got[i], marks[i])
+            m = next(lay.color for lay in layers if lay.color is not None) if any(
+                lay.color is not None for lay in layers) else colour.identity_matrix()  # fmt: skip
+            if mu is None:
+                skin = av.analyse(got[i], marks[i]).textures["face"]
+                mu = colour.robust_distribution(skin).mean
+            rgb = np.clip(colour.apply(m, mu), 0, 255).astype(np.uint8).reshape(1, 1, 3)
+            labs.append(seams.lab(rgb)[0, 0])
+        d = np.linalg.norm(np.diff(np.asarray(labs), axis=0), axis=1)
+        out[label] = round(float(d.mean()), 4)
+    out["frames"] = len(idx)
     return out
 
 
