@@ -72,3 +72,26 @@ def wgpu_adapter() -> str:
     """The GPU adapter the ``wgpu`` backend renders on; raises
     ``RuntimeError`` saying why when there is none (no Vulkan driver, or a
     build without the ``wgpu`` feature)."""
+
+class CloneSynth:
+    """Clone-mode texture synthesis of an avatar's components (Eq. 14–15),
+    the matrices registered once (``pyengine.avatar.native_transfer``)."""
+
+    def __init__(self, components: Sequence[tuple], n_points: int) -> None:
+        """``components``: per component ``(box_h, box_w, vertices (Np, 3)
+        int32, weights (Np, 3) float32, project (k_i, 3 Np) float32, offset
+        (k_i,) float64, texture_map (k_o, k_i) float64, rebuild (k_o + 1,
+        box_h * box_w * 4) float32, alpha_hard, alpha_blend (box_h * box_w *
+        4,) float32)``."""
+
+    def run(
+        self, frame: NDArray[np.uint8], points: NDArray[np.float64], blend: bool
+    ) -> list[tuple[NDArray[np.uint8], NDArray[np.float32], NDArray[np.float32], NDArray[np.float64]]]:
+        """Per component ``(texture (box_h, box_w, 4) uint8 premultiplied,
+        box (box_h * box_w, 4) float32, samples (3 Np,) float32, λ_I (k_i,)
+        float64)`` for an ``(H, W, 3|4) uint8`` frame and ``(n_points, 2)``
+        float64 landmarks; the GIL is released while computing."""
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the registered matrices."""

@@ -194,7 +194,7 @@ def test_bases_are_orthonormal(which, request):
         assert lv.basis.shape[0] == 136 and lv.n_shape == lv.shape_sd.shape[0] > 0
         assert lv.A.shape == (lv.n_pixels, lv.app_sd.shape[0])
     for c, cm in model.components.items():
-        for b in (cm.shape_basis, cm.texture_basis):
+        for b in (cm.shape_basis, cm.texture_basis.astype(np.float64)):  # eigentextures: float32
             np.testing.assert_allclose(b.T @ b, np.eye(b.shape[1]), atol=1e-6)
         assert cm.shape_basis.shape[0] == 2 * len(COMPONENTS[c])
         assert cm.texture_basis.shape[0] == 3 * cm.pixel_index.shape[0]
@@ -310,7 +310,7 @@ def test_component_textures_reconstruct(dataset, model100, model98):
         np.testing.assert_allclose(cm.mean_texture, tex.mean(axis=0), atol=1e-9)
         d = (tex - cm.mean_texture).reshape(len(dataset), -1)
         lam = d @ cm.texture_basis
-        assert np.abs(lam @ cm.texture_basis.T - d).max() < 1e-6
+        assert np.abs(lam @ cm.texture_basis.T - d).max() < 1e-3  # float32 eigentextures: 1/1000 grey level
         cm98 = model98.components[c]
         resid = d - (d @ cm98.texture_basis) @ cm98.texture_basis.T
         assert (resid**2).sum() / (d**2).sum() <= 0.02 + 1e-9
@@ -510,6 +510,8 @@ def test_load_rejects_bad_headers(tmp_path, model_file):
     _expect(p, "format 'menpo'")
     _rewrite(model_file, p, edit_header=lambda h: _set(h, "format_version", FORMAT_VERSION + 1))
     _expect(p, "newer", "upgrade")
+    _rewrite(model_file, p, edit_header=lambda h: _set(h, "format_version", FORMAT_VERSION - 1))
+    _expect(p, f"format version {FORMAT_VERSION - 1} is an older version", "retrain")
     _rewrite(model_file, p, edit_header=lambda h: _set(h, "format_version", 0))
     _expect(p, "unsupported format version 0")
     _rewrite(model_file, p, edit_header=lambda h: _set(h, "format_version", "1"))

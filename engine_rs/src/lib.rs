@@ -8,11 +8,13 @@
 //! implements (layers, frame, validation, triangle set-up); the backends
 //! `raster` (fused, the default), `skia` (tiny-skia) and `gpu` (wgpu, cargo
 //! feature `wgpu`) are private and depend on [`layer`] only; [`compose`]
-//! dispatches to them ([`composite`], [`Backend`]).
+//! dispatches to them ([`composite`], [`Backend`]). [`synth`] is the
+//! clone-mode texture synthesis of the streaming transfer (Eq. 14–15).
 
 pub mod compose;
 pub mod layer;
 pub mod pixels;
+pub mod synth;
 
 mod raster;
 mod skia;

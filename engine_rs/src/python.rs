@@ -8,6 +8,7 @@ use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 use pyo3::types::{PySequence, PyTuple};
 
+use crate::synth::{CloneComponent, Image};
 use crate::{Backend, Frame, Layer};
 
 /// Premultiply an `(H, W, 4) uint8` C-contiguous RGBA array in place.
@@ -281,6 +282,213 @@ fn wgpu_adapter(py: Python<'_>) -> PyResult<String> {
     }
 }
 
+/// `obj` as an owned `Vec<T>` of a C-contiguous numpy array of `T` with `want` dims.
+fn owned<T: Element + Copy, D: numpy::ndarray::Dimension>(
+    obj: &Bound<'_, PyAny>,
+    what: &str,
+    want: &[Option<usize>],
+    layout: &str,
+) -> PyResult<(Vec<T>, Vec<usize>)> {
+    let a = typed_array::<T, D>(obj, what, want, layout)?;
+    let r = readonly(&a, what)?;
+    Ok((slice(&r, what)?.to_vec(), a.shape().to_vec()))
+}
+
+/// Clone-mode texture synthesis of an avatar's components (Eq. 14–15), the
+/// matrices registered once; `run` does every component with the GIL
+/// released. See `engine_rs::synth`.
+#[pyclass(frozen, module = "pyengine._native")]
+struct CloneSynth {
+    comps: Vec<CloneComponent>,
+    n_points: usize,
+}
+
+#[pymethods]
+impl CloneSynth {
+    /// `components`: a sequence of tuples `(box_h, box_w, vertices (Np, 3)
+    /// int32, weights (Np, 3) float32, project (k_i, 3 Np) float32, offset
+    /// (k_i,) float64, texture_map (k_o, k_i) float64, rebuild (k_o + 1,
+    /// box_h * box_w * 4) float32, alpha_hard and alpha_blend (box_h * box_w
+    /// * 4,) float32)`; `n_points`: landmarks per shape (68).
+    #[new]
+    fn new(components: &Bound<'_, PyAny>, n_points: usize) -> PyResult<Self> {
+        let seq = components
+            .cast::<PySequence>()
+            .map_err(|_| value_error("components: expected a sequence of tuples".into()))?;
+        let mut comps = Vec::new();
+        for ci in 0..seq.len()? {
+            let item = seq.get_item(ci)?;
+            let t = item
+                .cast::<PyTuple>()
+                .map_err(|_| value_error(format!("component {ci}: expected a tuple")))?;
+            if t.len() != 10 {
+                return Err(value_error(format!(
+                    "component {ci}: expected 10 items, got {}",
+                    t.len()
+                )));
+            }
+            let w = |k: &str| format!("component {ci} {k}");
+            let box_h: usize = t.get_item(0)?.extract()?;
+            let box_w: usize = t.get_item(1)?.extract()?;
+            let n = box_h * box_w * 4;
+            let (verts, vs) = owned::<i32, numpy::Ix2>(
+                &t.get_item(2)?,
+                &w("vertices"),
+                &[None, Some(3)],
+                "(Np, 3) int32",
+            )?;
+            let np_ = vs[0];
+            let (weights, _) = owned::<f32, numpy::Ix2>(
+                &t.get_item(3)?,
+                &w("weights"),
+                &[Some(np_), Some(3)],
+                "(Np, 3) float32",
+            )?;
+            let (project, ps) = owned::<f32, numpy::Ix2>(
+                &t.get_item(4)?,
+                &w("project"),
+                &[None, Some(3 * np_)],
+                "(k_i, 3 Np) float32",
+            )?;
+            let (offset, _) = owned::<f64, numpy::Ix1>(
+                &t.get_item(5)?,
+                &w("offset"),
+                &[Some(ps[0])],
+                "(k_i,) float64",
+            )?;
+            let (texture_map, ms) = owned::<f64, numpy::Ix2>(
+                &t.get_item(6)?,
+                &w("texture_map"),
+                &[None, Some(ps[0])],
+                "(k_o, k_i) float64",
+            )?;
+            let (rebuild, _) = owned::<f32, numpy::Ix2>(
+                &t.get_item(7)?,
+                &w("rebuild"),
+                &[Some(ms[0] + 1), Some(n)],
+                "(k_o + 1, box_h * box_w * 4) float32",
+            )?;
+            let (hard, _) = owned::<f32, numpy::Ix1>(
+                &t.get_item(8)?,
+                &w("alpha_hard"),
+                &[Some(n)],
+                "(n,) float32",
+            )?;
+            let (blend, _) = owned::<f32, numpy::Ix1>(
+                &t.get_item(9)?,
+                &w("alpha_blend"),
+                &[Some(n)],
+                "(n,) float32",
+            )?;
+            if verts.iter().any(|&v| v < 0) {
+                return Err(value_error(format!("{}: negative index", w("vertices"))));
+            }
+            let comp = CloneComponent {
+                box_h,
+                box_w,
+                probe_vertices: verts
+                    .chunks_exact(3)
+                    .map(|v| [v[0] as u32, v[1] as u32, v[2] as u32])
+                    .collect(),
+                probe_weights: weights
+                    .chunks_exact(3)
+                    .map(|v| [v[0], v[1], v[2]])
+                    .collect(),
+                project,
+                offset,
+                texture_map,
+                rebuild,
+                alpha: [hard, blend],
+            };
+            comp.validate(n_points)
+                .map_err(|e| value_error(format!("component {ci}: {e}")))?;
+            comps.push(comp);
+        }
+        Ok(CloneSynth { comps, n_points })
+    }
+
+    /// Synthesise every component for one frame: `frame` `(H, W, 3|4)`
+    /// uint8 (RGB first), `points` `(n_points, 2)` float64 frame landmarks,
+    /// `blend` the Eq. 17 alpha (else hard edges). Returns one tuple per
+    /// component `(texture (box_h, box_w, 4) uint8 premultiplied, box
+    /// (box_h * box_w, 4) float32, samples (Np * 3,) float32, lambda (k_i,)
+    /// float64)`, fresh arrays. The GIL is released while computing.
+    fn run<'py>(
+        &self,
+        py: Python<'py>,
+        frame: &Bound<'py, PyAny>,
+        points: &Bound<'py, PyAny>,
+        blend: bool,
+    ) -> PyResult<Vec<Bound<'py, PyTuple>>> {
+        let f = typed_array::<u8, numpy::Ix3>(
+            frame,
+            "frame",
+            &[None, None, None],
+            "(H, W, 3|4) uint8",
+        )?;
+        let shape = f.shape().to_vec();
+        if !(shape[2] == 3 || shape[2] == 4) || shape[0] == 0 || shape[1] == 0 {
+            return Err(value_error(format!(
+                "frame: expected shape (H, W, 3|4) uint8 with H, W > 0, got {shape:?}"
+            )));
+        }
+        let fr = readonly(&f, "frame")?;
+        let data = slice(&fr, "frame")?;
+        let p = typed_array::<f64, numpy::Ix2>(
+            points,
+            "points",
+            &[Some(self.n_points), Some(2)],
+            &format!("({}, 2) float64", self.n_points),
+        )?;
+        let pr = readonly(&p, "points")?;
+        let pts = slice(&pr, "points")?;
+        if let Some(k) = pts.iter().position(|v| !v.is_finite()) {
+            return Err(value_error(format!(
+                "points: landmark {} is not finite",
+                k / 2
+            )));
+        }
+        let img = Image {
+            data,
+            width: shape[1],
+            height: shape[0],
+            channels: shape[2],
+        };
+        let outs: Vec<_> =
+            py.detach(|| self.comps.iter().map(|c| c.run(&img, pts, blend)).collect());
+        let mut result = Vec::with_capacity(outs.len());
+        for (c, o) in self.comps.iter().zip(outs) {
+            let tex = PyArray::from_vec(py, o.texture).reshape([c.box_h, c.box_w, 4])?;
+            let boxv = PyArray::from_vec(py, o.box_values).reshape([c.box_h * c.box_w, 4])?;
+            let samples = PyArray::from_vec(py, o.samples);
+            let lam = PyArray::from_vec(py, o.lambda);
+            result.push(PyTuple::new(
+                py,
+                [
+                    tex.into_any(),
+                    boxv.into_any(),
+                    samples.into_any(),
+                    lam.into_any(),
+                ],
+            )?);
+        }
+        Ok(result)
+    }
+
+    /// Bytes of registered matrices.
+    #[getter]
+    fn nbytes(&self) -> usize {
+        self.comps
+            .iter()
+            .map(|c| {
+                4 * (c.project.len() + c.rebuild.len() + c.alpha[0].len() + c.alpha[1].len())
+                    + 8 * (c.offset.len() + c.texture_map.len())
+                    + 16 * c.probe_vertices.len()
+            })
+            .sum()
+    }
+}
+
 #[pymodule]
 fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", crate::VERSION)?;
@@ -289,5 +497,6 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(composite, m)?)?;
     m.add_function(wrap_pyfunction!(backends, m)?)?;
     m.add_function(wrap_pyfunction!(wgpu_adapter, m)?)?;
+    m.add_class::<CloneSynth>()?;
     Ok(())
 }

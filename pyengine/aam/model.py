@@ -30,7 +30,7 @@ Model file (:func:`save_model`, :func:`load_model`): one zip archive written
 by ``numpy.savez_compressed`` (every member a ``.npy`` array, no pickles). The
 member ``header`` is a uint8 array holding UTF-8 JSON::
 
-    {"format": "pyengine-aam", "format_version": 1, "markup": "ibug68",
+    {"format": "pyengine-aam", "format_version": 2, "markup": "ibug68",
      "name": ..., "template_sha256": ..., "component_order": [...],
      "components": {name: {"indices": [...], "n_shape_modes", "n_texture_modes",
                            "n_pixels", "shape_variance_kept", "texture_variance_kept"}},
@@ -43,7 +43,10 @@ member ``header`` is a uint8 array holding UTF-8 JSON::
 Array members: ``mean_shape``, ``training_shapes`` (optional),
 ``level{k}.{s0,basis,shape_sd,pixel_index,pixel_tri,pixel_bary,A0,A,app_sd}``
 and ``component.{name}.{indices,mean_shape,shape_basis,shape_sd,pixel_index,
-mean_texture,texture_basis,texture_sd}``.
+mean_texture,texture_basis,texture_sd}``. Every array is float64 (``<f8``)
+or an integer type except the eigentextures ``component.*.texture_basis``,
+float32 (``<f4``) in the file and in memory (format version 2; version 1
+kept them in float64).
 """
 
 from __future__ import annotations
@@ -65,7 +68,7 @@ from .landmarks import COMPONENT_NAMES, COMPONENTS, N_POINTS, canonical_template
 from .warp import rasterize, sample
 
 FORMAT_NAME = "pyengine-aam"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: eigentextures (component texture_basis) in float32
 MARKUP = "ibug68"
 
 
@@ -121,7 +124,7 @@ class ComponentModel:
     shape_sd: np.ndarray  # (n,)
     pixel_index: np.ndarray  # (Pc,) flat indices into the canonical grid (holes excluded)
     mean_texture: np.ndarray  # (Pc, 3) float64 RGB 0..255
-    texture_basis: np.ndarray  # (3*Pc, k) orthonormal eigentextures over the flattened (Pc, 3) texture
+    texture_basis: np.ndarray  # (3*Pc, k) float32 orthonormal eigentextures over the flattened (Pc, 3) texture
     texture_sd: np.ndarray  # (k,)
     # added by training:
     shape_variance_kept: float = 1.0
@@ -612,7 +615,7 @@ def train(
             shape_sd=ssd,
             pixel_index=rasters[c].pixel_index.astype(np.int64),
             mean_texture=mtex.reshape(-1, 3),
-            texture_basis=tbasis,
+            texture_basis=np.ascontiguousarray(tbasis, dtype=np.float32),  # the file's precision
             texture_sd=tsd,
             shape_variance_kept=skept,
             texture_variance_kept=tkept,
@@ -676,7 +679,7 @@ _COMPONENT_ARRAYS = {
     "shape_sd": ("<f8", 1),
     "pixel_index": ("<i8", 1),
     "mean_texture": ("<f8", 2),
-    "texture_basis": ("<f8", 2),
+    "texture_basis": ("<f4", 2),
     "texture_sd": ("<f8", 1),
 }
 _MAX_ARRAY_BYTES = 1 << 31  # no sane model array is this large: refuse before allocating
@@ -917,6 +920,11 @@ def _read_model(r: _Reader, path: str) -> Model:
         raise r.fail(f"bad format_version {ver!r}")
     if ver > FORMAT_VERSION:
         raise r.fail(f"format version {ver} is newer than this pyengine reads ({FORMAT_VERSION}); upgrade pyengine")
+    if 1 <= ver < FORMAT_VERSION:
+        raise r.fail(
+            f"format version {ver} is an older version than this pyengine reads ({FORMAT_VERSION}); "
+            "retrain the model with `pyengine train`"
+        )
     if ver < 1 or ver != FORMAT_VERSION:
         raise r.fail(f"unsupported format version {ver} (this pyengine reads {FORMAT_VERSION})")
     if header.get("markup") != MARKUP:

@@ -34,7 +34,7 @@ from ..aam.model import ComponentModel, Model, component_triangles, similarity_f
 from ..aam.warp import Raster, rasterize, sample
 from ..errors import AvatarSpecError
 from ..options import COLOR_FACES, MODES
-from . import colour
+from . import colour, native_transfer
 from .render import Layer, composite_reference, premultiply
 from .spec import SOURCE, load_avatar_models, parse_avatar_spec, spec_label
 
@@ -131,7 +131,8 @@ def component_transfer(source: ComponentModel, target: ComponentModel) -> Compon
         target=target,
         alpha=scaling_factor(source.mean_shape, target.mean_shape),
         shape_map=target.shape_basis.T @ source.shape_basis,
-        texture_map=target.texture_basis.T @ source.texture_basis,
+        # in float64 (the eigentextures are float32): A_Oᵀ A_I of a model with itself stays the identity
+        texture_map=target.texture_basis.T.astype(np.float64) @ source.texture_basis.astype(np.float64),
     )
     _PAIRS[key] = pair
     while len(_PAIRS) > _PAIRS_MAX:
@@ -799,6 +800,17 @@ class Avatar:
         return ft
 
     # ------------------------------------------------------------ fast path
+    #: clone mode's synthesis in Rust when the native module has it (False: the numpy fast path)
+    native_synthesis = True
+
+    def _native_clone(self):
+        """The avatar's registered native synthesis (pyengine.avatar.native_transfer), or None."""
+        if not self.native_synthesis:
+            return None
+        if "_native_synth" not in self.__dict__:
+            self._native_synth = native_transfer.clone_synth(self)
+        return self._native_synth
+
     def _clone(self, c: str) -> _CloneBases:
         cache = self.__dict__.setdefault("_clone_cache", {})
         if c not in cache:
@@ -815,12 +827,21 @@ class Avatar:
 
         pts = np.asarray(image_points, dtype=np.float64)
         sh = self.transfer_shape(pts)
-        crop, origin = _frame_crop(frame_rgb, pts, 3 if mode == "clone" else 4)
-        rel = (pts - origin).astype(np.float32)
-        px, py = np.ascontiguousarray(rel[:, 0]), np.ascontiguousarray(rel[:, 1])
+        native = self._native_clone() if mode == "clone" else None  # Eq. 14-15 in Rust, the GIL released
+        if native is not None:
+            synth = native_transfer.run(native, frame_rgb, pts, blend)
+        else:
+            crop, origin = _frame_crop(frame_rgb, pts, 3 if mode == "clone" else 4)
+            rel = (pts - origin).astype(np.float32)
+            px, py = np.ascontiguousarray(rel[:, 0]), np.ascontiguousarray(rel[:, 1])
         textures, samples, lam, boxes = {}, {}, {}, {}
         for c in COMPONENT_NAMES:
             part = _part(c)
+            if native is not None:
+                textures[c], boxes[c], t, lam[c] = synth[c]
+                if c == "face":
+                    samples["source_skin"] = t.reshape(-1, 3)[part.probe_skin]
+                continue
             if mode == "clone":
                 b = self._clone(c)
                 mx = (part.list_map @ px).reshape(-1, _LIST_W)

@@ -1,0 +1,86 @@
+"""Clone-mode texture synthesis in Rust (``pyengine._native.CloneSynth``).
+
+The streaming transfer's per-frame arithmetic for clone mode (Eq. 14–15:
+sample the source at the probe pixels, ``λ_I = A_Iᵀ (t − ā_I)``,
+``λ_O = (A_Oᵀ A_I) λ_I``, ``a_O = ā_O + A_O λ_O`` on each component's box,
+clipped, premultiplied by the layer's alpha) for all five components in one
+native call with the GIL released. The matrices are the fast path's own
+(:class:`pyengine.avatar.transfer._CloneBases`, float32), registered once
+per :class:`~pyengine.avatar.transfer.Avatar` by :func:`clone_synth`.
+
+The numpy fast path (``Avatar._fast`` without the native module, or with
+``Avatar.native_synthesis = False``) stays the reference the native one is
+held to (``tests/test_rust_transfer.py``); they differ in sampling (exact
+bilinear here, OpenCV's 1/32-pixel ``remap`` there) and summation order.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..aam.landmarks import COMPONENT_NAMES, N_POINTS
+
+
+def available() -> bool:
+    try:
+        from .. import _native
+    except ImportError:
+        return False
+    return hasattr(_native, "CloneSynth")
+
+
+def _probe_rows(list_map, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """The first ``n`` rows of a CSR position map (three barycentric weights
+    per row) as (n, 3) landmark indices and weights."""
+    csr = list_map.tocsr()
+    verts = np.zeros((n, 3), dtype=np.int32)
+    weights = np.zeros((n, 3), dtype=np.float32)
+    counts = np.diff(csr.indptr)[:n]
+    if np.all(counts == 3):
+        verts[:] = csr.indices[: 3 * n].reshape(n, 3)
+        weights[:] = csr.data[: 3 * n].reshape(n, 3)
+        return verts, weights
+    for j in range(n):  # rows with fewer entries (a weight of exactly 0 dropped)
+        a, b = csr.indptr[j], csr.indptr[j + 1]
+        verts[j, : b - a] = csr.indices[a:b]
+        weights[j, : b - a] = csr.data[a:b]
+    return verts, weights
+
+
+def clone_synth(avatar):
+    """The native synthesis of ``avatar``'s five components (in
+    ``COMPONENT_NAMES`` order), or None without the native module."""
+    if not available():
+        return None
+    from .. import _native
+    from .transfer import _part
+
+    comps = []
+    for c in COMPONENT_NAMES:
+        part = _part(c)
+        b = avatar._clone(c)
+        verts, weights = _probe_rows(part.list_map, len(part.probe))
+        comps.append(
+            (
+                part.h,
+                part.w,
+                verts,
+                weights,
+                np.ascontiguousarray(np.concatenate(b.project.blocks, axis=1), dtype=np.float32),
+                np.ascontiguousarray(b.offset, dtype=np.float64),
+                np.ascontiguousarray(b.texture_map, dtype=np.float64),
+                np.ascontiguousarray(np.concatenate(b.rebuild.blocks, axis=1), dtype=np.float32),
+                np.ascontiguousarray(part.alpha4[False].reshape(-1), dtype=np.float32),
+                np.ascontiguousarray(part.alpha4[True].reshape(-1), dtype=np.float32),
+            )
+        )
+    return _native.CloneSynth(comps, N_POINTS)
+
+
+def run(synth, frame_rgb: np.ndarray, image_points: np.ndarray, blend: bool) -> dict:
+    """``component -> (texture (h, w, 4) uint8, box (h*w, 4) float32, samples (Np*3,) float32, λ_I)``."""
+    frame = np.asarray(frame_rgb)
+    if frame.dtype != np.uint8 or not frame.flags.c_contiguous:
+        frame = np.ascontiguousarray(np.clip(np.rint(frame[..., :3]), 0, 255).astype(np.uint8))
+    pts = np.ascontiguousarray(image_points, dtype=np.float64)
+    return dict(zip(COMPONENT_NAMES, synth.run(frame, pts, bool(blend))))
