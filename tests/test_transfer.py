@@ -432,7 +432,8 @@ def test_sheet_command(subject_dir, video, tmp_path, capsys):
     ])
     assert rc == 0
     img = cv2.imread(str(out))
-    rows = 1 + 2 + 3  # source; ogre: reshape, clone; the hybrid: reshape, clone, clone + colour
+    rows = 1 + 3 + 4  # source; ogre: reshape, clone, clone + colour (the face in the person's light); the hybrid: also
+    # clone + colour with the face as trained
     assert img.shape[0] == rows * 64 + (rows - 1) * 4
     # the avatar rows differ from the source row (something was drawn), the clone differs from the reshape
     cell = lambda r: img[r * 68 : r * 68 + 64, 214:].astype(float)  # noqa: E731

@@ -192,7 +192,7 @@ def _sheet_args(p):
         "(default: performance.jsonl beside the video, else track the video)",
     )
     p.add_argument("--frames", type=int, default=5, help="source frames (columns), picked for variety (default 5)")
-    options.add_arguments(p, only=("color", "color_reference"))
+    options.add_arguments(p, only=("color", "color_reference", "color_face"))
     p.add_argument("--cell-height", type=int, default=200, help="height of each cell in pixels (default 200)")
     p.add_argument("--quiet", action="store_true", help="no progress output")
 
@@ -223,6 +223,7 @@ def cmd_sheet(args):
         colour_method=opts.color,
         reference=reference,
         cell_height=args.cell_height,
+        color_face=opts.color_face,
     )
     write_sheet(args.output, img)
     if not args.quiet:

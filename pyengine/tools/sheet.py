@@ -3,11 +3,12 @@
 The first row shows source frames picked for their variety of expression;
 then, per avatar spec, one row per way of drawing it: *reshape* (the
 source's own texture on the avatar's shapes), *clone* without colour
-correction and *clone* with it (Eq. 16; plus *reshape* with it when a user
-colour reference is given. With the default skin reference, reshaping and
-a single-subject avatar have nothing to correct, so those rows are left
-out rather than repeated). Each cell is the same crop around the source's
-face, so the rows line up.
+correction and *clone* with it (Eq. 16 and, with ``color_face="source"``,
+the bare face mapped to the person's own skin; plus *reshape* with it when a
+user colour reference is given. With the default skin reference reshaping
+has nothing to correct, nor has a single-subject avatar with
+``color_face="avatar"``, so those rows are left out rather than repeated).
+Each cell is the same crop around the source's face, so the rows line up.
 """
 
 from __future__ import annotations
@@ -200,6 +201,7 @@ def make_sheet(
     reference: colour.ColourDistribution | None = None,
     cell_height: int = 200,
     label_width: int = 210,
+    color_face: str = "source",
 ) -> np.ndarray:
     """The sheet as an RGB image (see the module docstring)."""
     if landmarks is None:
@@ -211,23 +213,30 @@ def make_sheet(
     frames = read_video_frames(video, idx)
     pts = {i: landmarks[i] for i in idx}
     cache: dict = {}
-    avatars = [Avatar.from_spec(s, source, subject_dir=subject_dir, cache=cache, reference=reference) for s in specs]
+    avatars = [Avatar.from_spec(s, source, subject_dir=subject_dir, cache=cache, reference=reference,
+                                color_face=color_face) for s in specs]  # fmt: skip
 
-    variants = [("reshape", "none")]
+    variants = [("reshape", "none", color_face)]
     if colour_method != "none" and reference is not None:
-        variants.append(("reshape", colour_method))
-    variants.append(("clone", "none"))
+        variants.append(("reshape", colour_method, color_face))
+    variants.append(("clone", "none", color_face))
     if colour_method != "none":
-        variants.append(("clone", colour_method))
+        variants.append(("clone", colour_method, color_face))
+        if color_face == "source" and reference is None:  # and the bare face as trained (--color-face avatar)
+            variants.append(("clone", colour_method, "avatar"))
 
     rows: list[tuple[str, list[np.ndarray]]] = [("source", [frames[i] for i in idx])]
     for av in avatars:
         single = len({id(m) for m in av.models.values()}) == 1
-        for mode, method in variants:
-            if single and method != "none" and reference is None:
+        for mode, method, face in variants:
+            if single and method != "none" and reference is None and face == "avatar":
                 continue  # one subject and the skin reference: nothing to correct, the row would repeat
+            av.color_face = face
             cells = [render_avatar(av, frames[i], pts[i], mode=mode, colour_method=method) for i in idx]
+            av.color_face = color_face
             what = mode if method == "none" else f"{mode} + colour ({method})"
+            if method != "none" and mode == "clone" and reference is None:
+                what += ", face: " + ("person's light" if face == "source" else "as trained")
             rows.append((f"{av.label}\n{what}", cells))
 
     x0, y0, x1, y1 = _crop_box(list(pts.values()), frames[idx[0]].shape)
