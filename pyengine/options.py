@@ -54,7 +54,8 @@ FIELDS: tuple[Field, ...] = (
     Field("color_face", "source", COLOR_FACES, "the bare face's own colour: source (default: mapped to the "
           "person's skin in the frame, so the avatar takes the scene's light) or avatar (kept as trained; "
           "the components are corrected toward it either way)", "--color-face"),
-    Field("smoothing", 0.3, float, "temporal smoothing of the tracked shape, 0 (off) .. 0.95 (default %(default)s)",
+    Field("smoothing", 0.7, float, "temporal smoothing of the tracked shape (One Euro filter: this much at rest, "
+          "less as the face moves), 0 (off) .. 0.95 (default %(default)s)",
           "--smoothing", lo=0.0, hi=MAX_SMOOTHING),
     Field("forehead", True, bool, "draw the source's forehead band above the avatar's brows (default: on)",
           "--forehead"),
@@ -101,7 +102,7 @@ class TransferOptions:
     color: str = "pca"
     color_reference: str | None = None
     color_face: str = "source"
-    smoothing: float = 0.3
+    smoothing: float = 0.7
     forehead: bool = True
     blend: bool = True
     skin: str = "global"

@@ -126,3 +126,17 @@ def test_tracker_filter_keeps_model_instances_and_restarts_on_detection():
     np.testing.assert_allclose(tr2._smooth(b, "track"), fitter.shape_of(0, fitter.project(0, base + 1.0)), atol=1e-6)
     with pytest.raises(ValueError):
         Tracker(model, backend="numpy", smoother="kalman")
+
+
+def test_one_beta_per_group():
+    a = 0.4
+    f = F.OneEuroFilter([[0], [1]], min_cutoff=F.cutoff_for_alpha(a, 1 / 30), beta=(0.0, 50.0))
+    ema = np.zeros(2)
+    for i in range(20):
+        x = np.array([float(i), float(i)])  # the same ramp in both groups
+        y = f(x)
+        ema = x if i == 0 else a * x + (1 - a) * ema
+        assert y[0] == pytest.approx(ema[0])  # beta 0: the plain EMA
+    assert x[1] - y[1] < 0.2 * (x[0] - y[0])  # beta 50: follows the ramp much closer
+    with pytest.raises(ValueError):
+        F.OneEuroFilter([[0], [1]], beta=(1.0, -1.0))

@@ -112,15 +112,54 @@ def test_engine_keeps_an_occluder_in_front(subject_models, tracking_model):
     scene = []
     for i, (f, p) in enumerate(synth.performance("alice", n_frames=6, seed=1, size=TRACK_SIZE)):
         m, col = bench_look._mic(TRACK_SIZE, p, i / 5, rng)
-        scene.append((bench_look._paste(f, m, col, rng), m))
+        scene.append((bench_look._paste(f, m, col, rng), m, f))
     kept = {}
     for on in (True, False):
         eng = Engine(tracking_model, avatar, occlusion=on, smoothing=0.0)
-        outs = [eng.process(img) for img, _ in scene]
+        outs = [eng.process(img) for img, _, _ in scene]
         kept[on] = outs
         if on:  # the robust fit holds every frame (least squares loses some under the microphone)
             assert eng.tracked == len(scene)
-    frac, covered = bench_look._kept(kept[True], kept[False], [s[0] for s in scene], [s[1] for s in scene])
-    assert covered > 500  # without occlusion handling the avatar covers the microphone
-    assert frac > 0.8  # with it, the microphone stays in front
+    clean = Engine(tracking_model, avatar, smoothing=0.0)
+    clean_outs = [clean.process(f) for _, _, f in scene]
+    occ_frames, masks, frames = ([s[i] for s in scene] for i in range(3))
+    frac, covered = bench_look._kept(kept[True], clean_outs, occ_frames, frames, masks)
+    assert covered > 500  # the microphone lies over the avatar's footprint
+    assert frac > 0.8  # with occlusion handling it stays in front
+    frac_off, _ = bench_look._kept(kept[False], clean_outs, occ_frames, frames, masks)
+    assert frac_off < frac - 0.3  # without, the avatar is drawn over it (where the face is tracked)
     assert TransferOptions().occlusion is True and TransferOptions(occlusion=False).occlusion is False
+
+
+def test_a_wider_avatar_stays_inside_the_persons_outline():
+    from pyengine.avatar import transfer
+    from pyengine.avatar.render import Layer, composite_reference
+
+    t = canonical_template()
+    src = t.points.astype(np.float64) * 0.8 + np.array([40.0, 30.0])
+    assert transfer.inside_outline(None, src, src) is None  # inside: nothing to do
+    c = src.mean(axis=0)
+    dst = src.copy()
+    dst[:17, 0] = c[0] + 1.25 * (src[:17, 0] - c[0])  # the avatar's jaw wider than the person's
+    keep = transfer.inside_outline(None, src, dst)
+    assert keep.shape == t.grid_shape and keep.dtype == np.uint8
+    # drawn through the avatar's mesh, a white face layer with that keep stays inside the person's outline
+    part = transfer._part("face")
+    tex = np.zeros((part.h, part.w, 4), np.uint8)
+    tex[...] = 255
+    frame = np.zeros((320, 320, 4), np.uint8)
+    frame[..., 3] = 255
+    layer = Layer(texture=tex, src=part.src, dst=dst.astype(np.float32), triangles=part.triangles,
+                  keep=transfer._box(keep, part))  # fmt: skip
+    composite_reference(frame, [layer])
+    import cv2
+
+    inside = np.zeros((320, 320), np.uint8)
+    cv2.fillPoly(inside, [np.rint(transfer._outline(src)).astype(np.int32)], 1)
+    grown = cv2.dilate(inside, np.ones((7, 7), np.uint8)) > 0
+    drawn = frame[..., 0] > 128
+    assert drawn.sum() > 1000 and not (drawn & ~grown).any()  # nothing beyond the outline (+ the soft edge)
+    shrunk = cv2.erode(inside, np.ones((9, 9), np.uint8)) > 0
+    avatar = np.zeros((320, 320), np.uint8)
+    cv2.fillPoly(avatar, [np.rint(transfer._outline(dst)).astype(np.int32)], 1)
+    assert drawn[shrunk & (avatar > 0)].mean() > 0.95  # and inside it, the avatar is drawn

@@ -45,20 +45,21 @@ class OneEuroFilter:
     ``groups``: a list of index arrays (or slices) covering the vector; each
     group gets its own adaptive cutoff from the norm of its velocity.
     ``min_cutoff`` (Hz) sets the smoothing at rest, ``beta`` (per unit of
-    speed, speed in ``scale`` units per second) how fast the cutoff rises,
+    speed, speed in ``scale`` units per second; one value, or one per group) how fast the cutoff rises,
     ``d_cutoff`` (Hz) the velocity's own smoothing, ``rate`` the sampling
     rate (Hz). :meth:`reset` forgets the past (the next sample passes
     through unchanged).
     """
 
-    def __init__(self, groups, min_cutoff: float = 1.0, beta: float = 0.0, d_cutoff: float = 1.0,
+    def __init__(self, groups, min_cutoff: float = 1.0, beta=0.0, d_cutoff: float = 1.0,
                  rate: float = 30.0):  # fmt: skip
-        if min_cutoff <= 0 or d_cutoff <= 0 or rate <= 0 or beta < 0:
-            raise ValueError("min_cutoff, d_cutoff and rate must be > 0 and beta >= 0")
         self.groups = [np.arange(g.start, g.stop) if isinstance(g, slice) else np.asarray(g, dtype=np.intp)
                        for g in groups]  # fmt: skip
+        betas = np.broadcast_to(np.asarray(beta, dtype=np.float64), (len(self.groups),))
+        if min_cutoff <= 0 or d_cutoff <= 0 or rate <= 0 or np.any(betas < 0):
+            raise ValueError("min_cutoff, d_cutoff and rate must be > 0 and beta >= 0")
         self.min_cutoff = float(min_cutoff)
-        self.beta = float(beta)
+        self.beta = [float(b) for b in betas]
         self.d_cutoff = float(d_cutoff)
         self.period = 1.0 / float(rate)
         self._a_d = alpha(self.d_cutoff, self.period)
@@ -82,7 +83,7 @@ class OneEuroFilter:
         s = max(float(scale), 1e-12)
         for gi, g in enumerate(self.groups):
             speed = float(np.linalg.norm(self.dx[g])) / s
-            a = alpha(self.min_cutoff + self.beta * speed, self.period)
+            a = alpha(self.min_cutoff + self.beta[gi] * speed, self.period)
             out[g] = a * x[g] + (1.0 - a) * self.x[g]
             self.last_alpha[gi] = a
         self.x = out

@@ -136,12 +136,15 @@ class OcclusionTracker:
         img[pix] = s
         img = img.reshape(h, w)
         inside = _inside(level)
-        op, cl = int(round(self.open_frac * w)), int(round(self.close_frac * w))
+        op, cl = int(round(self.open_frac * w)), int(round(self.close_frac * w / 2))
+        u = np.rint(img * 255.0).astype(np.uint8)  # (uint8 morphology: several times faster)
         if op > 1:
-            img = cv2.morphologyEx(img, cv2.MORPH_OPEN, _ellipse(op))
-        if cl > 1:
-            img = cv2.morphologyEx(img, cv2.MORPH_CLOSE, _ellipse(cl))
-            img *= inside  # the closing does not grow the mask past the face
+            u = cv2.morphologyEx(u, cv2.MORPH_OPEN, _ellipse(op))
+        if cl > 1:  # the large closing at half resolution (its size is a fraction of the face anyway)
+            small = cv2.resize(u, ((w + 1) // 2, (h + 1) // 2), interpolation=cv2.INTER_AREA)
+            small = cv2.morphologyEx(small, cv2.MORPH_CLOSE, _ellipse(cl))
+            u = np.maximum(u, cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR))
+        img = u.astype(np.float32) * (inside / 255.0)  # the closing does not grow the mask past the face
         if self.blur > 0:  # normalised: the face's border does not darken the mask
             num = cv2.GaussianBlur(img * inside, (0, 0), self.blur)
             den = cv2.GaussianBlur(inside, (0, 0), self.blur)

@@ -43,7 +43,9 @@ from .landmarks import fold_test_triangles, folded_triangles, normalised_error
 DEFAULT_MAX_QUALITY = 0.6
 DEFAULT_MAX_SIGMA = 3.0
 SMOOTHERS = ("one_euro", "ema")  # the shape filter of `smoothing` (DESIGN §10)
-ONE_EURO_BETA = 4.0  # how fast the One Euro filter's cutoff rises with the speed (eye-corner distances / s)
+# how fast the One Euro filter's cutoff rises with the speed (eye-corner distances / s), for the similarity
+# and for the shape modes (expressions move faster than heads: measured with `pyengine bench look`)
+ONE_EURO_BETA = (32.0, 512.0)
 ONE_EURO_D_CUTOFF = 1.0  # Hz, the velocity's smoothing
 
 

@@ -867,6 +867,7 @@ class Avatar:
             textures[c] = texture.reshape(part.h, part.w, 4)
         matrices = self._fast_colour(boxes, samples.pop("source_skin", None), mode, method, temporal)
         dst = sh["target_points"].astype(np.float32)
+        keep = inside_outline(keep, pts, sh["target_points"])  # the avatar stays inside the person's outline
         g = _grid()
         layers = [
             Layer(
@@ -1042,6 +1043,48 @@ class Avatar:
         out[..., 3] = 255
         composite_reference(out, layers)
         return out[..., :3].copy()
+
+
+def _outline(points: np.ndarray) -> np.ndarray:
+    """The face's outline polygon: the jaw (0–16), then the brows back (26–17)."""
+    p = np.asarray(points, dtype=np.float64)
+    return np.concatenate([p[0:17], p[26:16:-1]])
+
+
+def inside_outline(keep: np.ndarray | None, source_points: np.ndarray, target_points: np.ndarray,
+                   soft: float = 0.02) -> np.ndarray | None:  # fmt: skip
+    """The keep mask (canonical grid, uint8) that keeps an avatar whose face is wider than the
+    person's inside the person's own outline: where a point of the avatar's jaw lies outside
+    the source's outline polygon, the bare face's texture pixels whose frame position (through
+    the avatar's mesh) falls outside it are kept out, with a soft edge of ``soft`` × the
+    outer-eye-corner distance. ``keep`` (the occlusion mask, or ``None``) is combined by the
+    minimum; returns ``keep`` unchanged when the avatar lies inside."""
+    import cv2
+
+    src = np.asarray(source_points, dtype=np.float64)
+    dst = np.asarray(target_points, dtype=np.float64)
+    poly = _outline(src).astype(np.float32)
+    if min(cv2.pointPolygonTest(poly, (float(x), float(y)), True) for x, y in dst[0:17]) > -1.0:
+        return keep
+    part = _part("face")
+    eye = float(np.linalg.norm(src[45] - src[36]))
+    pad = int(np.ceil(3 * soft * eye)) + 2
+    both = np.vstack([poly, dst])
+    lo = np.floor(both.min(axis=0)).astype(int) - pad
+    hi = np.ceil(both.max(axis=0)).astype(int) + pad
+    m = np.zeros((hi[1] - lo[1] + 1, hi[0] - lo[0] + 1), np.float32)
+    cv2.fillPoly(m, [np.rint(poly - lo).astype(np.int32)], 1.0)
+    if soft > 0:
+        m = cv2.GaussianBlur(m, (0, 0), max(soft * eye, 0.5))
+    rel = (dst - lo).astype(np.float32)
+    mx = (part.grid_map @ np.ascontiguousarray(rel[:, 0])).reshape(part.h, part.w)
+    my = (part.grid_map @ np.ascontiguousarray(rel[:, 1])).reshape(part.h, part.w)
+    inside = cv2.remap(m, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+    g = _grid()
+    out = np.full(g.shape, 255, np.uint8) if keep is None else np.array(keep, dtype=np.uint8, copy=True)
+    box = out[part.y0 : part.y0 + part.h, part.x0 : part.x0 + part.w]
+    np.minimum(box, np.rint(255.0 * np.clip(inside, 0.0, 1.0)).astype(np.uint8), out=box)
+    return out
 
 
 def _box(grid: np.ndarray, part: _Part) -> np.ndarray:

@@ -8,19 +8,22 @@ a real occluder: a patch of real skin cut from ``tests/data/man_clip.mp4``
 (an ellipse of the man's cheek and nose), sliding across the lower half of
 her face (the mask is exact). Figures:
 
-* ``occluder_kept``: of the occluder pixels the avatar covers without
-  occlusion handling (``--no-occlusion``), the fraction left unchanged
-  (every channel within 8 levels) with it; ``avatar_frames``: the fraction
-  of frames with the avatar drawn (tracked);
+* ``occluder_kept``: of the occluder pixels inside the avatar's footprint
+  (the pixels the transfer changes on the same frame without the occluder),
+  the fraction left unchanged (every channel within 8 levels) with occlusion
+  handling; ``avatar_frames``: the fraction of frames with the avatar drawn
+  (tracked), with and without (``--no-occlusion``) occlusion handling;
 * ``fit_error_ratio``: the mean normalised landmark error (by the outer-eye-
   corner distance) of the tracker on frames with a 30 % occluder over the
   lower face, over the same frames unoccluded (robust fit, and least squares);
 * ``jitter``: the RMS of the second temporal difference of (tracked − truth),
-  over the eye-corner distance, on the performance; ``lag_frames`` on a fast
-  sideways head move (the landmarks' centroid, 0.2 eye-corner distances per
-  frame for 20 frames): the mean of (truth − drawn) / speed over the move,
-  for the One Euro filter at the default ``smoothing``, the old EMA and
-  ``--smooth 0``;
+  over the eye-corner distance, on a still face (one frame repeated under
+  camera noise, σ = 6 grey levels: what trembles) and on the performance
+  (σ = 4; the face talks, blinks and moves: a filter that lags the expressions
+  is charged for it here); ``lag_frames`` on a fast sideways head move (0.15
+  eye-corner distances per frame for 20 frames): the mean of (truth − drawn)
+  / speed of the landmarks' centroid over the move; for the One Euro filter
+  at the default ``smoothing``, the old EMA at the same value and ``--smooth 0``;
 * ``seam``: the mean gradient magnitude in a 5-pixel band across the
   avatar's outline, output over input;
 * ``ms``: the occlusion mask (scoring, cleaning, the keep mask on the grid)
@@ -120,15 +123,15 @@ def _bar30(rgb, pts, rng):
 # ----------------------------------------------------------------- measures
 
 
-def _kept(outs_on, outs_off, frames, masks) -> tuple[float, int]:
-    """Occluder pixels the avatar covers without handling (changed), and the fraction of them
-    unchanged with it."""
+def _kept(outs_on, clean_outs, frames, clean_frames, masks) -> tuple[float, int]:
+    """Of the occluder pixels inside the avatar's footprint (the pixels the transfer changes on
+    the same frame without the occluder), the fraction left unchanged (every channel within 8
+    levels) with occlusion handling; and how many there are."""
     import numpy as np
 
     n_cov = n_kept = 0
-    for on, off, f, m in zip(outs_on, outs_off, frames, masks):
-        occ = m > 0
-        covered = occ & (np.abs(off.astype(np.int16) - f.astype(np.int16)).max(axis=2) > 8)
+    for on, co, f, cf, m in zip(outs_on, clean_outs, frames, clean_frames, masks):
+        covered = (m > 0) & (np.abs(co.astype(np.int16) - cf.astype(np.int16)).max(axis=2) > 8)
         kept = covered & (np.abs(on.astype(np.int16) - f.astype(np.int16)).max(axis=2) <= 8)
         n_cov += int(covered.sum())
         n_kept += int(kept.sum())
@@ -228,6 +231,7 @@ def bench_look(args) -> dict:
     out: dict = {"synthetic": {}, "frames": len(frames)}
 
     # occluders on the synthetic performance
+    clean_outs, _ = _run(_engine(model, avatar, True), frames)
     kinds = {"hand": _hand, "mic": _mic, "hair": _hair}
     for name, make in kinds.items():
         occ_frames, masks = [], []
@@ -237,7 +241,7 @@ def bench_look(args) -> dict:
             masks.append(m)
         on, tracked_on = _run(_engine(model, avatar, True), occ_frames)
         off, tracked_off = _run(_engine(model, avatar, False), occ_frames)
-        kept, n = _kept(on, off, occ_frames, masks)
+        kept, n = _kept(on, clean_outs, occ_frames, frames, masks)
         out["synthetic"][name] = {"occluder_kept": round(kept, 4), "covered_px": n,
                                   "avatar_frames": round(tracked_on, 4), "avatar_frames_no_occlusion":
                                   round(tracked_off, 4)}  # fmt: skip
@@ -246,7 +250,8 @@ def bench_look(args) -> dict:
     # fit error under a 30 % occluder, relative to the same frames unoccluded
     bar = [_bar30(f, p, rng)[0] for f, p in perf]
     fe = {}
-    for label, kw in (("robust", {"robust": OCCLUSION_ROBUST}), ("least_squares", {})):
+    for label, kw in (("robust", {"robust": OCCLUSION_ROBUST}), ("least_squares", {}),
+                      ("robust_all_levels", {"robust": OCCLUSION_ROBUST, "robust_levels": 2})):  # fmt: skip
         clean = _track_errors(Tracker(model, **kw), frames, truths)
         occl = _track_errors(Tracker(model, **kw), bar, truths)
         fe[label] = {"clean": round(float(np.nanmean(clean)), 5), "occluded": round(float(np.nanmean(occl)), 5),
@@ -255,31 +260,35 @@ def bench_look(args) -> dict:
     out["fit_error_30pct"] = fe
     _log(args, f"fit error ratio under 30 % occlusion: {fe}")
 
-    # jitter and lag
+    # jitter (a still face under camera noise, and the performance) and lag (a fast sideways move)
     import cv2
 
-    eye0 = float(np.linalg.norm(truths[0, 45] - truths[0, 36]))
-    speed = 0.2 * eye0
-    shift = np.concatenate([np.zeros(10), speed * np.arange(1, 21), np.full(10, 20 * speed)])
-    n_lag = min(len(shift), len(frames))
-    moved = []
-    for i in range(n_lag):
-        M = np.float32([[1, 0, shift[i] - 10 * speed], [0, 1, 0]])
-        moved.append(cv2.warpAffine(frames[i], M, (size[1], size[0]), borderMode=cv2.BORDER_REPLICATE))
-    moved_truth = truths[:n_lag].copy()
-    moved_truth[..., 0] += (shift[:n_lag] - 10 * speed)[:, None]
     from ..options import TransferOptions
 
+    still = [np.clip(perf[0][0] + rng.normal(0, 6, perf[0][0].shape), 0, 255).astype(np.uint8) for _ in perf]
+    still_truth = np.repeat(truths[:1], len(perf), axis=0)
+    noisy = [np.clip(f + rng.normal(0, 4, f.shape), 0, 255).astype(np.uint8) for f in frames]
+    eye0 = float(np.linalg.norm(truths[0, 45] - truths[0, 36]))
+    speed = 0.15 * eye0
+    n_lag = min(40, len(frames))
+    shift = (np.concatenate([np.zeros(10), speed * np.arange(1, 21), np.full(10, 20 * speed)]) - 5 * speed)[:n_lag]
+    moved = [cv2.warpAffine(noisy[i], np.float32([[1, 0, shift[i]], [0, 1, 0]]), (size[1], size[0]),
+                            borderMode=cv2.BORDER_REPLICATE) for i in range(n_lag)]  # fmt: skip
+    moved_truth = truths[:n_lag].copy()
+    moved_truth[..., 0] += shift[:, None]
     default_s = TransferOptions().smoothing
     jl = {}
     for label, kw in (("one_euro", {"smoothing": default_s}), ("ema", {"smoothing": default_s, "smoother": "ema"}),
                       ("smooth_0", {"smoothing": 0.0})):  # fmt: skip
-        traj = _trajectory(Tracker(model, **kw), frames)
+        js = _jitter(_trajectory(Tracker(model, **kw), still), still_truth)
+        jp = _jitter(_trajectory(Tracker(model, **kw), noisy), truths)
         tl = _trajectory(Tracker(model, **kw), moved)
         ramp = slice(12, 30)  # on the move (after its first frames)
         lag = (moved_truth[ramp, :, 0].mean(axis=1) - tl[ramp, :, 0].mean(axis=1)) / speed
-        jl[label] = {"jitter": round(_jitter(traj, truths), 5), "lag_frames": round(float(np.nanmean(lag)), 3)}
-    jl["jitter_ratio_one_euro_vs_smooth_0"] = round(jl["one_euro"]["jitter"] / jl["smooth_0"]["jitter"], 3)
+        jl[label] = {"jitter_still": round(js, 6), "jitter_performance": round(jp, 6),
+                     "lag_frames": round(float(np.nanmean(lag)), 3)}  # fmt: skip
+    for k in ("jitter_still", "jitter_performance"):
+        jl[f"{k}_ratio_one_euro_vs_smooth_0"] = round(jl["one_euro"][k] / jl["smooth_0"][k], 3)
     jl["smoothing"] = default_s
     out["jitter_lag"] = jl
     _log(args, f"jitter/lag: {jl}")
@@ -310,7 +319,10 @@ def _costs(model, frames, smoothing) -> dict:
     occ = OcclusionTracker()
     lv = model.levels[0]
     t_mask, t_filter, t_rob, t_plain = [], [], [], []
-    flt = OneEuroFilter([slice(0, 4), slice(4, lv.basis.shape[1])], cutoff_for_alpha(1 - smoothing, 1 / 30), 4.0)
+    from ..aam.track import ONE_EURO_BETA
+
+    groups = [slice(0, 4), slice(4, lv.basis.shape[1])]
+    flt = OneEuroFilter(groups, cutoff_for_alpha(1 - smoothing, 1 / 30), ONE_EURO_BETA)
     for f in frames:
         a = time.perf_counter()
         r = tr.step(f)
@@ -407,7 +419,8 @@ def _real(args, rng) -> dict:
     avatar = Avatar(model, {c: ogre for c in ("face", "right_eye", "left_eye", "nose", "mouth")})
     on, tracked_on = _run(_engine(model, avatar, True), occ_frames)
     off, tracked_off = _run(_engine(model, avatar, False), occ_frames)
-    kept, n = _kept(on, off, occ_frames, masks)
+    clean_outs, _ = _run(_engine(model, avatar, True), frames)
+    kept, n = _kept(on, clean_outs, occ_frames, frames, masks)
     res = {"frames": len(frames), "tracked_unoccluded": round(ok / max(len(frames), 1), 4),
            "occluder_kept": round(kept, 4), "covered_px": n, "avatar_frames": round(tracked_on, 4),
            "avatar_frames_no_occlusion": round(tracked_off, 4), "seam": round(_seam(on, occ_frames), 3)}  # fmt: skip
