@@ -128,7 +128,7 @@ class Engine:
 
     def _transfer(self, rgba, index, tracked):
         shape, keep = tracked
-        return self.avatar.layers(rgba, shape, keep=keep)
+        return self.avatar.layers(rgba, shape, keep=keep, inside=True)
 
     def _composite(self, rgba, index, layers):
         return self.render(rgba, layers)

@@ -115,7 +115,7 @@ def test_smoothing_blends_parameters_without_drift(tracking_model):
     m = tracking_model
     frames = clip()
     raw = track.Tracker(m, backend="numpy")
-    smooth = track.Tracker(m, backend="numpy", smoothing=0.6)
+    smooth = track.Tracker(m, backend="numpy", smoothing=0.6, smoother="ema")  # the EMA (One Euro: test_filter)
     prev_s = None
     for img, _ in frames[:4]:
         a, b = raw.step(img), smooth.step(img)

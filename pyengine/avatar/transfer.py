@@ -818,7 +818,7 @@ class Avatar:
         return cache[c]
 
     def _fast(self, frame_rgb, image_points, mode: str, method: str, blend: bool, temporal: bool = False,
-              keep=None) -> dict:  # fmt: skip
+              keep=None, inside: bool = False) -> dict:  # fmt: skip
         """One frame by the fast path: shape transfer, per component the
         sampled source (clone: the raster pixels, for λ_I only; reshape: the
         box, which is the texture), the premultiplied box texture, then
@@ -867,7 +867,8 @@ class Avatar:
             textures[c] = texture.reshape(part.h, part.w, 4)
         matrices = self._fast_colour(boxes, samples.pop("source_skin", None), mode, method, temporal)
         dst = sh["target_points"].astype(np.float32)
-        keep = inside_outline(keep, pts, sh["target_points"])  # the avatar stays inside the person's outline
+        if inside:  # the avatar stays inside the person's outline
+            keep = inside_outline(keep, pts, sh["target_points"])
         g = _grid()
         layers = [
             Layer(
@@ -1027,12 +1028,16 @@ class Avatar:
         colour_method: str | None = None,
         blend: bool | None = None,
         keep: np.ndarray | None = None,
+        inside: bool = False,
     ) -> list[Layer]:
         """The frame's layers (what :meth:`analyse` returns in ``layers``, without the bookkeeping).
         ``keep``: the occlusion keep mask on the canonical grid (uint8, 255 = draw the avatar;
-        :meth:`pyengine.aam.occlusion.Occlusion.keep_grid`), given to the avatar's layers."""
+        :meth:`pyengine.aam.occlusion.Occlusion.keep_grid`), given to the avatar's layers;
+        ``inside``: keep an avatar wider than the person inside the person's outline
+        (:func:`inside_outline`; the engine's default)."""
         mode, method, blend = self._settings(mode, colour_method, blend)
-        return self._fast(frame_rgb, image_points, mode, method, blend, temporal=True, keep=keep)["layers"]
+        work = self._fast(frame_rgb, image_points, mode, method, blend, temporal=True, keep=keep, inside=inside)
+        return work["layers"]
 
     def render(self, frame_rgb: np.ndarray, image_points: np.ndarray, **kw) -> np.ndarray:
         """The frame with the avatar drawn in (RGB uint8), by the reference compositor."""
