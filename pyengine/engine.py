@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from .aam.model import Model, load_model
-from .aam.occlusion import OcclusionTracker
+from .aam.occlusion import OcclusionTracker, to_frame
 from .aam.track import DEFAULT_MAX_QUALITY, Tracker, record
 from .avatar import compose
 from .avatar.colour import load_reference
@@ -120,15 +120,16 @@ class Engine:
         self.tracked += 1
         if r.source == "detect":
             self.redetected += 1
-        keep = None
-        if self.occlusion is not None:
-            occ = self.occlusion.update(r.fit, self.source.levels[0])
-            keep = None if occ is None else occ.keep_grid(self.source.levels[0])
-        return r.shape, keep
+        occ = None
+        if self.occlusion is not None:  # the occlusion mask, carried into the frame by the fit itself
+            lv = self.source.levels[0]
+            occ = self.occlusion.update(r.fit, lv)
+            occ = None if occ is None else to_frame(occ, lv, r.fit.shape, np.shape(rgba)[:2])
+        return r.shape, occ
 
     def _transfer(self, rgba, index, tracked):
-        shape, keep = tracked
-        return self.avatar.layers(rgba, shape, keep=keep, inside=True)
+        shape, occ = tracked
+        return self.avatar.layers(rgba, shape, occlusion=occ, inside=True)
 
     def _composite(self, rgba, index, layers):
         return self.render(rgba, layers)

@@ -163,3 +163,34 @@ def test_a_wider_avatar_stays_inside_the_persons_outline():
     avatar = np.zeros((320, 320), np.uint8)
     cv2.fillPoly(avatar, [np.rint(transfer._outline(dst)).astype(np.int32)], 1)
     assert drawn[shrunk & (avatar > 0)].mean() > 0.95  # and inside it, the avatar is drawn
+
+
+def test_the_mask_goes_into_the_frame_where_the_fit_puts_each_reference_pixel():
+    from pyengine.avatar import transfer
+
+    model = trained()
+    lv = model.levels[0]
+    imgs, truths = held_out()
+    h, w = lv.frame_shape
+    ys, xs = np.mgrid[0:h, 0:w]
+    mask = (xs > w / 2).astype(np.float32)  # the reference frame's right half occluded
+    o = occlusion.Occlusion(mask, 0.5, id(lv))
+    shape = truths[0]
+    fm = occlusion.to_frame(o, lv, shape, imgs[0].shape[:2])
+    T = canonical_template().triangles
+    pos = (lv.pixel_bary[:, :, None] * shape[T[lv.pixel_tri]]).sum(axis=1)  # the warp, written out
+    want = mask.ravel()[lv.pixel_index]
+    got = fm.sample(pos[:, 0].astype(np.float32)[None], pos[:, 1].astype(np.float32)[None])[0]
+    far = np.abs(xs.ravel()[lv.pixel_index] - w / 2) > 4
+    assert np.abs(got[far] - want[far]).mean() < 0.05
+    assert fm.sample(np.float32([[-50.0]]), np.float32([[-50.0]]))[0, 0] == 0.0  # outside: not occluded
+    # through the avatar's mesh (here the same shape): the keep mask is 0 over the right half only
+    keep = transfer.frame_keep(None, fm, shape, shape, False)
+    t = canonical_template()
+    for i in (30, 33, 51, 57):  # nose and mouth on the centre line: in between
+        assert 0 <= keep[int(t.points[i, 1]), int(t.points[i, 0])] <= 255
+    right, left = 45, 36  # the outer eye corners: image left (the face's right) and right
+    lx = shape[left, 0] < shape[right, 0]
+    a, b = (left, right) if lx else (right, left)
+    assert keep[int(t.points[a, 1]), int(t.points[a, 0])] > 200  # drawn where the frame is clear
+    assert keep[int(t.points[b, 1]), int(t.points[b, 0])] < 55  # kept out where it is covered

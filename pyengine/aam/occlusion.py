@@ -182,3 +182,62 @@ def _inside(level) -> np.ndarray:
         _INSIDE.clear()
     _INSIDE[id(level)] = (level, m)
     return m
+
+
+@dataclass
+class FrameMask:
+    """An occlusion mask in frame coordinates: ``mask`` (float32 in [0, 1]) covers the frame
+    crop from ``origin`` (x, y) at ``scale`` mask pixels per frame pixel."""
+
+    mask: np.ndarray
+    origin: np.ndarray
+    scale: float
+
+    def sample(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """The mask at frame positions ``(x, y)`` (float32 arrays of one shape; 0 outside)."""
+        import cv2
+
+        mx = ((np.asarray(x, np.float32) - self.origin[0]) * self.scale).astype(np.float32)
+        my = ((np.asarray(y, np.float32) - self.origin[1]) * self.scale).astype(np.float32)
+        return cv2.remap(self.mask, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+
+
+def to_frame(occ: Occlusion, level, shape: np.ndarray, frame_hw: tuple[int, int]) -> FrameMask:
+    """``occ`` carried into the frame by the fitted ``shape`` (image coordinates, the fit's own):
+    every reference pixel lands where the fit's piecewise-affine warp puts it, on a grid of
+    about one reference pixel per cell (so no gaps), dilated by one cell and blurred."""
+    import cv2
+
+    pts = np.asarray(shape, dtype=np.float64)
+    pos = _warp_matrix(level) @ pts  # (P, 2): the fit's piecewise-affine warp of every reference pixel
+    lo = np.floor(pts.min(axis=0)) - 4  # (the reference pixels lie inside the mesh of the 68 points)
+    hi = np.ceil(pts.max(axis=0)) + 4
+    area = float(np.prod(np.maximum(hi - lo, 1.0)))
+    scale = min(1.0, float(np.sqrt(1.5 * level.n_pixels / area)))  # ~ one reference pixel per cell or more
+    size = np.ceil((hi - lo) * scale).astype(int) + 2
+    img = np.zeros((size[1], size[0]), np.float32)
+    cell = np.rint((pos - lo) * scale).astype(np.int64)
+    img[cell[:, 1], cell[:, 0]] = occ.mask.ravel()[np.asarray(level.pixel_index)]
+    img = cv2.GaussianBlur(cv2.dilate(img, np.ones((3, 3), np.uint8)), (0, 0), 0.7)
+    del frame_hw  # (positions outside the frame are sampled as 0 by FrameMask.sample)
+    return FrameMask(img, lo, scale)
+
+
+_WARPS: dict[int, tuple] = {}
+
+
+def _warp_matrix(level):
+    """Sparse (P, 68): row p holds reference pixel p's barycentric weights on its triangle's vertices."""
+    hit = _WARPS.get(id(level))
+    if hit is not None and hit[0] is level:
+        return hit[1]
+    import scipy.sparse as sp
+
+    tri = canonical_template().triangles[np.asarray(level.pixel_tri)]
+    P = len(tri)
+    m = sp.csr_matrix((np.asarray(level.pixel_bary, dtype=np.float64).ravel(), (np.repeat(np.arange(P), 3),
+                       tri.ravel())), shape=(P, 68))  # fmt: skip
+    if len(_WARPS) > 16:
+        _WARPS.clear()
+    _WARPS[id(level)] = (level, m)
+    return m

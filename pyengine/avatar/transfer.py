@@ -818,7 +818,7 @@ class Avatar:
         return cache[c]
 
     def _fast(self, frame_rgb, image_points, mode: str, method: str, blend: bool, temporal: bool = False,
-              keep=None, inside: bool = False) -> dict:  # fmt: skip
+              keep=None, inside: bool = False, occlusion=None) -> dict:  # fmt: skip
         """One frame by the fast path: shape transfer, per component the
         sampled source (clone: the raster pixels, for λ_I only; reshape: the
         box, which is the texture), the premultiplied box texture, then
@@ -867,8 +867,8 @@ class Avatar:
             textures[c] = texture.reshape(part.h, part.w, 4)
         matrices = self._fast_colour(boxes, samples.pop("source_skin", None), mode, method, temporal)
         dst = sh["target_points"].astype(np.float32)
-        if inside:  # the avatar stays inside the person's outline
-            keep = inside_outline(keep, pts, sh["target_points"])
+        if occlusion is not None or inside:  # what covers the face stays in front; the avatar stays inside
+            keep = frame_keep(keep, occlusion, pts, sh["target_points"], inside)
         g = _grid()
         layers = [
             Layer(
@@ -882,6 +882,8 @@ class Avatar:
             for c in ("face",) + INNER_COMPONENTS  # the bare face first, then the inner components over it
         ]
         layers.append(missing_texture_layer(frame_rgb, pts, dst, g.hole_triangles))
+        if occlusion is not None:  # the openings copied from the frame: not where the frame is covered
+            layers[-1].keep = crop_keep(occlusion, layers[-1], pts)
         if self.forehead:
             layers.insert(0, forehead_layer(frame_rgb, pts, dst))
         return {"shape": sh, "samples": samples, "lambda": lam, "matrices": matrices, "layers": layers}
@@ -1029,14 +1031,18 @@ class Avatar:
         blend: bool | None = None,
         keep: np.ndarray | None = None,
         inside: bool = False,
+        occlusion=None,
     ) -> list[Layer]:
         """The frame's layers (what :meth:`analyse` returns in ``layers``, without the bookkeeping).
         ``keep``: the occlusion keep mask on the canonical grid (uint8, 255 = draw the avatar;
         :meth:`pyengine.aam.occlusion.Occlusion.keep_grid`), given to the avatar's layers;
         ``inside``: keep an avatar wider than the person inside the person's outline
-        (:func:`inside_outline`; the engine's default)."""
+        (:func:`inside_outline`; the engine's default); ``occlusion``: a
+        :class:`pyengine.aam.occlusion.FrameMask`, the frame pixels the avatar must leave
+        (through the avatar's own mesh, so exactly those pixels stay)."""
         mode, method, blend = self._settings(mode, colour_method, blend)
-        work = self._fast(frame_rgb, image_points, mode, method, blend, temporal=True, keep=keep, inside=inside)
+        work = self._fast(frame_rgb, image_points, mode, method, blend, temporal=True, keep=keep, inside=inside,
+                          occlusion=occlusion)  # fmt: skip
         return work["layers"]
 
     def render(self, frame_rgb: np.ndarray, image_points: np.ndarray, **kw) -> np.ndarray:
@@ -1090,6 +1096,38 @@ def inside_outline(keep: np.ndarray | None, source_points: np.ndarray, target_po
     box = out[part.y0 : part.y0 + part.h, part.x0 : part.x0 + part.w]
     np.minimum(box, np.rint(255.0 * np.clip(inside, 0.0, 1.0)).astype(np.uint8), out=box)
     return out
+
+
+def frame_keep(keep, occlusion, source_points, target_points, inside: bool) -> np.ndarray | None:
+    """The avatar layers' keep mask on the canonical grid from frame-space facts: ``1 −
+    occlusion`` (a :class:`~pyengine.aam.occlusion.FrameMask`: the frame pixels covered by an
+    occluder) and, with ``inside``, :func:`inside_outline`; each bare-face texture pixel is
+    looked up where the avatar's mesh puts it in the frame. ``keep`` (a grid mask or ``None``)
+    is combined by the minimum."""
+    if inside:
+        keep = inside_outline(keep, source_points, target_points)
+    if occlusion is None:
+        return keep
+    part = _part("face")
+    dst = np.asarray(target_points, dtype=np.float32)
+    mx = (part.grid_map @ np.ascontiguousarray(dst[:, 0])).reshape(part.h, part.w)
+    my = (part.grid_map @ np.ascontiguousarray(dst[:, 1])).reshape(part.h, part.w)
+    occ = occlusion.sample(mx, my)
+    g = _grid()
+    out = np.full(g.shape, 255, np.uint8) if keep is None else np.array(keep, dtype=np.uint8, copy=True)
+    box = out[part.y0 : part.y0 + part.h, part.x0 : part.x0 + part.w]
+    np.minimum(box, np.rint(255.0 * (1.0 - np.clip(occ, 0.0, 1.0))).astype(np.uint8), out=box)
+    return out
+
+
+def crop_keep(occlusion, layer: Layer, source_points: np.ndarray) -> np.ndarray:
+    """The keep mask of a layer whose texture is a crop of the frame (its ``src`` are the
+    source's points in the crop): ``1 − occlusion`` at the crop's own frame pixels."""
+    lo = np.asarray(source_points[0], dtype=np.float32) - layer.src[0]
+    h, w = layer.texture.shape[:2]
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
+    occ = occlusion.sample(xs + np.float32(np.rint(lo[0])), ys + np.float32(np.rint(lo[1])))
+    return np.ascontiguousarray(np.rint(255.0 * (1.0 - np.clip(occ, 0.0, 1.0))).astype(np.uint8))
 
 
 def _box(grid: np.ndarray, part: _Part) -> np.ndarray:

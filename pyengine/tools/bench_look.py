@@ -26,7 +26,7 @@ her face (the mask is exact). Figures:
   at the default ``smoothing``, the old EMA at the same value and ``--smooth 0``;
 * ``seam``: the mean gradient magnitude in a 5-pixel band across the
   avatar's outline, output over input;
-* ``ms``: the occlusion mask (scoring, cleaning, the keep mask on the grid)
+* ``ms``: the occlusion mask (scoring, cleaning, carried into the frame, the keep mask on the grid)
   and the filter, per frame, and the track step with and without the robust fit.
 """
 
@@ -310,8 +310,9 @@ def _costs(model, frames, smoothing) -> dict:
     import numpy as np
 
     from ..aam.filter import OneEuroFilter, cutoff_for_alpha
-    from ..aam.occlusion import OcclusionTracker
+    from ..aam.occlusion import OcclusionTracker, to_frame
     from ..aam.track import Tracker
+    from ..avatar.transfer import frame_keep
     from ..engine import OCCLUSION_ROBUST
 
     tr = Tracker(model, robust=OCCLUSION_ROBUST)
@@ -334,8 +335,8 @@ def _costs(model, frames, smoothing) -> dict:
             continue
         a = time.perf_counter()
         o = occ.update(r.fit, lv)
-        if o is not None:
-            o.keep_grid(lv)
+        if o is not None:  # into the frame, and the avatar layers' keep through the (here: source's) mesh
+            frame_keep(None, to_frame(o, lv, r.fit.shape, f.shape[:2]), r.shape, r.shape, False)
         t_mask.append(time.perf_counter() - a)
         c = tr.fitter.project(0, r.shape)
         a = time.perf_counter()
