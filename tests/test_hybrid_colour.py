@@ -9,7 +9,7 @@ import pytest
 
 from pyengine.aam.landmarks import COMPONENT_NAMES, INNER_COMPONENTS
 from pyengine.avatar import colour, seams
-from pyengine.avatar.transfer import Avatar, _source_skin_positions
+from pyengine.avatar.transfer import Avatar
 
 
 @pytest.fixture(scope="module")
@@ -38,6 +38,13 @@ def test_compose_is_applying_one_matrix_after_the_other():
     np.testing.assert_allclose(colour.apply(colour.compose(a, b), x), colour.apply(a, colour.apply(b, x)), rtol=1e-4,
                                atol=1e-2)  # fmt: skip
     assert colour.compose(None, b) is b and colour.compose(a, None) is a and colour.compose(None, None) is None
+
+
+def test_median_distribution_is_the_per_channel_median():
+    x = np.array([[1, 50, 7], [3, 10, 9], [200, 30, 8]], dtype=np.uint8)
+    d = colour.median_distribution(x)
+    np.testing.assert_array_equal(d.mean, [3.0, 30.0, 8.0])
+    assert not d.cov.any()
 
 
 def test_gain_matrix_is_a_change_of_light():
@@ -82,15 +89,18 @@ def test_colour_face_source_maps_the_bare_face_to_the_persons_skin(models, frame
     av = Avatar(models["alice"], _parts(models))  # default: color_face="source"
     ft = av.analyse(f, pts)
     assert ft.colour_matrices["face"] is not None
-    # independent expectation: alice's skin mean, sampled from the frame on the grid, is where the ogre skin goes
+    # independent expectation: the medians of all the skin pixels (the gain uses a subsample): alice's skin
+    # sampled from the frame on the grid is where the ogre's skin goes, channel by channel
     g = colour.template_masks()
-    src_skin = colour.robust_distribution(np.asarray(ft.source_textures["face"])[_source_skin_positions()])
-    face_img = np.zeros(g.skin.shape + (3,))
-    face_img[np.unravel_index(av.models["face"].components["face"].pixel_index, g.skin.shape)] = ft.textures["face"]
-    ogre_skin = colour.robust_distribution(face_img[g.skin])
-    after = colour.apply(ft.colour_matrices["face"], ogre_skin.mean)
-    assert np.linalg.norm(ogre_skin.mean - src_skin.mean) > 30  # the green ogre on alice
-    assert np.linalg.norm(after - src_skin.mean) < 0.05 * np.linalg.norm(ogre_skin.mean - src_skin.mean) + 2
+    pix = np.asarray(av.models["face"].components["face"].pixel_index)
+    on_skin = g.skin.reshape(-1)[pix]
+    src_skin = np.median(np.asarray(ft.source_textures["face"])[on_skin], axis=0)
+    ogre_skin = np.median(np.asarray(ft.textures["face"])[on_skin], axis=0)
+    after = colour.apply(ft.colour_matrices["face"], ogre_skin)
+    assert np.linalg.norm(ogre_skin - src_skin) > 30  # the green ogre on alice
+    assert np.linalg.norm(after - src_skin) < 0.05 * np.linalg.norm(ogre_skin - src_skin) + 3
+    m = ft.colour_matrices["face"]
+    assert np.count_nonzero(m[:, :3] - np.diag(np.diag(m[:, :3]))) == 0  # a change of light: per channel
     # the same-subject components share the face's matrix; --color-face avatar keeps the face as trained
     assert ft.colour_matrices["nose"] is ft.colour_matrices["face"]
     assert Avatar(models["alice"], _parts(models), color_face="avatar").analyse(f, pts).colour_matrices["face"] is None

@@ -156,6 +156,16 @@ def robust_distributions(groups, cutoff: float = 6.25, iters: int = 4) -> list[C
     return [ColourDistribution(mean=m, cov=c) for m, c in zip(mu, cov)]
 
 
+def median_distribution(pixels: np.ndarray) -> ColourDistribution:
+    """The per-channel median of ``pixels`` ((N, 3), 0..255) as a
+    distribution with no spread: a robust centre, all a change of light
+    (:func:`gain_matrix`) needs."""
+    x = np.asarray(pixels).reshape(-1, 3)
+    if len(x) < 1:
+        raise ValueError("a colour median needs at least one pixel")
+    return ColourDistribution(mean=np.median(x, axis=0).astype(np.float64), cov=np.zeros((3, 3)))
+
+
 def _from_moments(mom: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Means (G, 3) and covariances (G, 3, 3) from moments ``Σ w [x, 1][x, 1]ᵀ`` (G, 4, 4)."""
     s0 = mom[:, 3, 3]

@@ -336,8 +336,13 @@ _CHECKERBOARD_ABOVE = 20000
 # is what the whole face is mapped from, and every 3rd pixel is used.
 _SKIN_STRIDE = 9
 # With --color-face source, the source's own skin is sampled on the face's
-# probe pixels (the checkerboard): every 6th of those that are skin (~2.7k).
-_SOURCE_SKIN_STRIDE = 6
+# probe pixels (the checkerboard): every 12th of those that are skin
+_SOURCE_SKIN_STRIDE = 12
+# (~1.4k pixels: only their median is used, by the gain)
+# The bare face's gain (--color-face source) takes the per-channel median of
+# every _GAIN_SKIN_STRIDE-th bare-face skin pixel (~1.2k) and of the
+# source's skin pixels above (the temporal filter averages the rest).
+_GAIN_SKIN_STRIDE = 27
 
 
 class _Blocked:
@@ -397,6 +402,7 @@ class _Part:
     probe_skin: np.ndarray | None = None  # face only: probe positions (clone samples) on the skin, subsampled
     border_index: np.ndarray | None = None  # inner: box-flat index of its pixels near the bare face (Eq. 16 stats)
     border_weights: np.ndarray | None = None  # their W_c
+    gain_index: np.ndarray | None = None  # face only: every _GAIN_SKIN_STRIDE-th skin pixel
 
 
 def _position_rows(raster: Raster, triangles: np.ndarray, which: np.ndarray, rows: np.ndarray, n_rows: int):
@@ -465,10 +471,11 @@ def _make_part(c: str) -> _Part:
         py_, px_ = np.divmod(r.pixel_index, ww)
         probe = np.flatnonzero((py_ + px_) % 2 == 0)
     n_pad = -(-len(probe) // _LIST_W) * _LIST_W
-    probe_skin = border_index = border_weights = None
+    probe_skin = border_index = border_weights = gain_index = None
     if c == "face":
         skin = np.flatnonzero(g.masks.skin)
         stat_index, skin_index = local(skin[::_SKIN_STRIDE]), local(skin[::3])
+        gain_index = _readonly(local(skin[::_GAIN_SKIN_STRIDE]))
         rings = {k: local(np.flatnonzero(m)) for k, m in g.masks.skin_rings.items()}
         weights = None
         probe_skin = _readonly(np.searchsorted(probe, _source_skin_positions()))
@@ -494,6 +501,7 @@ def _make_part(c: str) -> _Part:
         probe=probe,
         list_map=_position_rows(r, tris, probe, np.arange(len(probe)), n_pad),
         stat_index=stat_index,
+        gain_index=gain_index,
         stat_weights=weights,
         ring_index=rings,
         skin_index=skin_index,
@@ -919,7 +927,7 @@ class Avatar:
         if self.reference is not None:
             out["face"] = colour.correction_matrix(skin, self.reference, method)
         elif to_source:
-            out["face"] = colour.gain_matrix(skin, dists["source"])
+            out["face"] = colour.gain_matrix(dists["skin_gain"], dists["source"])
         for c in INNER_COMPONENTS:
             if c not in foreign:
                 out[c] = out["face"]
@@ -950,17 +958,19 @@ class Avatar:
             return v[:, :3]
 
         face = _part("face")
-        skin_index = face.stat_index if self.reference is None else face.skin_index
-        groups = {"skin": (pixels("face", skin_index), None)}
+        groups = {}
+        if foreign or self.reference is not None:
+            groups["skin"] = (pixels("face", face.stat_index if self.reference is None else face.skin_index), None)
         for c in foreign:
             part = _part(c)
             groups[c] = (pixels(c, part.border_index), part.border_weights)
             ring = face.ring_index[c]
             if self.reference is None and self.skin == "local" and len(ring) >= 50:
                 groups[("ring", c)] = (pixels("face", ring), None)
-        if to_source:
-            groups["source"] = (source_skin, None)
         dists = dict(zip(groups, colour.robust_distributions(list(groups.values()))))
+        if to_source:  # the gain needs robust centres only: per-channel medians
+            dists["skin_gain"] = colour.median_distribution(pixels("face", face.gain_index))
+            dists["source"] = colour.median_distribution(source_skin)
         if temporal:
             dists = {k: self.colour_filter((mode, method, k), d) for k, d in dists.items()}
         return self._matrices(dists, foreign, to_source, method)
@@ -978,10 +988,7 @@ class Avatar:
         if method == "none":
             return dict.fromkeys(COMPONENT_NAMES)
         face_img = grid_image(tex["face"], "face")
-        # every 3rd skin pixel is plenty; with the face mapped to the source's skin, the fast path's every
-        # _SKIN_STRIDE-th (the same pixels: the whole face moves with their mean)
-        stride = _SKIN_STRIDE if to_source else 3
-        dists = {"skin": colour.robust_distribution(face_img[g.masks.skin][::stride])}
+        dists = {"skin": colour.robust_distribution(face_img[g.masks.skin][::3])}  # every 3rd skin pixel is plenty
         for c in foreign:
             if self.reference is None:
                 ring = g.masks.skin_rings[c]
@@ -991,7 +998,9 @@ class Avatar:
             w = g.masks.w_c.reshape(-1)[g.rasters[c].pixel_index] * border
             dists[c] = colour.robust_distribution(tex[c], weights=w)
         if to_source:
-            dists["source"] = colour.robust_distribution(np.asarray(source_tex["face"])[_source_skin_positions()])
+            # the gain's centres: per-channel medians on the fast path's pixels (the whole face moves with them)
+            dists["skin_gain"] = colour.median_distribution(face_img[g.masks.skin][::_GAIN_SKIN_STRIDE])
+            dists["source"] = colour.median_distribution(np.asarray(source_tex["face"])[_source_skin_positions()])
         return self._matrices(dists, foreign, to_source, method)
 
     # --------------------------------------------------------------- layers
