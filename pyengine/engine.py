@@ -13,14 +13,14 @@ import json
 import os
 import re
 import time
-from dataclasses import replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
 from .aam.model import Model, load_model
 from .aam.occlusion import OcclusionTracker, to_frame
-from .aam.track import DEFAULT_MAX_QUALITY, Tracker, record
+from .aam.track import Tracker, record
 from .avatar import compose
 from .avatar.colour import load_reference
 from .avatar.transfer import Avatar
@@ -36,13 +36,21 @@ OCCLUSION_ROBUST = "tukey"  # the robust error function of the fit when occlusio
 
 
 class Engine:
-    """Puts an avatar's face on the person in each frame.
+    """Puts an avatar's face on the person in each frame (or each person's own
+    avatar on them: ``people``).
 
     ``source``: the source person's model (a :class:`~pyengine.aam.model.Model`
     or a path). ``avatar``: an avatar spec (``"ogre"``,
     ``"face=ogre,mouth=goblin,eyes=joker"``) or a built
     :class:`~pyengine.avatar.transfer.Avatar`; spec names resolve to ``NAME.npz`` in
     ``subject_dir`` (default: the source model's directory).
+
+    ``people``: instead of ``source`` and ``avatar``, a list of ``(source,
+    avatar)`` pairs (or a ``{source: avatar}`` dict): each person gets their
+    own tracker (their model's residual threshold and, where the model has one,
+    their identity descriptor decide whose face is whose) and their own avatar;
+    a face one of them holds in a frame is never taken by the next; everyone
+    else is left as they are.
 
     How the avatar is put on the person is a
     :class:`~pyengine.options.TransferOptions` (``options=``), or its fields
@@ -60,9 +68,10 @@ class Engine:
 
     def __init__(
         self,
-        source,
-        avatar,
+        source=None,
+        avatar=None,
         *,
+        people=None,
         subject_dir=None,
         options: TransferOptions | None = None,
         compositor: str = "native",
@@ -76,32 +85,51 @@ class Engine:
             raise TypeError(f"Engine() got unknown option {unknown[0]!r} (options: {', '.join(option_names())})")
         opts = options if options is not None else TransferOptions()
         self.options = replace(opts, **option_fields) if option_fields else opts
-        if not isinstance(source, Model):
-            if subject_dir is None:
-                subject_dir = Path(source).resolve().parent
-            source = load_model(source)
-        self.source = source
-        if isinstance(avatar, Avatar):
-            self.avatar = avatar
+        if people is None:
+            if source is None or avatar is None:
+                raise TypeError("Engine() needs a source and an avatar, or people=[(source, avatar), ...]")
+            pairs = [(source, avatar)]
         else:
-            ref = self.options.color_reference
-            self.avatar = Avatar.from_spec(
-                avatar, source, subject_dir=subject_dir, reference=None if ref is None else load_reference(ref),
-                **self.options.avatar_kwargs(),
-            )  # fmt: skip
+            if source is not None or avatar is not None:
+                raise TypeError("Engine() takes either source and avatar or people, not both")
+            pairs = list(people.items()) if isinstance(people, dict) else [tuple(p) for p in people]
+            if not pairs or any(len(p) != 2 for p in pairs):
+                raise TypeError("people must be a non-empty list of (source, avatar) pairs")
         if compositor not in compose.backends():
             raise ValueError(f"unknown compositor {compositor!r} (choose from {', '.join(compose.backends())})")
+        self.people: list[Person] = [
+            self._person(src, av, subject_dir, backend, device) for src, av in pairs
+        ]
+        self.source = self.people[0].source
+        self.avatar = self.people[0].avatar
+        self.tracker = self.people[0].tracker
+        self.occlusion = self.people[0].occlusion
         self.compositor = compositor
         self.compositor_threads = compositor_threads
         self._compose = compose.composite
-        occ = self.options.occlusion  # robust fit + occlusion mask (pyengine.aam.occlusion)
-        self.tracker = Tracker(source, backend=backend, device=device, smoothing=self.options.smoothing,
-                               **({"robust": OCCLUSION_ROBUST} if occ else {}))  # fmt: skip
-        self.occlusion = OcclusionTracker() if occ else None
         self.frames = 0
         self.tracked = 0
         self.redetected = 0
         self.failures: dict[str, int] = {}
+
+    def _person(self, source, avatar, subject_dir, backend, device) -> Person:
+        sdir = subject_dir
+        label = None
+        if not isinstance(source, Model):
+            label = os.fspath(source)
+            if sdir is None:
+                sdir = Path(source).resolve().parent
+            source = load_model(source)
+        if not isinstance(avatar, Avatar):
+            ref = self.options.color_reference
+            avatar = Avatar.from_spec(
+                avatar, source, subject_dir=sdir, reference=None if ref is None else load_reference(ref),
+                **self.options.avatar_kwargs(),
+            )  # fmt: skip
+        occ = self.options.occlusion  # robust fit + occlusion mask (pyengine.aam.occlusion)
+        tracker = Tracker(source, backend=backend, device=device, smoothing=self.options.smoothing,
+                          **({"robust": OCCLUSION_ROBUST} if occ else {}))  # fmt: skip
+        return Person(source, avatar, tracker, label or source.name, OcclusionTracker() if occ else None)
 
     # ---- the pipeline steps (one thread each in `run`)
     @property
@@ -109,27 +137,44 @@ class Engine:
         return [("track", self._track), ("transfer", self._transfer), ("composite", self._composite)]
 
     def _track(self, rgba, index, state):
-        r = self.tracker.step(rgba)
+        """Every person's shape in this frame: ``[(person index, shape), ...]``, or ``None`` when
+        nobody is tracked."""
         self.frames += 1
-        if not r.tracked:
-            why = re.sub(r"[-+]?\d+(\.\d+)?", "N", r.reason)  # "quality 0.71 > 0.6" -> "quality N > N"
-            self.failures[why] = self.failures.get(why, 0) + 1
-            if self.occlusion is not None:
-                self.occlusion.reset()
+        found = []
+        for k, p in enumerate(self.people):
+            r = p.tracker.step(rgba, exclude=[s for _, s, _ in found])
+            p.frames += 1
+            if not r.tracked:
+                why = re.sub(r"[-+]?\d+(\.\d+)?", "N", r.reason)  # "quality 0.71 > 0.6" -> "quality N > N"
+                p.failures[why] = p.failures.get(why, 0) + 1
+                if k == 0:
+                    self.failures[why] = self.failures.get(why, 0) + 1
+                if p.occlusion is not None:
+                    p.occlusion.reset()
+                continue
+            p.tracked += 1
+            p.redetected += r.source == "detect"
+            if k == 0:
+                self.redetected += r.source == "detect"
+            occ = None
+            if p.occlusion is not None:
+                if r.source == "detector":  # no AAM fit this frame: no residual to tell occluders by
+                    p.occlusion.reset()
+                else:  # the occlusion mask, carried into the frame by the fit itself
+                    lv = p.source.levels[0]
+                    occ = p.occlusion.update(r.fit, lv)
+                    occ = None if occ is None else to_frame(occ, lv, r.fit.shape, np.shape(rgba)[:2])
+            found.append((k, r.shape, occ))
+        if not found:
             return None
         self.tracked += 1
-        if r.source == "detect":
-            self.redetected += 1
-        occ = None
-        if self.occlusion is not None:  # the occlusion mask, carried into the frame by the fit itself
-            lv = self.source.levels[0]
-            occ = self.occlusion.update(r.fit, lv)
-            occ = None if occ is None else to_frame(occ, lv, r.fit.shape, np.shape(rgba)[:2])
-        return r.shape, occ
+        return found
 
-    def _transfer(self, rgba, index, tracked):
-        shape, occ = tracked
-        return self.avatar.layers(rgba, shape, occlusion=occ, inside=True)
+    def _transfer(self, rgba, index, found):
+        layers = []
+        for k, shape, occ in found:
+            layers.extend(self.people[k].avatar.layers(rgba, shape, occlusion=occ, inside=True))
+        return layers
 
     def _composite(self, rgba, index, layers):
         return self.render(rgba, layers)
@@ -185,17 +230,51 @@ class Engine:
         return self.tracked
 
     def stats(self) -> dict:
-        return {
+        t = self.tracker
+        d = {
             "frames_tracked": self.tracked,
             "frames_skipped": self.frames - self.tracked,
             "frames_redetected": self.redetected,
-            "detections": self.tracker.detections,
+            "detections": t.detections,
             "skip_reasons": dict(self.failures),
-            "fit_backend": self.tracker.backend,
+            # the person identified but the AAM failed: the frame got the detector's landmarks on the
+            # person's shape model (counted in frames_tracked)
+            "frames_from_detector": t.from_detector,
+            "shot_cuts": t.cuts,
+            "identity_checks": t.descriptors,
+            "identity_rejections": t.rejected_identity,
+            "fit_backend": t.backend,
             "compositor": self.compositor,
             "avatar": self.avatar.label,
             "options": self.options.as_dict(),
         }
+        if len(self.people) > 1:
+            d["people"] = [p.stats() for p in self.people]
+        return d
+
+
+@dataclass
+class Person:
+    """One person of an :class:`Engine`: their model, avatar, tracker and counts."""
+
+    source: Model
+    avatar: Avatar
+    tracker: Tracker
+    label: str
+    occlusion: OcclusionTracker | None = None
+    frames: int = 0
+    tracked: int = 0
+    redetected: int = 0
+    failures: dict = field(default_factory=dict)
+
+    def stats(self) -> dict:
+        t = self.tracker
+        return {
+            "source": self.label, "avatar": self.avatar.label, "frames_tracked": self.tracked,
+            "frames_skipped": self.frames - self.tracked, "frames_redetected": self.redetected,
+            "frames_from_detector": t.from_detector, "detections": t.detections, "identity_checks": t.descriptors,
+            "identity_rejections": t.rejected_identity, "skip_reasons": dict(self.failures),
+        }  # fmt: skip
 
 
 # --------------------------------------------------------------------------
@@ -209,12 +288,13 @@ def track_video(
     backend: str = "auto",
     device: str | None = None,
     smoothing: float = 0.0,
-    max_quality: float = DEFAULT_MAX_QUALITY,
+    max_quality: float | None = None,
     quiet: bool = False,
     max_frames: int | None = None,
 ) -> dict:
     """Track every frame of ``video`` and write ``output`` as JSON lines (to a
-    temporary name renamed on success). Returns a summary dict."""
+    temporary name renamed on success). Returns a summary dict. ``max_quality``: None for the
+    model's calibrated threshold."""
     tracker = Tracker(model, backend=backend, device=device, smoothing=smoothing, max_quality=max_quality)
     reader = Reader(video)
     output = os.fspath(output)
@@ -248,6 +328,8 @@ def track_video(
         "frames": n,
         "tracked": tracked,
         "detections": tracker.detections,
+        "from_detector": tracker.from_detector,
+        "shot_cuts": tracker.cuts,
         "seconds": round(el, 3),
         "fps": round(n / el, 2) if el > 0 else None,
         "backend": tracker.backend,

@@ -296,9 +296,9 @@ def test_cli_annotate_train_and_transfer(tmp_path, subject_models):
     r = main(["annotate", str(CLIP), "-o", str(d), "--frames", "6", "--step", "12", "--no-refine", "--quiet"])
     assert r == 0
     assert sorted(os.listdir(d)) == sorted(
-        [f"{k:03d}.{e}" for k in range(6) for e in ("png", "pts")] + [A.PREVIEW_NAME, A.MANIFEST_NAME]
+        [f"{k:03d}.{e}" for k in range(6) for e in ("png", "pts")] + [A.PREVIEW_NAME, A.MANIFEST_NAME, A.PEOPLE_NAME]
     )
-    # hand-corrected annotations: pyengine train DIR takes the directory as it is (preview included)
+    # hand-corrected annotations: pyengine train DIR takes the directory as it is (preview and people included)
     pts = read_pts(d / "003.pts")
     write_pts(d / "003.pts", pts + 0.5)
     assert main(["train", str(d), "-o", str(tmp_path / "dir.npz"), "--quiet"]) == 0

@@ -1,5 +1,7 @@
 """Face detection (OpenCV's Haar frontal-face cascade, the paper's AdaBoost
-detector) and the calibrated mapping from a detection box to a starting shape.
+detector, with OpenCV's profile cascade for turned faces) and the calibrated
+mapping from a detection box to a starting shape. The tracker uses these
+where dlib is not installed (:mod:`pyengine.aam.identity` otherwise).
 
 The box→shape mapping is measured on a subject's training images
 (:func:`calibrate`, called at the end of ``model.train``): for every image
@@ -18,6 +20,8 @@ import threading
 import numpy as np
 
 CASCADE = "haarcascade_frontalface_default.xml"
+#: Turned faces (the tracker's fallback when the frontal cascade finds none; run on the image and its mirror).
+PROFILE_CASCADE = "haarcascade_profileface.xml"
 #: Detection runs on the image downscaled so its longer side is at most this (speed).
 DETECT_MAX_SIDE = 320
 SCALE_FACTOR = 1.1
@@ -31,17 +35,20 @@ DEFAULT_CALIBRATION = {"dx": -0.007, "dy": 0.14, "radius": 0.31}
 _local = threading.local()
 
 
-def _cascade():
-    """One CascadeClassifier per thread (OpenCV's detector is not re-entrant)."""
-    c = getattr(_local, "cascade", None)
+def _cascade(name: str = CASCADE):
+    """One CascadeClassifier per thread and file (OpenCV's detector is not re-entrant)."""
+    d = getattr(_local, "cascades", None)
+    if d is None:
+        d = _local.cascades = {}
+    c = d.get(name)
     if c is None:
         import cv2
 
-        path = cv2.data.haarcascades + CASCADE
+        path = cv2.data.haarcascades + name
         c = cv2.CascadeClassifier(path)
         if c.empty():
             raise RuntimeError(f"cannot load the Haar cascade {path}")
-        _local.cascade = c
+        d[name] = c
     return c
 
 
@@ -56,9 +63,11 @@ def _grey_u8(image: np.ndarray) -> np.ndarray:
     return a
 
 
-def detect(image: np.ndarray) -> np.ndarray:
+def detect(image: np.ndarray, profile: bool = False) -> np.ndarray:
     """Frontal faces in an RGB (or grey) image: ``(n, 4)`` float boxes
-    ``(x, y, w, h)`` in image pixels, largest first."""
+    ``(x, y, w, h)`` in image pixels, largest first. With ``profile``, when
+    the frontal cascade finds none, the profile cascade on the image and on
+    its mirror (faces turned either way)."""
     import cv2
 
     g = _grey_u8(image)
@@ -68,6 +77,17 @@ def detect(image: np.ndarray) -> np.ndarray:
     small = cv2.equalizeHist(small)
     side = max(20, int(MIN_FACE_FRACTION * min(small.shape)))
     boxes = _cascade().detectMultiScale(small, SCALE_FACTOR, MIN_NEIGHBORS, minSize=(side, side))
+    if len(boxes) == 0 and profile:
+        prof = _cascade(PROFILE_CASCADE)
+        found = [np.asarray(b, dtype=np.float64).reshape(-1, 4)
+                 for b in (prof.detectMultiScale(small, SCALE_FACTOR, MIN_NEIGHBORS, minSize=(side, side)),)]
+        mirrored = prof.detectMultiScale(np.ascontiguousarray(small[:, ::-1]), SCALE_FACTOR, MIN_NEIGHBORS,
+                                         minSize=(side, side))  # fmt: skip
+        if len(mirrored):
+            m = np.asarray(mirrored, dtype=np.float64).reshape(-1, 4)
+            m[:, 0] = small.shape[1] - m[:, 0] - m[:, 2]
+            found.append(m)
+        boxes = np.concatenate(found) if found else np.zeros((0, 4))
     if len(boxes) == 0:
         return np.zeros((0, 4))
     boxes = np.asarray(boxes, dtype=np.float64) / f

@@ -38,6 +38,8 @@ member ``header`` is a uint8 array holding UTF-8 JSON::
                  "n_shape_modes", "n_appearance_modes",
                  "shape_variance_kept", "appearance_variance_kept"}, ...],
      "settings": {...}, "detector": {...} | null,
+     "tracking": {"max_quality", "loo_quality": {...}, "rule"} | null,
+     "identity": {"model", "descriptor": [128 floats], "n_faces", "spread", "threshold"} | null,
      "arrays": {array name: {"dtype": "<f8", "shape": [...], "sha256": ...}}}
 
 Array members: ``mean_shape``, ``training_shapes`` (optional),
@@ -68,7 +70,9 @@ from .landmarks import COMPONENT_NAMES, COMPONENTS, N_POINTS, canonical_template
 from .warp import rasterize, sample
 
 FORMAT_NAME = "pyengine-aam"
-FORMAT_VERSION = 2  # 2: eigentextures (component texture_basis) in float32
+#: 2: eigentextures (component texture_basis) in float32; the header gained ``tracking`` (the calibrated
+#: residual thresholds) and ``identity`` (the person's face descriptor; null when not trained from a clip).
+FORMAT_VERSION = 2
 MARKUP = "ibug68"
 
 
@@ -142,6 +146,22 @@ class Model:
     settings: dict = field(default_factory=dict)  # training settings, stored in the header
     detector: dict | None = None  # Haar box -> shape calibration (detect.py), stored in the header
     training_shapes: np.ndarray | None = None  # (N, 68, 2) aligned training shapes
+    tracking: dict | None = None  # the calibrated residual threshold (calibrate_quality), stored in the header
+    identity: dict | None = None  # the person's face descriptor (identity.py), stored in the header
+
+    @property
+    def max_quality(self) -> float | None:
+        """The residual above which a fit is not this person (calibrated at training), or None."""
+        t = self.tracking or {}
+        v = t.get("max_quality")
+        return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else None
+
+    @property
+    def max_robust_quality(self) -> float | None:
+        """The same for the robust fit's score (calibrated at training), or None."""
+        t = self.tracking or {}
+        v = t.get("max_robust_quality")
+        return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else None
 
 
 # --------------------------------------------------------------------------
@@ -539,6 +559,67 @@ def _train_level(
     )
 
 
+#: The calibrated residual threshold: ``clip(QUALITY_FACTOR × median leave-one-out residual, QUALITY_FLOOR,
+#: QUALITY_CAP)`` (see :func:`calibrate_quality`); the robust fit's (its quality is the robust score,
+#: :func:`pyengine.aam.fit.robust_quality_ref`) with the ``ROBUST_*`` constants.
+QUALITY_FACTOR = 4.0
+QUALITY_FLOOR = 0.2
+QUALITY_CAP = 0.6
+ROBUST_QUALITY_FACTOR = 3.0
+ROBUST_QUALITY_FLOOR = 0.15
+ROBUST_QUALITY_CAP = 0.45
+
+
+def calibrate_quality(level: FitLevel, images_grey: list[np.ndarray], shapes: np.ndarray, cfg: TrainingConfig) -> dict:
+    """The residual threshold above which a fit is not this model's person.
+
+    For every training image ``i``: its fine-level texture at its annotated shape, and the
+    fitter's quality score of it (``‖r‖ / ‖t − mean t‖``, ``r`` the part of ``t`` outside
+    ``span{1, A0, A}``, :func:`pyengine.aam.fit.quality_ref`) under the appearance model built
+    **without** image ``i`` (leave-one-out: the residual of a frame of this person the model has not
+    seen). The threshold is ``QUALITY_FACTOR`` × their median, clipped to ``[QUALITY_FLOOR,
+    QUALITY_CAP]`` (the cap is the tracker's old fixed threshold: a well-modelled person keeps every
+    frame it tracked before). Measured on the two real clips: the man's model gets 0.46 (his own
+    frames fit at ≤ 0.16, the woman's face under his model at ≥ 0.75), the woman's 0.6 (the man
+    under hers at ≥ 0.89).
+
+    The robust fit (occlusion handling) reports the robust score ``1.4826 median|r| / sd(t)``
+    instead, which ignores occluders and so also part of another person's difference: its
+    threshold ``max_robust_quality`` is ``ROBUST_QUALITY_FACTOR`` × the median robust score of the
+    same leave-one-out residuals, clipped to ``[ROBUST_QUALITY_FLOOR, ROBUST_QUALITY_CAP]``.
+    """
+    template = canonical_template()
+    raster = rasterize(level.s0, template.triangles, level.frame_shape)
+    t = np.stack(
+        [
+            sample(level_image(g, level.image_scale, level.blur_sigma), to_level(s, level.image_scale),
+                   template.triangles, raster)
+            for g, s in zip(images_grey, shapes)
+        ]
+    )  # fmt: skip
+    q, qr = [], []
+    for i in range(len(t)):
+        rest = np.delete(t, i, axis=0)
+        a0, a, _, _ = pca(rest, cfg.variance, cfg.max_appearance_modes)
+        basis, _ = np.linalg.qr(np.column_stack([np.ones(len(a0)), a0, a]))
+        e = t[i] - t[i].mean()
+        r = e - basis @ (basis.T @ e)
+        den = float(np.linalg.norm(e))
+        q.append(min(1.0, float(np.linalg.norm(r)) / den) if den > 1e-9 else 1.0)
+        sd = den / math.sqrt(len(e))
+        qr.append(min(1.0, 1.4826 * float(np.median(np.abs(r))) / sd) if sd > 1e-9 else 1.0)
+    q, qr = np.asarray(q), np.asarray(qr)
+    med, med_r = float(np.median(q)), float(np.median(qr))
+    return {
+        "max_quality": float(min(QUALITY_CAP, max(QUALITY_FLOOR, QUALITY_FACTOR * med))),
+        "max_robust_quality": float(min(ROBUST_QUALITY_CAP, max(ROBUST_QUALITY_FLOOR, ROBUST_QUALITY_FACTOR * med_r))),
+        "loo_quality": {"median": med, "p90": float(np.percentile(q, 90)), "max": float(q.max()), "n": int(len(q))},
+        "loo_robust_quality": {"median": med_r, "p90": float(np.percentile(qr, 90)), "max": float(qr.max())},
+        "rule": f"clip({QUALITY_FACTOR:g} x median leave-one-out residual, {QUALITY_FLOOR:g}, {QUALITY_CAP:g}); "
+        f"robust: clip({ROBUST_QUALITY_FACTOR:g} x median, {ROBUST_QUALITY_FLOOR:g}, {ROBUST_QUALITY_CAP:g})",
+    }
+
+
 def train(
     images: list[np.ndarray],
     shapes: list[np.ndarray],
@@ -632,6 +713,7 @@ def train(
         "pyengine_version": __version__,
         "train_seconds": round(time.perf_counter() - t_start, 3),
     }
+    tracking = calibrate_quality(levels[0], grey, shapes_arr, cfg)
     prog.step("done")
     prog.close()
     from .detect import calibrate  # Haar box -> shape mapping (detect.py)
@@ -644,6 +726,7 @@ def train(
         settings=settings,
         detector=calibrate(images, shapes_arr),
         training_shapes=aligned,
+        tracking=tracking,
     )
 
 
@@ -777,6 +860,8 @@ def save_model(model: Model, path) -> None:
         ],
         "settings": _jsonable(model.settings, "settings"),
         "detector": None if model.detector is None else _jsonable(model.detector, "detector"),
+        "tracking": None if model.tracking is None else _jsonable(model.tracking, "tracking"),
+        "identity": None if model.identity is None else _jsonable(model.identity, "identity"),
         "arrays": {
             name: {"dtype": a.dtype.str, "shape": list(a.shape), "sha256": _sha256(a)} for name, a in arrays.items()
         },
@@ -948,6 +1033,28 @@ def _build_model(r: _Reader, header: dict) -> Model:
     detector = header.get("detector")
     if detector is not None and not isinstance(detector, dict):
         raise r.fail("detector calibration is not an object")
+    tracking = header.get("tracking")
+    if tracking is not None:
+        if not isinstance(tracking, dict):
+            raise r.fail("tracking calibration is not an object")
+        for key in ("max_quality", "max_robust_quality"):
+            mq = tracking.get(key)
+            if isinstance(mq, bool) or not isinstance(mq, (int, float)) or not 0 < mq <= 1:
+                raise r.fail(f"tracking.{key} {mq!r} is not a number in (0, 1]")
+    identity = header.get("identity")
+    if identity is not None:
+        if not isinstance(identity, dict):
+            raise r.fail("identity is not an object")
+        d = identity.get("descriptor")
+        if (
+            not isinstance(d, list)
+            or len(d) != 128
+            or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in d)
+        ):
+            raise r.fail("identity.descriptor is not a list of 128 finite numbers")
+        th = identity.get("threshold")
+        if isinstance(th, bool) or not isinstance(th, (int, float)) or not 0 < th < 10:
+            raise r.fail(f"identity.threshold {th!r} is not a positive number")
 
     def get(aname: str, dtype: str, ndim: int) -> np.ndarray:
         info = declared.get(aname)
@@ -1081,6 +1188,8 @@ def _build_model(r: _Reader, header: dict) -> Model:
         settings=settings,
         detector=detector,
         training_shapes=training_shapes,
+        tracking=tracking,
+        identity=identity,
     )
 
 
@@ -1099,6 +1208,11 @@ def summary(model: Model) -> dict:
         "markup": MARKUP,
         "training_images": n_train,
         "detector_calibration": model.detector is not None,
+        "max_quality": model.max_quality,
+        "max_robust_quality": model.max_robust_quality,
+        "identity": None
+        if model.identity is None
+        else {k: model.identity.get(k) for k in ("model", "n_faces", "spread", "threshold", "source")},
         "levels": [
             {
                 "level": k,
@@ -1137,6 +1251,12 @@ def describe(model: Model, as_json: bool = False) -> str:
         f"format: {FORMAT_NAME} v{d['format_version']}, markup {d['markup']}",
         f"training images: {d['training_images'] if d['training_images'] is not None else 'unknown'}",
         f"detector calibration: {'present' if d['detector_calibration'] else 'absent'}",
+        "residual threshold: "
+        + ("none (tracker default)" if d["max_quality"] is None
+           else f"{d['max_quality']:.3f} (robust fit: {d['max_robust_quality']:.3f})"),  # fmt: skip
+        "identity descriptor: "
+        + ("none (not trained from a clip)" if d["identity"] is None
+           else f"{d['identity']['model']} from {d['identity']['n_faces']} faces"),  # fmt: skip
         f"fitting levels: {len(d['levels'])}",
     ]
     for lv in d["levels"]:

@@ -1,25 +1,39 @@
-"""Face tracking with a person-specific AAM (paper §3.2, DESIGN §4).
+"""Face tracking with a person-specific AAM (paper §3.2, DESIGN §4): the
+model's person only, in every frame that shows them.
 
-The first frame (and any frame after a lost one) starts from the Haar
-cascade's detection mapped to a starting shape (:mod:`pyengine.aam.detect`);
-every later frame starts from the previous frame's fit. A fit **fails** when
+Each frame starts from the previous frame's fit, unless it starts a new shot
+(:func:`cut_signature`: the grey histogram of a strided thumbnail jumps by
+more than ``cut_threshold``), where the old shape says nothing. A fit
+**fails** when
 
 * the parameters diverged, or the shape left the image,
 * its quality score (the normalised residual, :mod:`pyengine.aam.fit`) is above
-  ``max_quality``,
+  ``max_quality`` -- by default the model's own threshold, calibrated on its
+  training images (:func:`pyengine.aam.model.calibrate_quality`): a person's
+  AAM reconstructs its person far better than anyone else, so this is the
+  first identity test,
 * a similarity-free shape parameter lies beyond ``±max_sigma`` standard
   deviations of the training set (unless the refit from a new detection
   lands on the same shape: standard deviations from ~16 training images
-  understate how far a performance goes, measured on the demo videos), or
+  understate how far a performance goes, measured on the demo videos),
 * a triangle of the mesh folded over (hole triangles and the template's
-  brow-top slivers excluded: :func:`~pyengine.aam.landmarks.fold_test_triangles`).
+  brow-top slivers excluded: :func:`~pyengine.aam.landmarks.fold_test_triangles`), or
+* its centre lies on a face another tracked person holds in this frame
+  (``exclude``: several people, :class:`pyengine.engine.Engine`).
 
-On a failure the tracker detects the face again and refits; if that fails
-too, the frame is skipped (``tracked: false``) and the next frame starts
-from a detection. Optional smoothing (``smoothing`` in [0, 1)) is an
-exponential moving average of the fine-level shape parameters in image
-coordinates; the tracker itself continues from the unsmoothed fit, so the
-smoothing adds no drift.
+On a failure the tracker detects again: with dlib installed
+(:mod:`pyengine.aam.identity`) dlib's HOG faces with dlib's 68 landmarks as
+the starting shapes and, when the model holds its person's descriptor,
+every face's descriptor compared with it (another person is refused before
+any fit); otherwise the Haar cascades (frontal, then profile) with the
+model's box calibration. The faces are fitted in turn. When none fits but
+one was identified as the person, the frame gets that face's dlib landmarks
+projected on the person's shape model (``source: "detector"``); otherwise the
+frame is skipped (``tracked: false``) and the next frame starts from a
+detection. Optional smoothing (``smoothing`` in [0, 1)) is an exponential
+moving average of the fine-level shape parameters in image coordinates; the
+tracker itself continues from the unsmoothed fit, so the smoothing adds no
+drift.
 
 :func:`track_video` is the ``pyengine track`` command's loop: PyAV decodes
 the video, one JSON line per frame is written::
@@ -36,17 +50,27 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..errors import MissingExtraError
 from . import detect
+from . import identity as idn
 from .fit import FitResult, get_fitter
 from .landmarks import fold_test_triangles, folded_triangles, normalised_error
 
-DEFAULT_MAX_QUALITY = 0.6
+DEFAULT_MAX_QUALITY = 0.6  # models without a calibrated threshold (hand-built ones)
+DEFAULT_ROBUST_MAX_QUALITY = 0.45  # the same for the robust fit's score
 DEFAULT_MAX_SIGMA = 3.0
 SMOOTHERS = ("one_euro", "ema")  # the shape filter of `smoothing` (DESIGN §10)
 # how fast the One Euro filter's cutoff rises with the speed (eye-corner distances / s), for the similarity
 # and for the shape modes (expressions move faster than heads: measured with `pyengine bench look`)
 ONE_EURO_BETA = (32.0, 512.0)
 ONE_EURO_D_CUTOFF = 1.0  # Hz, the velocity's smoothing
+#: A shot cut: the grey histograms of consecutive frames differ by more than this (L1, of 2).
+CUT_THRESHOLD = 0.5
+#: At most this many detected faces are fitted per re-detection.
+MAX_CANDIDATES = 3
+#: Re-detection: "auto" (dlib's HOG + landmarks where the annotate extra is installed, else the
+#: Haar cascades), "dlib", "haar".
+FINDERS = ("auto", "dlib", "haar")
 
 
 @dataclass
@@ -56,23 +80,27 @@ class TrackResult:
     tracked: bool
     shape: np.ndarray | None  # (68, 2) image pixels (smoothed when smoothing is on)
     quality: float | None
-    source: str  # "track" (from the previous frame), "detect" (after a (re)detection), "none"
+    source: str  # "track" (from the previous frame), "detect" (after a (re)detection), "detector" (the
+    # person identified but the AAM failed: the detector's landmarks on the shape model), "none"
     reason: str = ""  # why the last attempt failed (empty when tracked)
     fit: FitResult | None = None
 
 
 class Tracker:
-    """Frame-to-frame AAM tracking of one face."""
+    """Frame-to-frame AAM tracking of one person's face (the model's person)."""
 
     def __init__(
         self,
         model,
         backend: str = "auto",
         device: str | None = None,
-        max_quality: float = DEFAULT_MAX_QUALITY,
+        max_quality: float | None = None,
         max_sigma: float = DEFAULT_MAX_SIGMA,
         smoothing: float = 0.0,
         smoother: str = "one_euro",
+        identity: bool | None = None,
+        finder: str = "auto",
+        cut_threshold: float = CUT_THRESHOLD,
         **fit_options,
     ):
         if not 0.0 <= smoothing < 1.0:
@@ -80,12 +108,32 @@ class Tracker:
         if smoother not in SMOOTHERS:
             raise ValueError(f"smoother must be one of {SMOOTHERS}, got {smoother!r}")
         self.smoother = smoother
+        if finder not in FINDERS:
+            raise ValueError(f"unknown finder {finder!r} (choose from {', '.join(FINDERS)})")
         self.model = model
         self.fitter = get_fitter(model, backend, device, **fit_options)
+        if max_quality is None:  # the model's own threshold, calibrated on its training set (model.py)
+            robust = fit_options.get("robust") is not None  # the robust fit reports the robust score
+            mq = getattr(model, "max_robust_quality" if robust else "max_quality", None)
+            max_quality = (DEFAULT_ROBUST_MAX_QUALITY if robust else DEFAULT_MAX_QUALITY) if mq is None else mq
         self.max_quality = float(max_quality)
         self.max_sigma = float(max_sigma)
         self.smoothing = float(smoothing)
         self.agree = 0.01  # two fits agree: mean landmark distance below 1% of the outer-eye-corner distance
+        have_dlib = finder != "haar" and idn.available()
+        if finder == "dlib" and not have_dlib:
+            raise MissingExtraError(f"finder 'dlib' needs the annotate extra: {idn.INSTALL_HINT}")
+        self.finder = idn.FaceFinder() if have_dlib else None
+        info = getattr(model, "identity", None)
+        want_id = identity if identity is not None else True
+        if identity and (info is None or not have_dlib):
+            raise MissingExtraError(
+                "identity checks need a model trained from a clip (with its face descriptor) and the annotate "
+                f"extra: {idn.INSTALL_HINT}"
+            )
+        self.descriptor = np.asarray(info["descriptor"], dtype=np.float64) if want_id and info and have_dlib else None
+        self.id_threshold = float(info.get("threshold", idn.SAME_PERSON)) if info else idn.SAME_PERSON
+        self.cut_threshold = float(cut_threshold)
         self.reset()
 
     @property
@@ -95,8 +143,14 @@ class Tracker:
     def reset(self) -> None:
         self.previous: np.ndarray | None = None
         self._smooth_c: np.ndarray | None = None
+        self._thumb: np.ndarray | None = None
+        self._known: list[tuple[np.ndarray, float]] = []  # last detection's boxes and descriptor distances
         self.frames = 0
         self.detections = 0
+        self.cuts = 0
+        self.descriptors = 0  # descriptor computations
+        self.rejected_identity = 0  # detections refused as another person (descriptor)
+        self.from_detector = 0  # frames given the detector's landmarks (the AAM fit failed on the person)
 
     def failure(self, r: FitResult, image_shape) -> str:
         """Why ``r`` is a failed fit ("" when it is good)."""
@@ -115,12 +169,119 @@ class Tracker:
             return "folded mesh"
         return ""
 
-    def _detect_start(self, image) -> np.ndarray | None:
+    # ---- shot cuts
+    def is_cut(self, image) -> bool:
+        """Whether ``image`` starts a new shot: the L1 distance of the grey histograms (16 bins) of
+        a strided thumbnail of this frame and the last is above ``cut_threshold`` (of 2)."""
+        t = cut_signature(image)
+        prev, self._thumb = self._thumb, t
+        return prev is not None and float(np.abs(t - prev).sum()) > self.cut_threshold
+
+    # ---- (re-)detection
+    def _candidates(self, image, exclude) -> tuple[list[tuple[str, np.ndarray, float | None]], str]:
+        """Starting shapes from a detection, best first: ``(kind, start shape, descriptor distance)``
+        and, when every face found was refused, why."""
         self.detections += 1
-        boxes = detect.detect(image)
-        if len(boxes) == 0:
+        grey = idn.grey_u8(image)
+        out: list[tuple[str, np.ndarray, float | None]] = []
+        why = "no face detected"
+        known, self._known = self._known, []
+        if self.finder is not None:
+            for box, shape, _ in self.finder.find(grey):
+                if _inside_any(shape.mean(axis=0), exclude):
+                    why = "only other tracked people"
+                    continue
+                d = None
+                if self.descriptor is not None:
+                    d = _known_distance(box, known)
+                    if d is None:
+                        self.descriptors += 1
+                        d = idn.distance(idn.descriptor(image, shape), self.descriptor)
+                    self._known.append((box, d))
+                    if d > self.id_threshold:
+                        self.rejected_identity += 1
+                        why = f"not the model's person (descriptor distance {d:.2f} > {self.id_threshold:g})"
+                        continue
+                out.append(("dlib", shape, d))
+            if self.descriptor is not None:
+                out.sort(key=lambda c: c[2])
+        if not out and self.descriptor is None:  # the cascades: no identity to check, the residual decides
+            for box in detect.detect(grey, profile=True):
+                start = detect.initial_shape(self.model, box)
+                if not _inside_any(start.mean(axis=0), exclude):
+                    out.append(("haar", start, None))
+        return out[:MAX_CANDIDATES], why
+
+    def step(self, image: np.ndarray, exclude=None) -> TrackResult:
+        """Track the face in the next frame ``image`` (RGB or grey). ``exclude``: shapes of other
+        people tracked in this frame (their faces are never taken for this one)."""
+        self.frames += 1
+        exclude = [] if exclude is None else list(exclude)
+        if self.is_cut(image):  # a new shot: the old shape says nothing about where the face is
+            self.cuts += 1
+            self.previous = None
+            self._known = []
+        reason = "no face detected"
+        last: FitResult | None = None
+        sigma_only: FitResult | None = None
+        identified: np.ndarray | None = None  # the person's landmarks from the detector (descriptor match)
+
+        def attempt(source, start) -> TrackResult | None:
+            nonlocal reason, last, sigma_only
+            r = self.fitter.fit(image, start)
+            last = r
+            why = self.failure(r, np.shape(image))
+            if not why and _inside_any(r.shape.mean(axis=0), exclude):
+                why = "on another tracked person"
+            if why.startswith("shape mode"):
+                # beyond ±max_sigma alone: σ from ~16 training images understates the spread of a
+                # performance, so a fit that an independent start (the re-detection) reproduces is
+                # kept; one the refit does not reproduce fails
+                if sigma_only is not None and normalised_error(r.shape, sigma_only.shape) < self.agree:
+                    why = ""
+                sigma_only = r
+            if not why:
+                self.previous = r.shape
+                return TrackResult(True, self._smooth(r.shape, source), r.quality, source, "", r)
+            reason = why
             return None
-        return detect.initial_shape(self.model, boxes[0])
+
+        if self.previous is not None:
+            got = attempt("track", self.previous)
+            if got is not None:
+                return got
+        cands, why = self._candidates(image, exclude)
+        if not cands:
+            reason = why
+        for _kind, start, d in cands:
+            got = attempt("detect", start)
+            if got is not None:
+                return got
+            if d is not None and identified is None:
+                identified = start
+        if identified is not None:
+            # the person is there (their descriptor) but the AAM cannot fit them: the frame gets
+            # the detector's landmarks projected on the person's shape model
+            shape = self._project(identified)
+            self.from_detector += 1
+            self.previous = shape
+            return TrackResult(True, self._smooth(shape, "detector"), None, "detector", reason, last)
+        self.previous = None
+        self._smooth_c = None
+        q = None if last is None or not np.isfinite(last.quality) else float(last.quality)
+        return TrackResult(False, None, q, "none", reason, last)
+
+    def _project(self, shape: np.ndarray) -> np.ndarray:
+        """``shape`` (image pixels) projected on the fine level's shape model (similarity + modes,
+        each mode clipped to ±max_sigma)."""
+        from .model import from_level, to_level
+
+        lv = self.fitter.levels[0]
+        c = np.array(self.fitter.project(0, to_level(shape, lv.image_scale)), dtype=np.float64)
+        sd = np.asarray(self.model.levels[0].shape_sd, dtype=np.float64)
+        if sd.size:
+            c[4:] = np.clip(c[4:], -self.max_sigma * sd, self.max_sigma * sd)
+        return from_level(self.fitter.shape_of(0, c), lv.image_scale)
 
     def _smooth(self, shape: np.ndarray, source: str) -> np.ndarray:
         """The shape drawn: ``shape`` filtered in time on the fine level's parameters ``c``
@@ -160,37 +321,42 @@ class Tracker:
         # |Δc| over the orthonormal basis is sqrt(68) × the RMS landmark move
         return from_level(self.fitter.shape_of(0, f(c, np.sqrt(68.0) * max(eye, 1.0))), scale)
 
-    def step(self, image: np.ndarray) -> TrackResult:
-        """Track the face in the next frame ``image`` (RGB or grey)."""
-        self.frames += 1
-        reason = "no face detected"
-        last: FitResult | None = None
-        attempts = [("track", self.previous)] if self.previous is not None else []
-        attempts.append(("detect", None))
-        sigma_only: FitResult | None = None
-        for source, start in attempts:
-            if start is None:
-                start = self._detect_start(image)
-                if start is None:
-                    break
-            r = self.fitter.fit(image, start)
-            last = r
-            why = self.failure(r, np.shape(image))
-            if why.startswith("shape mode"):
-                # beyond ±max_sigma alone: σ from ~16 training images understates the spread of a
-                # performance, so a fit that an independent start (the re-detection) reproduces is
-                # kept; one the refit does not reproduce fails
-                if sigma_only is not None and normalised_error(r.shape, sigma_only.shape) < self.agree:
-                    why = ""
-                sigma_only = r
-            if not why:
-                self.previous = r.shape
-                return TrackResult(True, self._smooth(r.shape, source), r.quality, source, "", r)
-            reason = why
-        self.previous = None
-        self._smooth_c = None
-        q = None if last is None or not np.isfinite(last.quality) else float(last.quality)
-        return TrackResult(False, None, q, "none", reason, last)
+
+
+def cut_signature(image) -> np.ndarray:
+    """A frame's shot signature: the normalised 16-bin histogram of the grey of every 8th pixel."""
+    a = np.asarray(image)[::8, ::8]
+    g = a[..., 0] * 0.299 + a[..., 1] * 0.587 + a[..., 2] * 0.114 if a.ndim == 3 and a.shape[2] >= 3 else a
+    h, _ = np.histogram(g, bins=16, range=(0, 256))
+    return h / max(1, h.sum())
+
+
+def _inside_any(point, shapes) -> bool:
+    """Whether ``point`` lies inside the landmark bounding box of any of ``shapes``."""
+    for s in shapes:
+        s = np.asarray(s)
+        lo, hi = s.min(axis=0), s.max(axis=0)
+        if lo[0] <= point[0] <= hi[0] and lo[1] <= point[1] <= hi[1]:
+            return True
+    return False
+
+
+def _iou(a, b) -> float:
+    ax, ay, aw, ah = a
+    bx, by, bw, bh = b
+    ix = max(0.0, min(ax + aw, bx + bw) - max(ax, bx))
+    iy = max(0.0, min(ay + ah, by + bh) - max(ay, by))
+    inter = ix * iy
+    return inter / (aw * ah + bw * bh - inter) if inter > 0 else 0.0
+
+
+def _known_distance(box, known) -> float | None:
+    """The descriptor distance of the last detection's box that overlaps ``box`` (IoU > 0.5): the
+    same face one frame on, no new descriptor needed."""
+    for b, d in known:
+        if _iou(box, b) > 0.5:
+            return d
+    return None
 
 
 # --------------------------------------------------------------------------

@@ -68,6 +68,7 @@ MIN_EYE_DISTANCE = 20.0
 #: Scanned frames in which the face orientation (quarter turns) is searched for.
 ORIENTATION_TRIES = 5
 PREVIEW_NAME = "preview.png"
+PEOPLE_NAME = "people.png"
 MANIFEST_NAME = "annotations.json"
 
 DETECTORS = ("dlib",)
@@ -90,6 +91,7 @@ class Detection:
     shape: np.ndarray  # (68, 2)
     score: float
     box: tuple[float, float, float, float]  # x, y, w, h
+    person: int = -1  # which of the clip's people (Scan.people), -1 when unknown
 
 
 def _dlib_model_path() -> str:
@@ -128,6 +130,19 @@ class DlibDetector:
         self.max_side = int(max_side)
 
     def detect(self, rgb: np.ndarray, previous: np.ndarray | None = None) -> Detection | None:
+        """The face nearest ``previous`` (else the largest) of :meth:`detect_all`."""
+        faces = self.detect_all(rgb)
+        if not faces:
+            return None
+        if previous is not None:
+            c = np.asarray(previous).mean(axis=0)
+            k = int(np.argmin([np.hypot(*(d.shape.mean(axis=0) - c)) for d in faces]))
+        else:
+            k = int(np.argmax([d.box[2] * d.box[3] for d in faces]))
+        return faces[k]
+
+    def detect_all(self, rgb: np.ndarray) -> list[Detection]:
+        """Every face in the frame, largest first."""
         import cv2
 
         dlib = self._dlib
@@ -139,18 +154,16 @@ class DlibDetector:
         if len(rects) == 0:
             rects, scores, _ = self._boxes.run(small, 1, 0.0)  # small faces: one upsampling
         if len(rects) == 0:
-            return None
+            return []
         boxes = np.array([[r.left(), r.top(), r.width(), r.height()] for r in rects], dtype=np.float64) / f
-        if previous is not None:
-            c = np.asarray(previous).mean(axis=0)
-            k = int(np.argmin(np.hypot(boxes[:, 0] + boxes[:, 2] / 2 - c[0], boxes[:, 1] + boxes[:, 3] / 2 - c[1])))
-        else:
-            k = int(np.argmax(boxes[:, 2] * boxes[:, 3]))
-        x, y, bw, bh = boxes[k]
-        rect = dlib.rectangle(int(round(x)), int(round(y)), int(round(x + bw)), int(round(y + bh)))
-        s = self._predictor(img, rect)
-        shape = np.array([[s.part(i).x, s.part(i).y] for i in range(s.num_parts)], dtype=np.float64)
-        return Detection(shape=shape, score=float(scores[k]), box=(float(x), float(y), float(bw), float(bh)))
+        out = []
+        for k in np.argsort(-boxes[:, 2] * boxes[:, 3], kind="stable"):
+            x, y, bw, bh = boxes[k]
+            rect = dlib.rectangle(int(round(x)), int(round(y)), int(round(x + bw)), int(round(y + bh)))
+            s = self._predictor(img, rect)
+            shape = np.array([[s.part(i).x, s.part(i).y] for i in range(s.num_parts)], dtype=np.float64)
+            out.append(Detection(shape=shape, score=float(scores[k]), box=(float(x), float(y), float(bw), float(bh))))
+        return out
 
 
 def get_detector(name: str = "dlib", **options):
@@ -213,6 +226,20 @@ def _from_upright(points: np.ndarray, turns: int, upright_shape) -> np.ndarray:
 
 
 @dataclass
+class Person:
+    """One identity found in a clip (dlib's face descriptor, clustered)."""
+
+    label: int  # 0 = seen in most frames
+    frames: int  # scanned frames showing them
+    first_frame: int  # clip frame number of their first appearance
+    descriptor: np.ndarray  # (128,) mean descriptor
+    spread: float  # 95th percentile distance of their descriptors to the mean
+    n_descriptors: int
+    crop_frame: int  # the clip frame of their preview crop
+    crop_shape: np.ndarray  # (68, 2) the face in that frame
+
+
+@dataclass
 class Scan:
     """Per scanned frame: the detection (None when no face), and the clip's facts."""
 
@@ -225,6 +252,9 @@ class Scan:
     step: int
     seconds: float
     reasons: dict[str, int] = field(default_factory=dict)  # why frames are not candidates
+    faces: list[list[Detection]] | None = None  # every face of each scanned frame (with identify=True)
+    people: list[Person] | None = None  # the identities in the clip, most seen first (identify_people)
+    person: int | None = None  # which of them ``detections`` follows (select_person)
 
     def shape_at(self, frame: int) -> np.ndarray | None:
         try:
@@ -234,9 +264,16 @@ class Scan:
         return None if d is None else d.shape
 
 
-def scan_video(video, detector, step: int | None = None, progress: bool = False, max_frames: int | None = None) -> Scan:
+def scan_video(video, detector, step: int | None = None, progress: bool = False, max_frames: int | None = None,
+               identify: bool = False) -> Scan:  # fmt: skip
     """Run ``detector`` on every ``step``-th frame of ``video`` (default: every frame up to
-    :data:`MAX_SCAN`, then the step that keeps the scan near that) and mark the candidates."""
+    :data:`MAX_SCAN`, then the step that keeps the scan near that) and mark the candidates.
+
+    With ``identify``: every face of every frame is kept (``Scan.faces``), faces are linked from
+    frame to frame into tracks (box overlap), a few faces of each track get dlib's identity
+    descriptor, and the descriptors are clustered into people (``Scan.people``,
+    :func:`identify_people`); ``detections`` then follow the person seen most
+    (:func:`select_person` picks another)."""
     from ..video.io import Reader, frame_to_rgb
 
     if os.fspath(video) == "-":
@@ -254,6 +291,8 @@ def scan_video(video, detector, step: int | None = None, progress: bool = False,
     size = (reader.info.height, reader.info.width)
     n = found = 0
     prev = None
+    all_faces: list[list[Detection]] = []
+    tracks = _FaceTracks()
     bar = Progress(declared if max_frames is None else min(declared or max_frames, max_frames), progress,
                    label="annotate: scan")  # fmt: skip
     try:
@@ -275,18 +314,24 @@ def scan_video(video, detector, step: int | None = None, progress: bool = False,
                 d = None
                 for k in dict.fromkeys(order):
                     up = _upright(rgb, k)
-                    d = detector.detect(up)
+                    faces = _detect_faces(detector, up, None, identify)
+                    d = _nearest(faces, None)
                     if d is not None:
                         turns = k
                         break
             else:
                 k = turns or 0
                 up = _upright(rgb, k)
-                d = detector.detect(up, None if prev is None else _to_upright(prev, k, size))
-            if d is not None and k:
-                d.shape = _from_upright(d.shape, k, up.shape)
+                faces = _detect_faces(detector, up, None if prev is None else _to_upright(prev, k, size), identify)
+                d = _nearest(faces, None if prev is None else _to_upright(prev, k, size))
+            if identify:
+                tracks.add(len(indices), faces, up)
+            for f in faces:
+                if k:
+                    f.shape = _from_upright(f.shape, k, up.shape)
             indices.append(i)
             dets.append(d)
+            all_faces.append(faces)
             prev = d.shape if d is not None else prev
             found += d is not None
             bar.update(n, status=f"{len(indices)} scanned, face in {found}")
@@ -295,8 +340,169 @@ def scan_video(video, detector, step: int | None = None, progress: bool = False,
         bar.close()
     scan = Scan(indices, dets, [], n if max_frames is None else min(n, max_frames), size, 90 * (turns or 0), step,
                 time.perf_counter() - t0)  # fmt: skip
+    if identify:
+        scan.faces = all_faces
+        identify_people(scan, tracks)
+        if scan.people:
+            select_person(scan, 0)
     _mark_candidates(scan)
+    scan.seconds = time.perf_counter() - t0
     return scan
+
+
+def _detect_faces(detector, rgb, previous, every: bool) -> list[Detection]:
+    """Every face (a detector with ``detect_all``, when ``every``), else the one ``detect`` gives."""
+    if every and hasattr(detector, "detect_all"):
+        return list(detector.detect_all(rgb))
+    d = detector.detect(rgb, previous) if previous is not None else detector.detect(rgb)
+    return [] if d is None else [d]
+
+
+def _nearest(faces: list[Detection], previous) -> Detection | None:
+    """The face nearest ``previous`` (else the largest)."""
+    if not faces:
+        return None
+    if previous is None or len(faces) == 1:
+        return max(faces, key=lambda d: d.box[2] * d.box[3]) if len(faces) > 1 else faces[0]
+    c = np.asarray(previous).mean(axis=0)
+    return min(faces, key=lambda d: float(np.hypot(*(d.shape.mean(axis=0) - c))))
+
+
+#: A face track gets a descriptor on its first DESCRIBE_FIRST faces, then on every DESCRIBE_EVERY-th.
+DESCRIBE_FIRST = 2
+DESCRIBE_EVERY = 24
+
+
+class _FaceTracks:
+    """Faces linked from scanned frame to scanned frame (box IoU > 0.3 with the track's face in the
+    frame before), with dlib's descriptor on a few faces of each track."""
+
+    def __init__(self):
+        self.members: list[list[tuple[int, int]]] = []  # per track: (scan position, face index)
+        self.descriptors: list[list[np.ndarray]] = []
+        self._last: list[tuple[int, tuple]] = []  # (track, box) of the previous scanned frame
+
+    def add(self, pos: int, faces: list[Detection], rgb: np.ndarray) -> None:
+        from ..aam import identity as idn
+        from ..aam.track import _iou
+
+        taken: set[int] = set()
+        now = []
+        for j, f in enumerate(faces):
+            best, best_iou = None, 0.3
+            for t, box in self._last:
+                v = _iou(f.box, box)
+                if t not in taken and v > best_iou:
+                    best, best_iou = t, v
+            if best is None:
+                best = len(self.members)
+                self.members.append([])
+                self.descriptors.append([])
+            taken.add(best)
+            m = self.members[best]
+            m.append((pos, j))
+            if len(m) <= DESCRIBE_FIRST or len(m) % DESCRIBE_EVERY == 0:
+                self.descriptors[best].append(idn.descriptor(rgb, f.shape))
+            now.append((best, f.box))
+        self._last = now
+
+
+def identify_people(scan: Scan, tracks: _FaceTracks) -> None:
+    """Cluster the tracks' descriptors (:func:`pyengine.aam.identity.cluster`) into people; a track
+    is the person most of its descriptors fall to. Fills ``scan.people`` (most frames first) and
+    ``Detection.person`` of every face."""
+    from ..aam import identity as idn
+
+    owners = [t for t, ds in enumerate(tracks.descriptors) for _ in ds]
+    if not owners:
+        scan.people = []
+        return
+    x = np.stack([d for ds in tracks.descriptors for d in ds])
+    labels = idn.cluster(x)
+    track_label = {}
+    for t in range(len(tracks.members)):
+        lab = labels[[k for k, o in enumerate(owners) if o == t]]
+        track_label[t] = int(np.bincount(lab).argmax()) if lab.size else -1
+    frames: dict[int, set[int]] = {}
+    for t, mem in enumerate(tracks.members):
+        for pos, j in mem:
+            scan.faces[pos][j].person = track_label[t]
+            frames.setdefault(track_label[t], set()).add(pos)
+    people = []
+    for lab, pos in frames.items():
+        if lab < 0:
+            continue
+        ds = x[labels == lab]
+        mean = ds.mean(axis=0)
+        first = min(pos)
+        # the preview crop: their largest face
+        best = max(((p, f) for p in pos for f in scan.faces[p] if f.person == lab), key=lambda pf: pf[1].box[2])
+        people.append(Person(lab, len(pos), scan.indices[first], mean,
+                             float(np.percentile(np.linalg.norm(ds - mean, axis=1), 95)), int(len(ds)),
+                             scan.indices[best[0]], best[1].shape.copy()))  # fmt: skip
+    people.sort(key=lambda p: (-p.frames, p.first_frame))
+    remap = {p.label: k for k, p in enumerate(people)}
+    for k, p in enumerate(people):
+        p.label = k
+    for fs in scan.faces:
+        for f in fs:
+            f.person = remap.get(f.person, -1)
+    scan.people = people
+
+
+def select_person(scan: Scan, label: int) -> None:
+    """Make ``scan.detections`` follow person ``label`` (their largest face in each frame, None where
+    they are not seen) and re-mark the candidates."""
+    if scan.faces is None or scan.people is None or not 0 <= label < len(scan.people):
+        raise UsageError(f"no person {label} in the clip")
+    dets = []
+    for fs in scan.faces:
+        mine = [f for f in fs if f.person == label]
+        dets.append(max(mine, key=lambda f: f.box[2] * f.box[3]) if mine else None)
+    scan.detections = dets
+    scan.person = label
+    _mark_candidates(scan)
+
+
+def person_in_image(scan: Scan, image_path, detector) -> int:
+    """Which of ``scan.people`` the (largest) face in the photo ``image_path`` is; a
+    :class:`UsageError` when it shows no face or nobody in the clip."""
+    from ..aam import identity as idn
+    from ..aam.model import read_image
+
+    img = read_image(image_path)
+    faces = detector.detect_all(img) if hasattr(detector, "detect_all") else [detector.detect(img)]
+    faces = [f for f in faces if f is not None]
+    if not faces:
+        raise UsageError(f"--person {image_path}: no face found in the image")
+    f = max(faces, key=lambda d: d.box[2] * d.box[3])
+    d = idn.descriptor(img, f.shape)
+    if not scan.people:
+        raise UsageError("no identifiable face in the clip")
+    dist = [idn.distance(d, p.descriptor) for p in scan.people]
+    k = int(np.argmin(dist))
+    if dist[k] > idn.SAME_PERSON:
+        raise UsageError(f"--person {image_path}: the face is nobody in the clip (nearest: person {k}, "
+                         f"descriptor distance {dist[k]:.2f} > {idn.SAME_PERSON:g})")  # fmt: skip
+    return k
+
+
+def people_sheet(video, scan: Scan, cell: int = 160) -> np.ndarray:
+    """One crop per person (their largest face), labelled with their number and frame count."""
+    frames = _read_frames(video, {p.crop_frame for p in scan.people})
+    imgs = [frames[p.crop_frame] for p in scan.people]
+    labels = [f"person {p.label}: {p.frames} frames" for p in scan.people]
+    return make_preview(imgs, [p.crop_shape for p in scan.people], labels, cell=cell, columns=len(imgs))
+
+
+def describe_people(scan: Scan) -> str:
+    """``--list-people``: one line per person."""
+    lines = [f"{len(scan.people)} {'person' if len(scan.people) == 1 else 'people'} in the clip "
+             f"({len(scan.indices)} frames scanned):"]  # fmt: skip
+    for p in scan.people:
+        lines.append(f"  person {p.label}: {p.frames} frames, first at frame {p.first_frame}, "
+                     f"{p.n_descriptors} descriptors (spread {p.spread:.2f})")  # fmt: skip
+    return "\n".join(lines)
 
 
 def _mark_candidates(scan: Scan) -> None:
@@ -554,6 +760,38 @@ class Annotation:
     refinement: Refinement | None = None
     model: object | None = None
     seconds: dict = field(default_factory=dict)
+    identity: dict | None = None  # the person's descriptor (the model's ``identity``), when identified
+
+
+def identity_record(scan: Scan) -> dict | None:
+    """The model header's ``identity`` of the scan's chosen person (None when not identified)."""
+    from ..aam import identity as idn
+
+    if not scan.people or scan.person is None:
+        return None
+    p = scan.people[scan.person]
+    return {
+        "model": idn.DESCRIPTOR_MODEL,
+        "descriptor": [float(v) for v in p.descriptor],
+        "n_faces": int(p.n_descriptors),
+        "frames": int(p.frames),
+        "spread": round(float(p.spread), 5),
+        "threshold": idn.SAME_PERSON,
+        "people_in_clip": len(scan.people),
+        "source": "clip",
+    }
+
+
+def scan_people(video, detector: str | object = "dlib", step: int | None = None, progress: bool = False) -> Scan:
+    """The scan of ``video`` with its people identified (``--list-people``)."""
+    det = get_detector(detector) if isinstance(detector, str) else detector
+    return scan_video(video, det, step=step, progress=progress, identify=_can_identify(det))
+
+
+def _can_identify(det) -> bool:
+    from ..aam import identity as idn
+
+    return hasattr(det, "detect_all") and idn.available()
 
 
 def annotate_video(
@@ -569,16 +807,28 @@ def annotate_video(
     progress: bool = False,
     name_hint: str | None = None,
     seed: int = 0,
+    person: str | None = None,
 ) -> Annotation:
     """Annotate ``video`` into ``outdir`` (steps 1-4 of the module docstring). With ``refine`` the
-    trained model (on the refined landmarks) is in the result's ``model``."""
+    trained model (on the refined landmarks) is in the result's ``model``.
+
+    One person only: where the identity descriptor is available, the clip's faces are clustered
+    into people and the frames are those of the person seen most, or of the one the photo
+    ``person`` shows (a :class:`UsageError` when nobody in the clip)."""
     from ..aam.model import MIN_IMAGES, TrainingConfig, train
 
     if not isinstance(n_frames, int) or n_frames < MIN_IMAGES:
         raise UsageError(f"--frames must be at least {MIN_IMAGES}, got {n_frames!r}")
     det = get_detector(detector) if isinstance(detector, str) else detector
+    if person is not None and not _can_identify(det):
+        raise MissingExtraError(f"--person needs dlib's face descriptor: {INSTALL_HINT}")
     times = {}
-    scan = scan_video(video, det, step=step, progress=progress)
+    scan = scan_video(video, det, step=step, progress=progress, identify=_can_identify(det))
+    if person is not None:
+        select_person(scan, person_in_image(scan, person, det))
+    if scan.people and len(scan.people) > 1:
+        say(progress, f"annotate: {len(scan.people)} people in the clip; training person {scan.person} "
+                      f"({scan.people[scan.person].frames} frames; --list-people to see them)")  # fmt: skip
     times["scan"] = round(scan.seconds, 3)
     cand = [k for k, ok in enumerate(scan.candidate) if ok]
     label = os.fspath(video)
@@ -620,9 +870,12 @@ def annotate_video(
         times["train"] = round(time.perf_counter() - t, 3)
     names = [f"{k:03d}" for k in range(len(images))]
     write_annotations(outdir, video, images, shapes, det_shapes, names, chosen, scan, det, refinement, uncrossed)
+    ident = identity_record(scan)
+    if model is not None:
+        model.identity = ident
     say(progress, f"annotate: wrote {len(images)} frames + {PREVIEW_NAME} to {outdir}")
     return Annotation(os.fspath(outdir), name, chosen, names, images, shapes, det_shapes, scan, refinement, model,
-                      times)  # fmt: skip
+                      times, ident)  # fmt: skip
 
 
 def write_annotations(outdir, video, images, shapes, det_shapes, names, frames, scan, det, refinement,
@@ -636,7 +889,7 @@ def write_annotations(outdir, video, images, shapes, det_shapes, names, frames, 
     except OSError as e:
         raise InputFileError(f"cannot create the directory: {e.strerror}", outdir) from None
     stale = [fn for fn in os.listdir(outdir) if os.path.splitext(fn)[1].lower() in (".png", ".pts", ".ljson")
-             and fn != PREVIEW_NAME and os.path.splitext(fn)[0] not in names]  # fmt: skip
+             and fn not in (PREVIEW_NAME, PEOPLE_NAME) and os.path.splitext(fn)[0] not in names]  # fmt: skip
     if stale:
         raise UsageError(f"{outdir} already holds other images or landmarks ({stale[0]}, ...): "
                          "give an empty or new directory")  # fmt: skip
@@ -666,8 +919,13 @@ def write_annotations(outdir, video, images, shapes, det_shapes, names, frames, 
         "frames_usable": int(sum(scan.candidate)),
         "not_usable": scan.reasons,
         "rotation": scan.rotation,
+        "people": None if scan.people is None else [
+            {"person": p.label, "frames": p.frames, "first_frame": p.first_frame, "descriptors": p.n_descriptors,
+             "spread": round(p.spread, 4)} for p in scan.people
+        ],
+        "person": scan.person,
         "images": records,
-    }
+    }  # fmt: skip
     tmp = os.path.join(outdir, MANIFEST_NAME + ".tmp")
     with open(tmp, "w", encoding="utf-8") as f:
         json.dump(manifest, f, indent=1)
@@ -679,6 +937,8 @@ def write_annotations(outdir, video, images, shapes, det_shapes, names, frames, 
             tag = " AAM" if refinement.kept[k] else " det"
         labels.append(f"{name}  #{i}{tag}")
     _write_png(os.path.join(outdir, PREVIEW_NAME), make_preview(images, shapes, labels))
+    if scan.people:
+        _write_png(os.path.join(outdir, PEOPLE_NAME), people_sheet(video, scan))
 
 
 def load_training_dir(directory):
@@ -687,10 +947,13 @@ def load_training_dir(directory):
     from ..aam.model import load_training_set
 
     directory = os.fspath(directory)
-    prev = os.path.join(directory, PREVIEW_NAME)
-    stem = os.path.splitext(PREVIEW_NAME)[0]
-    has_marks = any(os.path.exists(os.path.join(directory, stem + e)) for e in (".pts", ".ljson"))
-    if not os.path.isfile(prev) or has_marks:
+    sheets = set()
+    for sheet in (PREVIEW_NAME, PEOPLE_NAME):  # annotate's sheets, unless the user landmarked one
+        stem = os.path.splitext(sheet)[0]
+        has_marks = any(os.path.exists(os.path.join(directory, stem + e)) for e in (".pts", ".ljson"))
+        if os.path.isfile(os.path.join(directory, sheet)) and not has_marks:
+            sheets.add(sheet)
+    if not sheets:
         return load_training_set(directory)
     # the same loader on a view of the directory without the preview: hard links (or copies) in a
     # hidden folder beside the files, so that messages still name the user's files
@@ -701,7 +964,7 @@ def load_training_dir(directory):
     try:
         for fn in os.listdir(directory):
             src = os.path.join(directory, fn)
-            if fn == PREVIEW_NAME or fn.startswith(".") or not os.path.isfile(src):
+            if fn in sheets or fn.startswith(".") or not os.path.isfile(src):
                 continue
             try:
                 os.link(src, os.path.join(view, fn))

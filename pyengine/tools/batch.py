@@ -71,6 +71,9 @@ from ..progress import Progress, say
 #: Manifest keys: required ones, then the optional ones with their defaults
 #: (the transfer options' keys and checks are :mod:`pyengine.options`').
 REQUIRED_KEYS = ("input", "output", "source", "avatar")
+#: Several people: ``"map": {"A.npz": "SPEC_A", "B.npz": "SPEC_B"}`` (or a list of ``[model, spec]``
+#: pairs) instead of ``source`` and ``avatar``; each model's person gets their own avatar.
+MAP_KEY = "map"
 OPTIONAL_KEYS = {
     **{f.name: f.default for f in OPTION_FIELDS},
     "subjects": None,
@@ -109,10 +112,27 @@ class Job:
     preset: str | None = None
     compositor: str = "native"
     backend: str = "auto"
+    people: list = field(default_factory=list)  # [[model path, avatar spec], ...]; the first is source/avatar
 
     @property
     def key(self) -> str:
         return hashlib.sha1(self.rel_output.encode()).hexdigest()[:16]
+
+
+def _map_pairs(value) -> list[tuple[str, str]] | None:
+    """The ``map`` key's (model, spec) pairs, or None when malformed."""
+    items = list(value.items()) if isinstance(value, dict) else value
+    if not isinstance(items, list) or not items:
+        return None
+    out = []
+    for it in items:
+        if not isinstance(it, (list, tuple)) or len(it) != 2:
+            return None
+        m, a = it
+        if not (isinstance(m, str) and m and isinstance(a, str) and a):
+            return None
+        out.append((m, a))
+    return out
 
 
 def _resolve(base: Path, value: str) -> str:
@@ -146,6 +166,17 @@ def parse_manifest(path, outdir) -> list[Job]:
                 raise ManifestError(f"not JSON ({e.msg} at column {e.colno})", path, n) from None
             if not isinstance(d, dict):
                 raise ManifestError(f"expected a JSON object, got {type(d).__name__}", path, n)
+            if MAP_KEY in d:
+                if "source" in d or "avatar" in d:
+                    raise ManifestError(f"give either 'source' and 'avatar' or {MAP_KEY!r}, not both", path, n)
+                pairs = _map_pairs(d[MAP_KEY])
+                if pairs is None:
+                    raise ManifestError(f"{MAP_KEY!r} must be a non-empty object {{model: avatar spec}} or a list "
+                                        "of [model, avatar spec] pairs of non-empty strings", path, n)  # fmt: skip
+                d = {k: v for k, v in d.items() if k != MAP_KEY}
+                d["source"], d["avatar"] = pairs[0]
+            else:
+                pairs = None
             missing = [k for k in REQUIRED_KEYS if k not in d]
             if missing:
                 raise ManifestError(f"missing {', '.join(repr(k) for k in missing)}", path, n)
@@ -188,8 +219,11 @@ def parse_manifest(path, outdir) -> list[Job]:
                     subjects=None if subj is None else _resolve(base, subj),
                     options=transfer_options, codec=opts["codec"], crf=crf, preset=opts["preset"],
                     compositor=opts["compositor"], backend=opts["backend"],
+                    people=[[_resolve(base, m), a] for m, a in (pairs or [(d["source"], d["avatar"])])],
                 )
             )  # fmt: skip
+            if len({os.path.realpath(m) for m, _ in jobs[-1].people}) != len(jobs[-1].people):
+                raise ManifestError(f"{MAP_KEY!r}: the same model twice (one avatar per person)", path, n)
     if not jobs:
         raise ManifestError("no jobs (the manifest holds no JSON lines)", path)
     return jobs
@@ -371,7 +405,7 @@ def split_segments(src, segments: list[Segment], workdir) -> list[str]:
 # the segment task (runs in a Ray worker, or directly)
 
 
-def process_segment(spec: dict, data: bytes, source_model, avatar, report=None) -> dict:
+def process_segment(spec: dict, data: bytes, source_model, avatar, report=None, people=None) -> dict:
     """Track, transfer, composite and encode one segment, through the
     streaming engine's loop (:func:`pyengine.video.pipeline.run`, as
     ``pyengine transfer``).
@@ -380,8 +414,9 @@ def process_segment(spec: dict, data: bytes, source_model, avatar, report=None) 
     input's time base (``tb``: ``[num, den]``), frame size and rate, the
     engine and encoder settings. ``data``: the segment's NUT bytes.
     ``avatar``: a built :class:`~pyengine.avatar.transfer.Avatar`. ``report(n)`` is
-    called now and then with the frames done. Returns the encoded mp4 bytes
-    and counts.
+    called now and then with the frames done. ``people``: several people
+    (``[(model, avatar), ...]``, the engine's ``people``) instead of
+    ``source_model`` and ``avatar``. Returns the encoded mp4 bytes and counts.
     """
     from ..engine import Engine
     from ..errors import CorruptVideoError
@@ -391,8 +426,8 @@ def process_segment(spec: dict, data: bytes, source_model, avatar, report=None) 
     t0 = time.perf_counter()
     tb = Fraction(*spec["tb"])
     engine = Engine(
-        source_model, avatar, options=TransferOptions(**spec["options"]), compositor=spec["compositor"],
-        backend=spec["backend"],
+        people=people if people is not None else [(source_model, avatar)],
+        options=TransferOptions(**spec["options"]), compositor=spec["compositor"], backend=spec["backend"],
     )
     with tempfile.TemporaryDirectory(prefix="pyengine-seg-") as td:
         src = os.path.join(td, "in.nut")
@@ -535,25 +570,30 @@ def _segment_task_body(spec, data, model_refs, reference, board):
     from ..avatar.transfer import Avatar
 
     options = TransferOptions(**spec["options"])
-    cache_key = (tuple(sorted((c, r.hex()) for c, r in model_refs.items())), options, spec.get("reference_id"))
-    avatar = _AVATARS.get(cache_key)
-    if avatar is None:
-        # one object per model: the avatar tells components that come from the
-        # same subject (or from the source) by identity
-        unique = {r.hex(): r for r in model_refs.values()}
-        fetched = dict(zip(unique, ray.get(list(unique.values()))))
-        models = {c: fetched[r.hex()] for c, r in model_refs.items()}
-        source = models.pop("__source__")
-        avatar = Avatar(source, models, reference=reference, label=spec["avatar_label"], **options.avatar_kwargs())
-        if len(_AVATARS) >= 4:
-            _AVATARS.pop(next(iter(_AVATARS)))
-        _AVATARS[cache_key] = avatar
+    person_refs = model_refs if isinstance(model_refs, list) else [model_refs]  # one dict per person
+    labels = spec["avatar_label"] if isinstance(spec["avatar_label"], list) else [spec["avatar_label"]]
+    avatars = []
+    for refs, label in zip(person_refs, labels, strict=True):
+        cache_key = (tuple(sorted((c, r.hex()) for c, r in refs.items())), options, spec.get("reference_id"))
+        avatar = _AVATARS.get(cache_key)
+        if avatar is None:
+            # one object per model: the avatar tells components that come from the
+            # same subject (or from the source) by identity
+            unique = {r.hex(): r for r in refs.values()}
+            fetched = dict(zip(unique, ray.get(list(unique.values()))))
+            models = {c: fetched[r.hex()] for c, r in refs.items()}
+            source = models.pop("__source__")
+            avatar = Avatar(source, models, reference=reference, label=label, **options.avatar_kwargs())
+            if len(_AVATARS) >= 4 + len(person_refs):
+                _AVATARS.pop(next(iter(_AVATARS)))
+            _AVATARS[cache_key] = avatar
+        avatars.append(avatar)
 
     def report(n):
         if board is not None:
             board.update.remote(key, n)
 
-    out = process_segment(spec, data, avatar.source, avatar, report)
+    out = process_segment(spec, data, None, None, report, people=[(a.source, a) for a in avatars])
     out["node"] = ray.util.get_node_ip_address()
     return out
 
@@ -714,6 +754,8 @@ def _fingerprint(job: Job) -> dict:
     d.pop("line")
     d["input_stat"] = _stat(job.input) if "://" not in job.input else None
     d["source_stat"] = _stat(job.source)
+    if len(job.people) > 1:
+        d["people_stat"] = [_stat(m) for m, _ in job.people]
     return d
 
 
@@ -921,11 +963,15 @@ def _drive(ray, todo, outdir, segment_seconds, warmup, retries, progress, max_pi
         st.t0 = time.perf_counter()
         st.status = "running"
         try:
-            subject_dir = job.subjects or os.path.dirname(os.path.abspath(job.source))
-            parts = parse_avatar_spec(job.avatar)
-            refs = {"__source__": put_model(job.source)}
-            for c, name in parts.items():
-                refs[c] = refs["__source__"] if name == SOURCE else put_model(resolve_subject(name, subject_dir))
+            person_refs, labels = [], []
+            for source_path, spec_text in job.people or [(job.source, job.avatar)]:
+                subject_dir = job.subjects or os.path.dirname(os.path.abspath(source_path))
+                parts = parse_avatar_spec(spec_text)
+                refs = {"__source__": put_model(source_path)}
+                for c, name in parts.items():
+                    refs[c] = refs["__source__"] if name == SOURCE else put_model(resolve_subject(name, subject_dir))
+                person_refs.append(refs)
+                labels.append(spec_label({c: (Path(source_path).stem if v == SOURCE else v) for c, v in parts.items()}))
             reference = None
             if job.options.color_reference:
                 rp = os.path.realpath(job.options.color_reference)
@@ -938,7 +984,7 @@ def _drive(ray, todo, outdir, segment_seconds, warmup, retries, progress, max_pi
             st.workdir = os.fspath(outdir / STATE_DIR / "work" / job.key)
             shutil.rmtree(st.workdir, ignore_errors=True)
             st.seg_inputs = split_segments(job.input, segs, st.workdir)
-            label = spec_label({c: (Path(job.source).stem if v == SOURCE else v) for c, v in parts.items()})
+            label = labels[0] if len(labels) == 1 else labels
             st.base_spec = {
                 "tb": [index.time_base.numerator, index.time_base.denominator],
                 "rate": [index.rate.numerator, index.rate.denominator] if index.rate else None,
@@ -948,7 +994,7 @@ def _drive(ray, todo, outdir, segment_seconds, warmup, retries, progress, max_pi
                 "ordered_by_decode": any(p is None for p in index.pts),
                 "reference_id": job.options.color_reference,
             }  # fmt: skip
-            st.refs, st.reference = refs, reference
+            st.refs, st.reference = person_refs[0] if len(person_refs) == 1 else person_refs, reference
         except Exception as e:  # noqa: BLE001 - the job fails, the batch goes on
             fail(st, e)
             return

@@ -1517,4 +1517,4 @@ def bench_live(args) -> dict:
     if not args.json:
         print(json.dumps(out, indent=2))
     return out
-from . import bench_look  # noqa: E402, F401  (registers `bench look`)
+from . import bench_look, bench_track  # noqa: E402, F401  (register `bench look`, `bench track`)

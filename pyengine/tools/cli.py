@@ -92,7 +92,24 @@ def _annotate_common_args(p, prefix=""):
                    help=f"{prefix}detect on every STEP-th frame (default 1; more over 600 frames)")  # fmt: skip
     p.add_argument("--no-refine", action="store_true",
                    help=f"{prefix}keep the detector's landmarks (no AAM refinement)")  # fmt: skip
+    p.add_argument("--person", metavar="IMAGE", default=None,
+                   help=f"{prefix}the person to model, in a photo (default: who is seen in most frames)")  # fmt: skip
+    p.add_argument("--list-people", action="store_true",
+                   help=f"{prefix}print who is in the clip (frames each) and write a crop each to people.png; "
+                   "train nothing")  # fmt: skip
     _backend_args(p)
+
+
+def _list_people(video, outdir, args) -> None:
+    from .annotate import PEOPLE_NAME, _write_png, describe_people, people_sheet, scan_people
+
+    scan = scan_people(video, detector=args.detector, step=args.step, progress=not args.quiet)
+    print(describe_people(scan))
+    if scan.people:
+        os.makedirs(outdir, exist_ok=True)
+        path = os.path.join(outdir, PEOPLE_NAME)
+        _write_png(path, people_sheet(video, scan))
+        print(f"crops: {path}")
 
 
 @command("train", "train a person-specific AAM from annotated images (or from a video clip: --from-video)", _train_args)
@@ -102,8 +119,9 @@ def cmd_train(args):
 
     if (args.directory is None) == (args.from_video is None):
         raise UsageError("give either a training DIRECTORY or --from-video VIDEO (exactly one)")
-    if args.from_video is None and (args.frames is not None or args.annotations is not None or args.step is not None):
-        raise UsageError("--frames, --annotations and --step go with --from-video")
+    if args.from_video is None and (args.frames is not None or args.annotations is not None or args.step is not None
+                                    or args.person is not None or args.list_people):  # fmt: skip
+        raise UsageError("--frames, --annotations, --step, --person and --list-people go with --from-video")
     cfg = TrainingConfig(
         variance=args.variance,
         max_shape_modes=args.shape_modes,
@@ -116,14 +134,18 @@ def cmd_train(args):
         from .annotate import DEFAULT_FRAMES, annotate_video
 
         outdir = args.annotations or os.path.splitext(args.output)[0] + "_frames"
+        if args.list_people:
+            _list_people(args.from_video, outdir, args)
+            return
         ann = annotate_video(
             args.from_video, outdir, n_frames=DEFAULT_FRAMES if args.frames is None else args.frames,
             detector=args.detector, step=args.step, refine=not args.no_refine, cfg=cfg, backend=args.backend,
-            device=args.device, progress=not args.quiet,
+            device=args.device, progress=not args.quiet, person=args.person,
         )  # fmt: skip
         model = ann.model
         if model is None:  # --no-refine: train once on the detector's landmarks
             model = train(ann.images, ann.shapes, cfg, name_hint=ann.name, progress=not args.quiet, names=ann.names)
+            model.identity = ann.identity
     else:
         from .annotate import load_training_dir
 
@@ -148,9 +170,13 @@ def _annotate_args(p):
 def cmd_annotate(args):
     from .annotate import annotate_video
 
+    if args.list_people:
+        _list_people(args.video, args.outdir, args)
+        return
     ann = annotate_video(
         args.video, args.outdir, n_frames=args.frames, detector=args.detector, step=args.step,
         refine=not args.no_refine, backend=args.backend, device=args.device, progress=not args.quiet,
+        person=args.person,
     )  # fmt: skip
     if not args.quiet:
         print(f"wrote {len(ann.names)} annotated frames to {args.outdir} (check {args.outdir}/preview.png)",
@@ -307,7 +333,8 @@ def _track_args(p):
     p.add_argument("-o", "--output", required=True, help="landmarks to write, one JSON line per frame (.jsonl)")
     options.add_arguments(p, only=("smoothing",))
     p.set_defaults(smoothing=0.0)  # tracking alone: raw fits unless asked
-    p.add_argument("--max-quality", type=float, default=None, help="fits with a larger residual fail (default 0.6)")
+    p.add_argument("--max-quality", type=float, default=None,
+                   help="fits with a larger residual fail (default: the model's calibrated threshold)")  # fmt: skip
     p.add_argument("--max-frames", type=int, default=None, help="stop after this many frames")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     _backend_args(p)
@@ -316,12 +343,11 @@ def _track_args(p):
 @command("track", "track the face through a video, write landmarks per frame as JSON lines", _track_args)
 def cmd_track(args):
     from ..aam.model import load_model
-    from ..aam.track import DEFAULT_MAX_QUALITY
     from ..engine import track_video
 
     smoothing = options.TransferOptions.from_args(args).smoothing
     model = load_model(args.model)
-    mq = DEFAULT_MAX_QUALITY if args.max_quality is None else args.max_quality
+    mq = args.max_quality  # None: the model's calibrated threshold
     summary = track_video(
         model, args.video, args.output, backend=args.backend, device=args.device, smoothing=smoothing,
         max_quality=mq, quiet=args.quiet, max_frames=args.max_frames,
@@ -340,8 +366,11 @@ def _transfer_args(p):
                    "/dev/videoN, or - for stdin (mpegts / matroska / fragmented mp4)")  # fmt: skip
     p.add_argument("-o", "--output", required=True, help="output video file, a URL (udp://, rtmp://: mpegts / flv), "
                    "a v4l2loopback /dev/videoN, or - for stdout (see --format)")  # fmt: skip
-    p.add_argument("--source", required=True, help="the source person's model file")
-    p.add_argument("--avatar", required=True, help="avatar spec: ogre, or face=ogre,mouth=goblin,nose=ogre,eyes=joker")
+    p.add_argument("--source", default=None, help="the source person's model file")
+    p.add_argument("--avatar", default=None, help="avatar spec: ogre, or face=ogre,mouth=goblin,nose=ogre,eyes=joker")
+    p.add_argument("--map", action="append", default=None, metavar="MODEL.npz=SPEC",
+                   help="several people: each model's person gets that avatar (repeat; instead of --source and "
+                   "--avatar); everyone else stays as they are")  # fmt: skip
     p.add_argument("--subjects", default=None, help="directory of subject models NAME.npz (default: the source's)")
     options.add_arguments(p)
     p.add_argument("--codec", default=None, help="video encoder (default libx264; rawvideo to a /dev/videoN)")
@@ -371,6 +400,35 @@ def _transfer_args(p):
                    help="live: seconds to wait for the stream to start (default 30)")  # fmt: skip
 
 
+def parse_map(value: str) -> tuple[str, str]:
+    """``MODEL.npz=SPEC`` -> ``(model path, avatar spec)`` (split after ``.npz`` when the spec has
+    ``=`` of its own: ``alice.npz=face=ogre,mouth=goblin``)."""
+    from ..errors import UsageError
+
+    k = value.lower().find(".npz=")
+    model, spec = (value[: k + 4], value[k + 5 :]) if k >= 0 else value.partition("=")[::2]
+    if not model or not spec:
+        raise UsageError(f"--map {value!r}: expected MODEL.npz=AVATAR_SPEC")
+    return model, spec
+
+
+def transfer_people(source, avatar, maps) -> list[tuple[str, str]]:
+    """The (model, avatar spec) pairs of ``transfer``: ``--source`` + ``--avatar``, or the ``--map``s."""
+    from ..errors import UsageError
+
+    if maps:
+        if source is not None or avatar is not None:
+            raise UsageError("give either --source and --avatar, or --map MODEL.npz=SPEC (repeated), not both")
+        pairs = [parse_map(m) for m in maps]
+        seen = [os.path.realpath(m) for m, _ in pairs]
+        if len(set(seen)) != len(seen):
+            raise UsageError("--map: the same model twice (one avatar per person)")
+        return pairs
+    if source is None or avatar is None:
+        raise UsageError("give --source MODEL and --avatar SPEC (or --map MODEL.npz=SPEC, repeated)")
+    return [(source, avatar)]
+
+
 @command("transfer", "put an avatar on the person in a video (same timing, same audio)", _transfer_args)
 def cmd_transfer(args):
     from ..avatar import compose
@@ -393,8 +451,9 @@ def cmd_transfer(args):
     codec = args.codec or ("rawvideo" if live.is_device(args.output) else "libx264")
     if live.is_device(args.output):
         live.check_v4l2(args.output, output=True)  # before the models load
+    people = transfer_people(args.source, args.avatar, args.map)
     engine = Engine(
-        args.source, args.avatar, subject_dir=args.subjects, options=opts, compositor=args.compositor,
+        people=people, subject_dir=args.subjects, options=opts, compositor=args.compositor,
         backend=args.backend, device=args.device,
     )  # fmt: skip
     stats = run(

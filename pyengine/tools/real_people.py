@@ -87,7 +87,7 @@ def track_person(model, name: str, max_frames: int | None = None) -> dict[int, n
             if max_frames is not None and i >= max_frames:
                 break
             res = tracker.step(frame_to_rgb(item))
-            if res.tracked and i not in OCCLUDED.get(name, ()):
+            if res.tracked and res.source != "detector" and i not in OCCLUDED.get(name, ()):
                 out[i] = np.asarray(res.shape, dtype=np.float64)
     finally:
         r.close()

@@ -15,7 +15,7 @@ import sys
 import time
 import zlib
 from collections.abc import Iterator
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, field, fields
 from fractions import Fraction
 from functools import lru_cache
 
@@ -1663,3 +1663,144 @@ __all__ = [
     "write_performance",
     "write_demo_data",
 ]
+
+
+# --------------------------------------------------------------------------
+# Tracking scenes with exact ground truth (``pyengine bench track``)
+
+
+@dataclass
+class TrackScene:
+    """Frames of one or more subjects, with each subject's exact landmarks per frame (None where
+    the subject is not in the frame) and how much of their face an occluder covers."""
+
+    name: str
+    subjects: list[str]
+    frames: list[np.ndarray]
+    shapes: dict[str, list]  # subject -> per frame (68, 2) pixel landmarks or None
+    covered: dict[str, list[float]]  # subject -> per frame fraction of the face mesh's box covered
+    cuts: list[int] = field(default_factory=list)  # frames that start a new shot
+
+    def visible_shapes(self, who: str, max_covered: float = 0.5) -> list:
+        """The subject's landmarks where their face is in the frame and at most ``max_covered`` hidden."""
+        return [s if s is not None and c <= max_covered else None for s, c in zip(self.shapes[who], self.covered[who])]
+
+
+def _scene_of(subject, n, seed, size, script=None):
+    """A subject's performance (or ``script``'s (expression, pose) list) in a room of its own."""
+    subject = get_subject(subject)
+    light = Light(direction=(-0.3, -0.5, 0.8))
+    bg = _background(700 + seed * 1000 + zlib.crc32(subject.name.encode()) % 1000, (int(size[0]), int(size[1])))
+    script = performance_script(n, seed) if script is None else script
+    out = []
+    for i, (e, p) in enumerate(script):
+        out.append(render(subject, e, p, size=size, seed=seed * 100_000 + i, light=light, background=bg))
+    return out
+
+
+def scene_two_subjects(n: int = 60, size=(480, 640)) -> TrackScene:
+    """alice (left half) and bob (right half), each acting a performance, in every frame."""
+    h, w = size
+    half = (h, w // 2)
+    a = _scene_of("alice", n, 11, half)
+    b = _scene_of("bob", n, 12, half)
+    frames = [np.ascontiguousarray(np.concatenate([fa, fb], axis=1)) for (fa, _), (fb, _) in zip(a, b)]
+    return TrackScene("two_subjects", ["alice", "bob"], frames,
+                      {"alice": [p for _, p in a], "bob": [p + (w // 2, 0) for _, p in b]},
+                      {"alice": [0.0] * n, "bob": [0.0] * n})  # fmt: skip
+
+
+def scene_cuts(n: int = 60, size=(480, 640)) -> TrackScene:
+    """alice, a hard cut to bob (another room), a hard cut back to alice (another take)."""
+    k = n // 3
+    parts = [("alice", k, 21), ("bob", k, 22), ("alice", n - 2 * k, 23)]
+    frames, shapes, cuts = [], {"alice": [], "bob": []}, []
+    for who, m, seed in parts:
+        if frames:
+            cuts.append(len(frames))
+        for rgb, pts in _scene_of(who, m, seed, size):
+            frames.append(rgb)
+            shapes[who].append(pts)
+            shapes["bob" if who == "alice" else "alice"].append(None)
+    return TrackScene("cuts", ["alice", "bob"], frames, shapes, {"alice": [0.0] * n, "bob": [0.0] * n}, cuts)
+
+
+#: The renderer's largest head turn (``Pose.yaw``: a 2-D approximation, see :class:`Pose`).
+MAX_YAW = 0.15
+
+
+def scene_head_turns(n: int = 60, size=(480, 640)) -> TrackScene:
+    """alice turning her head to :data:`MAX_YAW` each way (the renderer's largest turn) and tilting
+    to ±20° while talking."""
+    base = performance_script(n, 31)
+    t = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    script = [(e, Pose(angle=20 * np.sin(2 * ti), scale=p.scale, tx=p.tx, ty=p.ty, yaw=MAX_YAW * np.sin(ti)))
+              for (e, p), ti in zip(base, t)]  # fmt: skip
+    out = _scene_of("alice", n, 31, size, script)
+    return TrackScene("head_turns", ["alice"], [f for f, _ in out], {"alice": [p for _, p in out]},
+                      {"alice": [0.0] * n})  # fmt: skip
+
+
+def _occlude(rgb: np.ndarray, pts: np.ndarray, frac: float, rng) -> tuple[np.ndarray, float]:
+    """A skin-coloured 'hand' (a filled ellipse) over the lower part of the face, ``frac`` of its
+    height; returns the frame and the fraction of the landmark box it covers."""
+    import cv2
+
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    if frac <= 0:
+        return rgb, 0.0
+    img = rgb.copy()
+    top = hi[1] - frac * (hi[1] - lo[1])
+    centre = (int((lo[0] + hi[0]) / 2 + rng.normal(0, 3)), int((top + hi[1]) / 2 + frac * (hi[1] - lo[1]) * 0.2))
+    axes = (int(0.6 * (hi[0] - lo[0])), int(max(2, 0.5 * (hi[1] - top) * 1.2)))
+    cv2.ellipse(img, centre, axes, 0, 0, 360, (214, 170, 140), -1, cv2.LINE_AA)
+    mask = np.zeros(rgb.shape[:2], np.uint8)
+    cv2.ellipse(mask, centre, axes, 0, 0, 360, 1, -1)
+    x0, y0, x1, y1 = int(lo[0]), int(lo[1]), int(np.ceil(hi[0])), int(np.ceil(hi[1]))
+    box = mask[max(0, y0) : y1 + 1, max(0, x0) : x1 + 1]
+    return img, float(box.mean()) if box.size else 0.0
+
+
+def scene_occluders(n: int = 60, size=(480, 640)) -> TrackScene:
+    """alice talking while a hand rises over her mouth to cover up to 60% of the face's height and
+    goes away again."""
+    rng = np.random.default_rng(41)
+    out = _scene_of("alice", n, 41, size)
+    frames, cov = [], []
+    for i, (rgb, pts) in enumerate(out):
+        frac = 0.6 * max(0.0, np.sin(np.pi * i / max(1, n - 1))) ** 2
+        img, c = _occlude(rgb, pts, frac, rng)
+        frames.append(img)
+        cov.append(c)
+    return TrackScene("occluders", ["alice"], frames, {"alice": [p for _, p in out]}, {"alice": cov})
+
+
+def scene_motion_blur(n: int = 60, size=(480, 640)) -> TrackScene:
+    """alice's head swinging side to side fast (up to ~12 px a frame) with the motion blur of that
+    speed (a linear kernel along the motion, as long as the move)."""
+    import cv2
+
+    base = performance_script(n, 51)
+    xs = 60 * np.sin(np.linspace(0, 4 * np.pi, n))
+    script = [(e, Pose(angle=p.angle, scale=p.scale, tx=float(x), ty=p.ty, yaw=p.yaw)) for (e, p), x in zip(base, xs)]
+    out = _scene_of("alice", n, 51, size, script)
+    frames = []
+    for i, (rgb, _) in enumerate(out):
+        v = abs(xs[i] - xs[i - 1]) if i else 0.0
+        k = max(1, int(round(v)))
+        if k > 1:
+            kern = np.zeros((k, k), np.float32)
+            kern[k // 2, :] = 1.0 / k
+            rgb = cv2.filter2D(rgb, -1, kern, borderType=cv2.BORDER_REFLECT)
+        frames.append(rgb)
+    return TrackScene("motion_blur", ["alice"], frames, {"alice": [p for _, p in out]}, {"alice": [0.0] * n})
+
+
+#: The scenes of ``pyengine bench track`` (name -> ``make(n_frames)``).
+TRACK_SCENES = {
+    "two_subjects": scene_two_subjects,
+    "cuts": scene_cuts,
+    "head_turns": scene_head_turns,
+    "occluders": scene_occluders,
+    "motion_blur": scene_motion_blur,
+}
