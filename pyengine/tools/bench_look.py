@@ -46,6 +46,8 @@ def _look_args(p):
                    "with `pyengine train --from-video` into the cache)")  # fmt: skip
     p.add_argument("--real-frames", type=int, default=120, help="real-clip frames with the pasted occluder (120)")
     p.add_argument("--no-real", action="store_true", help="skip the real clip")
+    p.add_argument("--sheet", default=None, help="also write a contact sheet (JPEG) of the real clip: the frame, "
+                   "the avatar without and with occlusion handling (the pasted patch, then her own hand)")  # fmt: skip
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.add_argument("--quiet", action="store_true")
 
@@ -426,4 +428,44 @@ def _real(args, rng) -> dict:
            "occluder_kept": round(kept, 4), "covered_px": n, "avatar_frames": round(tracked_on, 4),
            "avatar_frames_no_occlusion": round(tracked_off, 4), "seam": round(_seam(on, occ_frames), 3)}  # fmt: skip
     _log(args, f"real: {res}")
+    if getattr(args, "sheet", None):
+        _sheet(args.sheet, model, avatar, frames, occ_frames, on, off)
     return res
+
+
+def _sheet(path, model, avatar, frames, occ_frames, on, off) -> None:
+    """Rows: the input, ``--no-occlusion``, occlusion handling; columns: two frames with the
+    pasted patch, then three with her own hand (frames 175, 200, 225 of the clip)."""
+    import cv2
+    import numpy as np
+
+    cols = [(occ_frames[i], off[i], on[i]) for i in (len(on) // 3, 2 * len(on) // 3)]
+    rd = _read_all(DATA / "face_clip.mp4", 226)
+    eng_on, eng_off = _engine(model, avatar, True), _engine(model, avatar, False)
+    for i, f in enumerate(rd):
+        if i < 140:
+            continue
+        a, b = eng_on.process(f), eng_off.process(f)
+        if i in (175, 200, 225):
+            cols.append((f, b, a))
+    rows = []
+    for k in range(3):
+        rows.append(np.hstack([cv2.resize(c[k][:, 200:600], (300, 270)) for c in cols]))
+    cv2.imwrite(str(path), cv2.cvtColor(np.vstack(rows), cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 85])
+
+
+def _read_all(p, n):
+    import numpy as np
+
+    from ..video.io import Reader, frame_to_rgb
+
+    out = []
+    rd = Reader(p)
+    try:
+        for fr in rd.frames():
+            out.append(np.ascontiguousarray(frame_to_rgb(fr)))
+            if len(out) >= n:
+                break
+    finally:
+        rd.close()
+    return out
