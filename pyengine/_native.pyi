@@ -80,9 +80,10 @@ class CloneSynth:
     def __init__(self, components: Sequence[tuple], n_points: int) -> None:
         """``components``: per component ``(box_h, box_w, vertices (Np, 3)
         int32, weights (Np, 3) float32, project (k_i, 3 Np) float32, offset
-        (k_i,) float64, texture_map (k_o, k_i) float64, rebuild (k_o + 1,
-        box_h * box_w * 4) float32, alpha_hard, alpha_blend (box_h * box_w *
-        4,) float32)``."""
+        (k_i,) float64, texture_map (k_o, k_i) float64, rows (Nr,) int32 (the
+        box pixels with a texture, increasing), rebuild (k_o + 1, 3 Nr)
+        float32 (their RGB), alpha_hard, alpha_blend (box_h * box_w * 4,)
+        float32)``."""
 
     def run(
         self, frame: NDArray[np.uint8], points: NDArray[np.float64], blend: bool

@@ -104,6 +104,6 @@ def test_native_synthesis_argument_checks(models, frames):
         s.run(rgb.astype(np.float32), np.asarray(pts, dtype=np.float64), True)
     from pyengine import _native
 
-    with pytest.raises(ValueError, match="component 0: expected 10 items"):
+    with pytest.raises(ValueError, match="component 0: expected 11 items"):
         _native.CloneSynth([(1, 2)], 68)
     assert s.nbytes > 1_000_000

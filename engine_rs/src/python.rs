@@ -307,9 +307,10 @@ struct CloneSynth {
 impl CloneSynth {
     /// `components`: a sequence of tuples `(box_h, box_w, vertices (Np, 3)
     /// int32, weights (Np, 3) float32, project (k_i, 3 Np) float32, offset
-    /// (k_i,) float64, texture_map (k_o, k_i) float64, rebuild (k_o + 1,
-    /// box_h * box_w * 4) float32, alpha_hard and alpha_blend (box_h * box_w
-    /// * 4,) float32)`; `n_points`: landmarks per shape (68).
+    /// (k_i,) float64, texture_map (k_o, k_i) float64, rows (Nr,) int32 (the
+    /// box pixels with a texture), rebuild (k_o + 1, 3 Nr) float32 (their
+    /// RGB), alpha_hard and alpha_blend (box_h * box_w * 4,) float32)`;
+    /// `n_points`: landmarks per shape (68).
     #[new]
     fn new(components: &Bound<'_, PyAny>, n_points: usize) -> PyResult<Self> {
         let seq = components
@@ -321,9 +322,9 @@ impl CloneSynth {
             let t = item
                 .cast::<PyTuple>()
                 .map_err(|_| value_error(format!("component {ci}: expected a tuple")))?;
-            if t.len() != 10 {
+            if t.len() != 11 {
                 return Err(value_error(format!(
-                    "component {ci}: expected 10 items, got {}",
+                    "component {ci}: expected 11 items, got {}",
                     t.len()
                 )));
             }
@@ -362,26 +363,28 @@ impl CloneSynth {
                 &[None, Some(ps[0])],
                 "(k_o, k_i) float64",
             )?;
+            let (rows, rs) =
+                owned::<i32, numpy::Ix1>(&t.get_item(7)?, &w("rows"), &[None], "(Nr,) int32")?;
             let (rebuild, _) = owned::<f32, numpy::Ix2>(
-                &t.get_item(7)?,
+                &t.get_item(8)?,
                 &w("rebuild"),
-                &[Some(ms[0] + 1), Some(n)],
-                "(k_o + 1, box_h * box_w * 4) float32",
+                &[Some(ms[0] + 1), Some(3 * rs[0])],
+                "(k_o + 1, 3 Nr) float32",
             )?;
             let (hard, _) = owned::<f32, numpy::Ix1>(
-                &t.get_item(8)?,
+                &t.get_item(9)?,
                 &w("alpha_hard"),
                 &[Some(n)],
                 "(n,) float32",
             )?;
             let (blend, _) = owned::<f32, numpy::Ix1>(
-                &t.get_item(9)?,
+                &t.get_item(10)?,
                 &w("alpha_blend"),
                 &[Some(n)],
                 "(n,) float32",
             )?;
-            if verts.iter().any(|&v| v < 0) {
-                return Err(value_error(format!("{}: negative index", w("vertices"))));
+            if verts.iter().chain(&rows).any(|&v| v < 0) {
+                return Err(value_error(format!("component {ci}: a negative index")));
             }
             let comp = CloneComponent {
                 box_h,
@@ -397,6 +400,7 @@ impl CloneSynth {
                 project,
                 offset,
                 texture_map,
+                rows: rows.iter().map(|&r| r as u32).collect(),
                 rebuild,
                 alpha: [hard, blend],
             };
@@ -484,6 +488,7 @@ impl CloneSynth {
                 4 * (c.project.len() + c.rebuild.len() + c.alpha[0].len() + c.alpha[1].len())
                     + 8 * (c.offset.len() + c.texture_map.len())
                     + 16 * c.probe_vertices.len()
+                    + 4 * c.rows.len()
             })
             .sum()
     }

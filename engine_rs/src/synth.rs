@@ -10,8 +10,8 @@
 //!    pixels, o = P ā_I);
 //! 3. Eq. 15, `λ_O = M λ_I`, and Eq. 14 on the component's box of the
 //!    canonical grid: `x = [λ_O; 1] · R` (R: the target's eigentextures and
-//!    mean laid out as RGBA rows, alpha 255 in the mean row), clipped above
-//!    at 255;
+//!    mean, RGB, on the box pixels that have a texture, `rows`; every other
+//!    box value is 0 and every alpha 255), clipped above at 255;
 //! 4. the premultiplied texture `round(max(x, 0) · α)` (α per channel: W_c
 //!    for RGB, `rint(255 W_c)/255` for alpha), rounded half to even and
 //!    saturated like OpenCV's `saturate_cast<uchar>`.
@@ -42,7 +42,9 @@ pub struct CloneComponent {
     pub offset: Vec<f64>,
     /// `k_o` rows of `k_i`.
     pub texture_map: Vec<f64>,
-    /// `k_o + 1` rows of `box_h · box_w · 4` (the last row is the mean).
+    /// Box pixels (row-major index) with a texture, strictly increasing.
+    pub rows: Vec<u32>,
+    /// `k_o + 1` rows of `3 · rows.len()` (RGB of those pixels; the last row is the mean).
     pub rebuild: Vec<f32>,
     /// `[hard edges, blended]`, each `box_h · box_w · 4`.
     pub alpha: [Vec<f32>; 2],
@@ -154,11 +156,20 @@ impl CloneComponent {
                 self.texture_map.len()
             ));
         }
-        if self.rebuild.len() != (self.k_out() + 1) * n {
+        let m = 3 * self.rows.len();
+        if self.rebuild.len() != (self.k_out() + 1) * m {
             return Err(format!(
-                "rebuild matrix has {} values, not {} x {n}",
+                "rebuild matrix has {} values, not {} x {m}",
                 self.rebuild.len(),
                 self.k_out() + 1
+            ));
+        }
+        if self.rows.windows(2).any(|w| w[0] >= w[1])
+            || self.rows.last().is_some_and(|&r| r as usize >= n / 4)
+        {
+            return Err(format!(
+                "rows are not increasing box pixels below {}",
+                n / 4
             ));
         }
         if self.alpha.iter().any(|a| a.len() != n) {
@@ -221,23 +232,29 @@ impl CloneComponent {
             })
             .collect();
         coef.push(1.0);
-        // Eq. 14 on the box, blocked over columns
-        let n = self.box_len();
-        let mut x = vec![0f32; n];
+        // Eq. 14 on the textured pixels' RGB, blocked over columns
+        let m = 3 * self.rows.len();
+        let mut y = vec![0f32; m];
         let mut start = 0;
-        while start < n {
-            let end = (start + BLOCK).min(n);
-            let xb = &mut x[start..end];
+        while start < m {
+            let end = (start + BLOCK).min(m);
+            let yb = &mut y[start..end];
             for (o, &c) in coef.iter().enumerate() {
-                let rb = &self.rebuild[o * n + start..o * n + end];
-                for (xv, r) in xb.iter_mut().zip(rb) {
-                    *xv += c * r;
+                let rb = &self.rebuild[o * m + start..o * m + end];
+                for (yv, r) in yb.iter_mut().zip(rb) {
+                    *yv += c * r;
                 }
             }
-            for xv in xb.iter_mut() {
-                *xv = xv.min(255.0);
-            }
             start = end;
+        }
+        // the box: 0 and alpha 255 everywhere, the textured pixels' RGB clipped at 255
+        let n = self.box_len();
+        let mut x: Vec<f32> = [0.0, 0.0, 0.0, 255.0].repeat(n / 4);
+        for (&r, v) in self.rows.iter().zip(y.chunks_exact(3)) {
+            let px = &mut x[4 * r as usize..4 * r as usize + 3];
+            for (d, s) in px.iter_mut().zip(v) {
+                *d = s.min(255.0);
+            }
         }
         let alpha = &self.alpha[blend as usize];
         let texture: Vec<u8> = x
@@ -281,9 +298,10 @@ mod tests {
             project: vec![1.0, 0.0, 0.5],
             offset: vec![2.0],
             texture_map: vec![2.0],
+            rows: vec![0, 1],
             rebuild: vec![
-                1.0, -1.0, 0.5, 0.0, 100.0, 0.0, 0.0, 0.0, //
-                10.0, 20.0, 30.0, 255.0, 250.0, 0.0, 5.0, 255.0,
+                1.0, -1.0, 0.5, 100.0, 0.0, 0.0, //
+                10.0, 20.0, 30.0, 250.0, 0.0, 5.0,
             ],
             alpha: [
                 vec![1.0; 8],

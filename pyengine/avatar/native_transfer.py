@@ -60,6 +60,15 @@ def clone_synth(avatar):
         part = _part(c)
         b = avatar._clone(c)
         verts, weights = _probe_rows(part.list_map, len(part.probe))
+        k1 = b.rebuild.rows
+        full = np.concatenate(b.rebuild.blocks, axis=1).reshape(k1, part.h * part.w, 4)
+        rows = np.unique(np.asarray(part.source_rows, dtype=np.int64))
+        # the layout Rust relies on: RGB only on the textured pixels, alpha 255 in the mean row alone
+        others = np.ones(part.h * part.w, dtype=bool)
+        others[rows] = False
+        if np.any(full[:, others, :3]) or np.any(full[:-1, :, 3]) or np.any(full[-1, :, 3] != 255.0):
+            raise AssertionError(f"component {c!r}: the rebuild matrix's layout is not the one CloneSynth takes")
+        compact = np.ascontiguousarray(full[:, rows, :3].reshape(k1, -1), dtype=np.float32)
         comps.append(
             (
                 part.h,
@@ -69,7 +78,8 @@ def clone_synth(avatar):
                 np.ascontiguousarray(np.concatenate(b.project.blocks, axis=1), dtype=np.float32),
                 np.ascontiguousarray(b.offset, dtype=np.float64),
                 np.ascontiguousarray(b.texture_map, dtype=np.float64),
-                np.ascontiguousarray(np.concatenate(b.rebuild.blocks, axis=1), dtype=np.float32),
+                rows.astype(np.int32),
+                compact,
                 np.ascontiguousarray(part.alpha4[False].reshape(-1), dtype=np.float32),
                 np.ascontiguousarray(part.alpha4[True].reshape(-1), dtype=np.float32),
             )
