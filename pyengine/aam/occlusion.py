@@ -205,7 +205,8 @@ class FrameMask:
 def to_frame(occ: Occlusion, level, shape: np.ndarray, frame_hw: tuple[int, int]) -> FrameMask:
     """``occ`` carried into the frame by the fitted ``shape`` (image coordinates, the fit's own):
     every reference pixel lands where the fit's piecewise-affine warp puts it, on a grid of
-    about one reference pixel per cell (so no gaps), dilated by one cell and blurred."""
+    about one reference pixel per cell, and the cells between take their neighbours' value
+    (a normalised Gaussian)."""
     import cv2
 
     pts = np.asarray(shape, dtype=np.float64)
@@ -216,9 +217,14 @@ def to_frame(occ: Occlusion, level, shape: np.ndarray, frame_hw: tuple[int, int]
     scale = min(1.0, float(np.sqrt(1.5 * level.n_pixels / area)))  # ~ one reference pixel per cell or more
     size = np.ceil((hi - lo) * scale).astype(int) + 2
     img = np.zeros((size[1], size[0]), np.float32)
+    hit = np.zeros_like(img)
     cell = np.rint((pos - lo) * scale).astype(np.int64)
     img[cell[:, 1], cell[:, 0]] = occ.mask.ravel()[np.asarray(level.pixel_index)]
-    img = cv2.GaussianBlur(cv2.dilate(img, np.ones((3, 3), np.uint8)), (0, 0), 0.7)
+    hit[cell[:, 1], cell[:, 0]] = 1.0
+    # normalised convolution: the cells no reference pixel landed on take their neighbours' value
+    num = cv2.GaussianBlur(img, (0, 0), 0.8)
+    den = cv2.GaussianBlur(hit, (0, 0), 0.8)
+    img = np.where(den > 0.05, num / np.maximum(den, 1e-6), 0.0).astype(np.float32)
     del frame_hw  # (positions outside the frame are sampled as 0 by FrameMask.sample)
     return FrameMask(img, lo, scale)
 
