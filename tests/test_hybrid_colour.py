@@ -47,14 +47,47 @@ def test_median_distribution_is_the_per_channel_median():
     assert not d.cov.any()
 
 
+def _dist(mean):
+    return colour.ColourDistribution(np.array(mean, dtype=np.float64), np.diag([50.0, 40.0, 30.0]))
+
+
 def test_gain_matrix_is_a_change_of_light():
-    src = colour.ColourDistribution(np.array([100.0, 80.0, 60.0]), np.diag([50.0, 40.0, 30.0]))
-    ref = colour.ColourDistribution(np.array([150.0, 100.0, 30.0]), np.diag([10.0, 10.0, 10.0]))
+    src, ref = _dist([173.8, 145.0, 135.2]), _dist([180.0, 138.0, 120.0])  # the woman's skin, a warmer light
     m = colour.gain_matrix(src, ref)
-    np.testing.assert_allclose(colour.apply(m, src.mean), ref.mean, rtol=1e-5)  # the mean goes to the mean
     assert np.count_nonzero(m[:, :3] - np.diag(np.diag(m[:, :3]))) == 0 and not m[:, 3].any()  # per channel, no offset
-    dark = colour.ColourDistribution(np.array([10.0, 80.0, 60.0]), src.cov)
-    assert colour.gain_matrix(dark, ref)[0, 0] == pytest.approx(3.0)  # gains stay within [1/3, 3]
+    # a near-skin avatar: the shift is within the band, the bounded gain is the unbounded one (mean to mean)
+    np.testing.assert_allclose(np.diag(m[:, :3]), ref.mean / src.mean, rtol=1e-5)
+    np.testing.assert_allclose(colour.apply(m, src.mean), ref.mean, rtol=1e-5)
+    unb = colour.gain_matrix(_dist([10.0, 80.0, 60.0]), ref, band=None)
+    assert unb[0, 0] == pytest.approx(3.0) and unb[1, 1] == pytest.approx(ref.mean[1] / 80.0)  # unbounded: within [1/3, 3]
+
+
+@pytest.mark.parametrize("band", [1.04, colour.WHITE_BAND, 1.15])
+def test_a_green_avatar_takes_the_lights_strength_not_the_skins_hue(band):
+    ogre, skin = _dist([111.6, 138.8, 68.7]), _dist([167.4, 118.4, 101.7])  # medians measured on the ogre and the man
+    g = np.diag(colour.gain_matrix(ogre, skin, band=band)[:, :3]).astype(np.float64)
+    unb = skin.mean / ogre.mean
+    # the definition, by hand: L = Y(ref)/Y(src) (Rec. 709); w = ln(g/L); s = (ln(band)/max|w|)^2 when that is < 1
+    y = lambda v: 0.2126 * v[0] + 0.7152 * v[1] + 0.0722 * v[2]  # noqa: E731
+    lum = y(skin.mean) / y(ogre.mean)
+    w = np.log(unb / lum)
+    assert np.abs(w).max() > np.log(band)  # the green face is far outside any band: clamped
+    s = (np.log(band) / np.abs(w).max()) ** 2
+    np.testing.assert_allclose(g, lum * np.exp(s * w), rtol=1e-5)
+    assert np.all(g <= lum * band * (1 + 1e-6)) and np.all(g >= lum / band * (1 - 1e-6))  # no channel leaves the band
+    assert np.abs(np.log(g / lum)).max() == pytest.approx(np.log(band) ** 2 / np.abs(w).max(), rel=1e-4)
+    np.testing.assert_array_less(np.abs(np.log(g / lum)), np.abs(w) + 1e-9)  # every channel moved toward L, none past
+    after = ogre.mean * g
+    assert after[1] > after[0] and after[1] > after[2]  # still green
+    assert np.sign(np.log(g / lum)).tolist() == np.sign(w).tolist()  # the light's tint keeps its direction
+
+
+def test_light_gains_band_one_is_the_luminance_gain_and_a_band_below_one_is_refused():
+    src, ref = _dist([111.6, 138.8, 68.7]), _dist([167.4, 118.4, 101.7])
+    y_src, y_ref = (0.2126 * d.mean[0] + 0.7152 * d.mean[1] + 0.0722 * d.mean[2] for d in (src, ref))
+    np.testing.assert_allclose(colour.light_gains(src, ref, band=1.0), [y_ref / y_src] * 3)
+    with pytest.raises(ValueError, match="band"):
+        colour.light_gains(src, ref, band=0.9)
 
 
 def test_colour_filter_smooths_jitter_and_follows_a_change_at_once():
@@ -98,7 +131,12 @@ def test_colour_face_source_maps_the_bare_face_to_the_persons_skin(models, frame
     ogre_skin = np.median(np.asarray(ft.textures["face"])[on_skin], axis=0)
     after = colour.apply(ft.colour_matrices["face"], ogre_skin)
     assert np.linalg.norm(ogre_skin - src_skin) > 30  # the green ogre on alice
-    assert np.linalg.norm(after - src_skin) < 0.05 * np.linalg.norm(ogre_skin - src_skin) + 3
+    # a change of light, not of hue: the luminance gain goes to alice's, the white balance moves within the band
+    y = np.array([0.2126, 0.7152, 0.0722])
+    lum = (y @ src_skin) / (y @ ogre_skin)
+    gains = after / np.maximum(ogre_skin, 1)
+    assert np.all(np.abs(np.log(gains / lum)) <= np.log(colour.WHITE_BAND) + 0.01), (gains, lum)
+    assert np.argmax(after) == np.argmax(ogre_skin)  # the ogre keeps its dominant channel
     m = ft.colour_matrices["face"]
     assert np.count_nonzero(m[:, :3] - np.diag(np.diag(m[:, :3]))) == 0  # a change of light: per channel
     # the same-subject components share the face's matrix; --color-face avatar keeps the face as trained

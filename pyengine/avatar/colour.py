@@ -357,16 +357,59 @@ def _affine(a: np.ndarray, mu_i: np.ndarray, mu_j: np.ndarray) -> np.ndarray:
     return m.astype(np.float32)
 
 
-def gain_matrix(src: ColourDistribution, ref: ColourDistribution, max_gain: float = 3.0) -> np.ndarray:
-    """A change of light: ``x'_k = (μ_j,k / μ_i,k) x_k`` per channel (von
-    Kries), gains within ``[1/max_gain, max_gain]``. Maps the mean of ``src``
-    onto ``ref``'s (where no gain is clipped) and keeps the texture's own
-    contrast and saturation, which a full covariance match would stretch
-    when ``src`` is nearly grey."""
-    g = np.clip(np.asarray(ref.mean, dtype=np.float64) / np.maximum(np.asarray(src.mean, dtype=np.float64), 1.0),
-                1.0 / max_gain, max_gain)  # fmt: skip
+#: Rec. 709 luma weights: the luminance of a colour (the light's strength)
+LUMA = np.array([0.2126, 0.7152, 0.0722])
+#: how far (a factor) a channel's gain may leave the luminance gain in :func:`gain_matrix`
+WHITE_BAND = 1.12
+
+
+def unbounded_gains(src: ColourDistribution, ref: ColourDistribution) -> np.ndarray:
+    """The per-channel von Kries gains ``μ_j,k / μ_i,k`` that map ``src``'s mean onto ``ref``'s."""
+    return np.asarray(ref.mean, dtype=np.float64) / np.maximum(np.asarray(src.mean, dtype=np.float64), 1.0)
+
+
+def light_gains(
+    src: ColourDistribution, ref: ColourDistribution, band: float | None = WHITE_BAND, max_gain: float = 3.0
+) -> np.ndarray:
+    """The per-channel gains of a change of light from ``src``'s mean to ``ref``'s:
+    the luminance gain ``L = Y(μ_j) / Y(μ_i)`` (Rec. 709 luma, within
+    ``[1/max_gain, max_gain]``) times a white-balance shift ``w_k = ln(g_k / L)``
+    of the unbounded gains ``g`` (:func:`unbounded_gains`), its direction kept
+    and its size ``m = max_k |w_k|`` bounded: ``g'_k = L · exp(s w_k)`` with
+    ``s = 1`` while ``m <= b = ln(band)`` and ``s = (b / m)²`` beyond, so the
+    kept size ``b² / m`` never leaves the band and falls the further the two
+    colours are apart.
+
+    Two skins under different lights differ by a small shift (within the
+    band the gains are the unbounded ones: the avatar's skin goes to the
+    person's); a stylised avatar (a green ogre on a person) differs by a
+    large one, which is its own colour, not the light: it keeps its hue,
+    takes the light's strength and little of the tint, and its small
+    channels' texture noise is not amplified. ``band=None``: unbounded."""
+    g = unbounded_gains(src, ref)
+    if band is None:
+        return np.clip(g, 1.0 / max_gain, max_gain)
+    if band < 1.0:
+        raise ValueError(f"the white-balance band is a factor >= 1, got {band}")
+    y_src, y_ref = (float(LUMA @ np.asarray(d.mean, dtype=np.float64)) for d in (src, ref))
+    lum = float(np.clip(y_ref / max(y_src, 1.0), 1.0 / max_gain, max_gain))
+    w = np.log(np.maximum(g, 1e-6) / lum)
+    big, b = float(np.abs(w).max()), float(np.log(band))
+    s = 1.0 if big <= b else (b / big) ** 2
+    return lum * np.exp(s * w)
+
+
+def gain_matrix(
+    src: ColourDistribution, ref: ColourDistribution, max_gain: float = 3.0, band: float | None = WHITE_BAND
+) -> np.ndarray:
+    """A change of light: ``x'_k = g_k x_k`` per channel (von Kries) with the
+    gains of :func:`light_gains` (luminance gain times a bounded white-balance
+    shift). Maps the mean of ``src`` onto ``ref``'s where the two differ by
+    light (no bound reached) and keeps the texture's own contrast and
+    saturation, which a full covariance match would stretch when ``src`` is
+    nearly grey."""
     m = np.zeros((3, 4), dtype=np.float32)
-    m[:, :3] = np.diag(g)
+    m[:, :3] = np.diag(light_gains(src, ref, band=band, max_gain=max_gain))
     return m
 
 
