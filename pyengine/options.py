@@ -51,8 +51,8 @@ FIELDS: tuple[Field, ...] = (
           "pca (default), mk (Monge-Kantorovich) or none", "--color"),
     Field("color_reference", None, str, "the colour distribution the components are mapped to: a JSON "
           "mean+covariance or a sample image (default: the bare face's own skin)", "--color-reference"),
-    Field("color_face", "source", COLOR_FACES, "the bare face's own colour: source (default: mapped to the "
-          "person's skin in the frame, so the avatar takes the scene's light) or avatar (kept as trained; "
+    Field("color_face", "source", COLOR_FACES, "the bare face's own colour: source (default: the person's light "
+          "in the frame, a change of light, not of hue: a stylised avatar keeps its colours) or avatar (as trained; "
           "the components are corrected toward it either way)", "--color-face"),
     Field("smoothing", 0.7, float, "temporal smoothing of the tracked shape (One Euro filter: this much at rest, "
           "less as the face moves), 0 (off) .. 0.95 (default %(default)s)",

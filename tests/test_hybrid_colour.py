@@ -59,7 +59,7 @@ def test_gain_matrix_is_a_change_of_light():
     np.testing.assert_allclose(np.diag(m[:, :3]), ref.mean / src.mean, rtol=1e-5)
     np.testing.assert_allclose(colour.apply(m, src.mean), ref.mean, rtol=1e-5)
     unb = colour.gain_matrix(_dist([10.0, 80.0, 60.0]), ref, band=None)
-    assert unb[0, 0] == pytest.approx(3.0) and unb[1, 1] == pytest.approx(ref.mean[1] / 80.0)  # unbounded: within [1/3, 3]
+    assert unb[0, 0] == pytest.approx(3.0) and unb[1, 1] == pytest.approx(ref.mean[1] / 80)  # unbounded: in [1/3, 3]
 
 
 @pytest.mark.parametrize("band", [1.04, colour.WHITE_BAND, 1.15])
