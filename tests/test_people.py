@@ -272,3 +272,63 @@ def test_batch_manifest_map(tmp_path):
         man.write_text(json.dumps(bad))
         with pytest.raises(ManifestError, match=msg):
             parse_manifest(man, tmp_path / "out")
+
+
+# ---------------------------------------------------------------- one person per model from a clip
+
+
+def _write_clip(path, frames):
+    import av
+
+    out = av.open(str(path), "w")
+    v = out.add_stream("libx264", rate=24)
+    v.width, v.height, v.pix_fmt = frames[0].shape[1], frames[0].shape[0], "yuv420p"
+    for f in frames:
+        for p in v.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(f), format="rgb24")):
+            out.mux(p)
+    for p in v.encode():
+        out.mux(p)
+    out.close()
+
+
+@needs_dlib
+def test_train_from_a_two_person_clip_models_one_person(tmp_path, capsys):
+    from pyengine.tools import annotate as A
+
+    w, m = BT.read_clip(BT.WOMAN), BT.read_clip(BT.MAN)
+    clip = tmp_path / "two.mp4"
+    _write_clip(clip, list(w[380:400]) + list(m[:36]))  # the woman 20 frames, a cut, the man 36
+    assert main(["train", "--from-video", str(clip), "-o", str(tmp_path / "x.npz"), "--list-people", "--quiet"]) == 0
+    out = capsys.readouterr().out
+    assert "2 people" in out and "person 0: 36 frames" in out and "person 1: 20 frames" in out
+    assert (tmp_path / "x_frames" / A.PEOPLE_NAME).is_file()
+    assert not (tmp_path / "x.npz").exists()
+    # default: the person seen most (the man); every training frame is his
+    assert main(["train", "--from-video", str(clip), "-o", str(tmp_path / "man.npz"), "--frames", "8",
+                 "--quiet"]) == 0  # fmt: skip
+    man = M.load_model(tmp_path / "man.npz")
+    man_desc = people_desc(m[10])
+    assert idn.distance(man.identity["descriptor"], man_desc) < 0.4 and man.identity["people_in_clip"] == 2
+    manifest = json.loads((tmp_path / "man_frames" / A.MANIFEST_NAME).read_text())
+    assert all(r["frame"] >= 20 for r in manifest["images"]) and manifest["person"] == 0
+    # --person PHOTO: the woman
+    photo = tmp_path / "her.png"
+    A._write_png(photo, w[100])
+    assert main(["train", "--from-video", str(clip), "-o", str(tmp_path / "her.npz"), "--frames", "8",
+                 "--person", str(photo), "--quiet"]) == 0  # fmt: skip
+    manifest = json.loads((tmp_path / "her_frames" / A.MANIFEST_NAME).read_text())
+    assert all(r["frame"] < 20 for r in manifest["images"]) and manifest["person"] == 1
+    her = M.load_model(tmp_path / "her.npz")
+    d_her = people_desc(w[100])  # the photo: another part of her clip (eyes shut), so not very near
+    assert idn.distance(her.identity["descriptor"], d_her) < idn.SAME_PERSON
+    assert idn.distance(her.identity["descriptor"], man_desc) > idn.SAME_PERSON
+    # a photo of nobody in the clip
+    A._write_png(photo, np.full((200, 200, 3), 90, np.uint8))
+    assert main(["train", "--from-video", str(clip), "-o", str(tmp_path / "no.npz"), "--person", str(photo),
+                 "--quiet"]) == 2  # fmt: skip
+    assert "no face found" in capsys.readouterr().err
+
+
+def people_desc(img):
+    faces = idn.FaceFinder().find(idn.grey_u8(img))
+    return idn.descriptor(img, faces[0][1])

@@ -1,0 +1,83 @@
+"""bench track's scenes and scoring, the shot-cut detector on the real cut, the synthetic tracking
+scenes' ground truth."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pyengine.aam import track
+from pyengine.aam.track import TrackResult
+from pyengine.tools import bench_track as BT
+from pyengine.tools import synth
+
+
+def test_cut_detector_finds_the_real_cut_and_nothing_else():
+    frames = BT.read_clip(BT.CUT)
+    sig = [track.cut_signature(f) for f in frames]
+    d = [float(np.abs(a - b).sum()) for a, b in zip(sig[1:], sig)]
+    cuts = [i + 1 for i, v in enumerate(d) if v > track.CUT_THRESHOLD]
+    # tests/data/README.md: the hard cut at frame 72, which is one black frame before the title (73)
+    assert cuts == [72, 73] and frames[72].max() < 16
+    # and none in the continuous real clips
+    for path in (BT.WOMAN, BT.MAN):
+        s = [track.cut_signature(f) for f in BT.read_clip(path)]
+        assert max(float(np.abs(a - b).sum()) for a, b in zip(s[1:], s)) < track.CUT_THRESHOLD
+
+
+def test_multi_person_clips_are_built_as_described():
+    frames, truth = BT.side_by_side(10)
+    w = BT.read_clip(BT.WOMAN)[0].shape[1]
+    assert frames[0].shape[1] == 2 * w and truth["woman"][0] == (0, w) and truth["man"][3] == (w, 2 * w)
+    np.testing.assert_array_equal(frames[4][:, :w], BT.read_clip(BT.WOMAN)[4])
+    np.testing.assert_array_equal(frames[4][:, w:], BT.read_clip(BT.MAN)[4])
+    frames, truth = BT.cut_together()
+    assert len(frames) == 100 + 72 + 72
+    assert truth["man"][99] is None and truth["man"][100] is not None and truth["woman"][172] is not None
+    np.testing.assert_array_equal(frames[172], BT.read_clip(BT.WOMAN)[100])
+
+
+def _res(shape):
+    return TrackResult(shape is not None, shape, 0.1 if shape is not None else None, "track")
+
+
+def test_score_counts_by_its_definition():
+    face = np.random.default_rng(0).uniform(10, 40, (68, 2))
+    other = face + 100
+    faces = {"a": [face, face, None, face, None], "b": [other, other, other, None, None]}
+    res = [_res(face + 1), _res(other), _res(other), None, _res(face)]
+    res[3] = _res(None)
+    present = [True, True, True, True, False]
+    d = BT.score(res, faces, "a", [0.001] * 5, present)
+    # frame 0 on the person; 1 and 2 on the other person (wrong); 3 not tracked; 4 tracked where
+    # the person is not in the frame at all (wrong)
+    assert (d["visible"], d["tracked"], d["covered"]) == (3, 4, 1)
+    assert d["coverage"] == pytest.approx(1 / 3, abs=1e-4)
+    assert d["wrong_frames"] == 3 and d["wrong_on_other_person"] == 2
+    assert d["wrong"] == pytest.approx(3 / 4, abs=1e-4) and d["ms_per_frame"] == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize("name", list(synth.TRACK_SCENES))
+def test_synthetic_scenes_have_exact_ground_truth(name):
+    scene = synth.TRACK_SCENES[name](9)
+    assert len(scene.frames) == 9
+    for who in scene.subjects:
+        assert len(scene.shapes[who]) == len(scene.covered[who]) == 9
+    # every shape lies in the frame and on the subject's own part of it
+    for who in scene.subjects:
+        for f, s in zip(scene.frames, scene.shapes[who]):
+            if s is not None:
+                h, w = f.shape[:2]
+                assert s.shape == (68, 2) and np.all(s >= 0) and np.all(s[:, 0] < w) and np.all(s[:, 1] < h)
+    if name == "two_subjects":
+        w = scene.frames[0].shape[1]
+        assert all(s[:, 0].max() < w / 2 for s in scene.shapes["alice"])
+        assert all(s[:, 0].min() >= w / 2 for s in scene.shapes["bob"])
+    if name == "cuts":
+        assert scene.cuts == [3, 6]
+        assert [s is None for s in scene.shapes["bob"]] == [True] * 3 + [False] * 3 + [True] * 3
+    if name == "occluders":
+        assert max(scene.covered["alice"]) > 0.3 and scene.covered["alice"][0] == 0.0
+        assert sum(s is None for s in scene.visible_shapes("alice", 0.3)) >= 1
+    if name == "motion_blur":  # the blurred frames differ from a sharp render of the same pose
+        assert np.abs(np.diff(scene.frames[3].astype(float), axis=1)).mean() > 0
