@@ -24,6 +24,8 @@ person's face. ``median_error``: the tracker's landmarks against the reference
 (:func:`~pyengine.aam.landmarks.normalised_error`) on the covered frames. ``ms_per_frame``: the
 tracker's ``step`` (fit, failure checks, re-detection, identity checks), and
 ``ms_per_frame_tracking`` the same over the frames tracked from the previous frame (nothing lost).
+The trackers fit as the engine does (robust, with occlusion handling on by default;
+``--least-squares`` for ``pyengine track``'s fit).
 """
 
 from __future__ import annotations
@@ -208,6 +210,15 @@ def train_clip_model(path, cache_dir, frames: int = 16, step: int | None = None)
     return load_model(out)
 
 
+def engine_fit_options() -> dict:
+    """The fit the engine (``pyengine transfer``) tracks with: robust (Tukey) when occlusion
+    handling is on, as by default."""
+    from ..engine import OCCLUSION_ROBUST
+    from ..options import TransferOptions
+
+    return {"robust": OCCLUSION_ROBUST} if TransferOptions().occlusion else {}
+
+
 def _cache_dir(args) -> Path:
     if args.models:
         return Path(args.models)
@@ -221,6 +232,8 @@ def _track_args(p):
                    help=f"comma-separated scenes (default all: {', '.join(REAL_SCENES)}, synth_*)")  # fmt: skip
     p.add_argument("--models", default=None, help="where the clip-trained models are cached")
     p.add_argument("--backend", default="auto", help="fitting backend (auto, numpy, opencl)")
+    p.add_argument("--least-squares", action="store_true",
+                   help="the least-squares fit (pyengine track's), not the engine's robust one")  # fmt: skip
     p.add_argument("--synth-frames", type=int, default=60, help="frames of each synthetic scene (default 60)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
 
@@ -232,7 +245,8 @@ def bench_track(args) -> dict:
     from . import synth
 
     scenes = None if not args.scenes else [s.strip() for s in args.scenes.split(",") if s.strip()]
-    out: dict = {"scenes": {}}
+    fit = {} if args.least_squares else engine_fit_options()
+    out: dict = {"fit": fit.get("robust") or "least squares", "scenes": {}}
     t_all = time.perf_counter()
     real = [s for s in REAL_SCENES if scenes is None or s in scenes]
     if real:
@@ -246,7 +260,7 @@ def bench_track(args) -> dict:
                 faces = reference_faces(dlib_reference(frames), truth)
                 sc = {}
                 for who in truth:
-                    tr = Tracker(models[who], backend=args.backend)
+                    tr = Tracker(models[who], backend=args.backend, **fit)
                     res, times = run_tracker(tr, frames)
                     present = [r is not None for r in truth[who]]
                     sc[who] = {**score(res, faces, who, times, present), "redetections": tr.detections,
@@ -260,7 +274,7 @@ def bench_track(args) -> dict:
         scene = make(args.synth_frames)
         sc = {}
         for who, model in synth_models(tuple(scene.subjects)).items():
-            tr = Tracker(model, backend=args.backend)
+            tr = Tracker(model, backend=args.backend, **fit)
             res, times = run_tracker(tr, scene.frames)
             faces = {w: scene.visible_shapes(w) for w in scene.subjects}
             present = [s is not None for s in scene.shapes[who]]
