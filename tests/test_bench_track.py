@@ -81,3 +81,19 @@ def test_synthetic_scenes_have_exact_ground_truth(name):
         assert sum(s is None for s in scene.visible_shapes("alice", 0.3)) >= 1
     if name == "motion_blur":  # the blurred frames differ from a sharp render of the same pose
         assert np.abs(np.diff(scene.frames[3].astype(float), axis=1)).mean() > 0
+
+
+def test_perturb_stays_within_its_ranges():
+    from pyengine.aam.landmarks import normalisation_distance
+    from pyengine.aam.model import similarity_fit
+
+    shape = synth.posed_shape("alice", size=(480, 640))
+    rng = np.random.default_rng(1)
+    for _ in range(50):
+        p = BT.perturb(shape, rng)
+        m, t = similarity_fit(shape, p)  # p = shape @ m.T + t exactly (a similarity)
+        np.testing.assert_allclose(shape @ m.T + t, p, atol=1e-9)
+        s = np.sqrt(abs(np.linalg.det(m)))
+        a = np.degrees(np.arctan2(m[1, 0], m[0, 0]))
+        shift = np.abs(p.mean(axis=0) - shape.mean(axis=0)) / normalisation_distance(shape)
+        assert 0.9 - 1e-9 <= s <= 1.1 + 1e-9 and abs(a) <= 10 + 1e-9 and np.all(shift <= 0.08 + 1e-9)

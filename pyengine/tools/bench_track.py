@@ -25,7 +25,10 @@ person's face. ``median_error``: the tracker's landmarks against the reference
 tracker's ``step`` (fit, failure checks, re-detection, identity checks), and
 ``ms_per_frame_tracking`` the same over the frames tracked from the previous frame (nothing lost).
 The trackers fit as the engine does (robust, with occlusion handling on by default;
-``--least-squares`` for ``pyengine track``'s fit).
+``--least-squares`` for ``pyengine track``'s fit). ``basin``: on every 8th frame of the woman's and
+the man's clips, 4 fits each from dlib's landmarks scaled by up to ±10%, turned by up to ±10° and
+moved by up to ±8% of the eye-corner distance; ``converged`` = the fraction ending within 0.05 of
+dlib's landmarks.
 """
 
 from __future__ import annotations
@@ -219,6 +222,39 @@ def engine_fit_options() -> dict:
     return {"robust": OCCLUSION_ROBUST} if TransferOptions().occlusion else {}
 
 
+def perturb(shape: np.ndarray, rng, scale=0.10, angle=10.0, shift=0.08) -> np.ndarray:
+    """``shape`` scaled by up to ±``scale``, turned by up to ±``angle`` degrees about its centre and
+    moved by up to ±``shift`` of its outer-eye-corner distance in x and y (uniform draws)."""
+    from ..aam.landmarks import normalisation_distance
+
+    c = shape.mean(axis=0)
+    s = 1 + rng.uniform(-scale, scale)
+    a = np.deg2rad(rng.uniform(-angle, angle))
+    r = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    t = rng.uniform(-shift, shift, 2) * normalisation_distance(shape)
+    return (shape - c) @ r.T * s + c + t
+
+
+def basin(model, frames, ref: list, fit: dict, backend: str, every: int = 8, tries: int = 4, seed: int = 0) -> dict:
+    """Fits from perturbed starts (:func:`perturb` of the reference landmarks) on every ``every``-th
+    frame with a reference face: the fraction that converge (error against the reference < 0.05)."""
+    from ..aam.fit import get_fitter
+    from ..aam.landmarks import normalised_error
+
+    fitter = get_fitter(model, backend, None, **fit)
+    rng = np.random.default_rng(seed)
+    errs = []
+    for i in range(0, len(frames), every):
+        if ref[i] is None:
+            continue
+        for _ in range(tries):
+            r = fitter.fit(frames[i], perturb(ref[i], rng))
+            errs.append(normalised_error(r.shape, ref[i]) if np.all(np.isfinite(r.shape)) else np.inf)
+    e = np.asarray(errs)
+    return {"fits": int(e.size), "converged": round(float(np.mean(e < 0.05)), 4) if e.size else None,
+            "median_error": round(float(np.median(e)), 5) if e.size else None}  # fmt: skip
+
+
 def _cache_dir(args) -> Path:
     if args.models:
         return Path(args.models)
@@ -267,6 +303,8 @@ def bench_track(args) -> dict:
                                "shot_cuts": tr.cuts, "from_detector": tr.from_detector,
                                "identity_checks": tr.descriptors}  # fmt: skip
                 out["scenes"][name] = sc
+                if name in ("woman", "man"):  # the basin: fits from ±10% scale, ±10°, ±8% shifts
+                    out.setdefault("basin", {})[name] = basin(models[name], frames, faces[name], fit, args.backend)
     for name, make in synth.TRACK_SCENES.items():
         key = f"synth_{name}"
         if scenes is not None and key not in scenes:
