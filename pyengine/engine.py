@@ -243,6 +243,7 @@ class Engine:
             "shot_cuts": t.cuts,
             "identity_checks": t.descriptors,
             "identity_rejections": t.rejected_identity,
+            "fits_on_shrunk_crop": t.prescaled,  # a face beyond Tracker.max_face_px (HD): its crop shrunk
             "fit_backend": t.backend,
             "compositor": self.compositor,
             "avatar": self.avatar.label,

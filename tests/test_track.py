@@ -132,6 +132,53 @@ def test_smoothing_blends_parameters_without_drift(tracking_model):
         track.Tracker(m, backend="numpy", smoothing=1.0)
 
 
+def test_a_large_face_is_fitted_on_a_shrunk_crop(tracking_model):
+    """A face beyond ``max_face_scale`` x the reference is fitted on its crop shrunk by an integer
+    factor k (block means), the shape carried back as p = k (p' + 0.5) - 0.5 + origin: the same
+    landmarks as the fit on the full-size frame, within the tracking tests' tolerance of the truth."""
+    m = tracking_model
+    big = (3 * SIZE[0], 3 * SIZE[1])  # the face ~3x its training size
+    frames = list(synth.performance("alice", 3, 0, size=big))
+    full = track.Tracker(m, backend="numpy", max_face_scale=None)
+    shrunk = track.Tracker(m, backend="numpy")
+    ref = float(np.ptp(m.levels[0].s0, axis=0).max())
+    assert shrunk.max_face_px == pytest.approx(track.MAX_FACE_SCALE * ref)
+    face = float(np.ptp(frames[0][1], axis=0).max())
+    assert face > shrunk.max_face_px  # the case under test: the crop is shrunk
+    for img, gt in frames:
+        a, b = full.step(img), shrunk.step(img)
+        assert a.tracked and b.tracked
+        assert landmarks.normalised_error(b.shape, gt) < 0.03
+        assert landmarks.normalised_error(b.shape, a.shape) < 0.01
+    assert shrunk.prescaled >= len(frames) and full.prescaled == 0
+    # the carried-back shape: a fit that moves nothing (0 iterations) returns its start exactly (a
+    # model instance: the truth projected on the fine level's shape model)
+    one = track.Tracker(m, backend="numpy", max_iters=0)
+    start = one.fitter.shape_of(0, one.fitter.project(0, frames[0][1]))
+    r = one.fit(frames[0][0], start)
+    assert one.prescaled == 1
+    np.testing.assert_allclose(r.shape, start, atol=1e-6)
+    # a face at its training size is fitted as it is
+    img, gt = clip()[0]
+    t = track.Tracker(m, backend="numpy")
+    assert t.step(img).tracked and t.prescaled == 0
+    with pytest.raises(ValueError):
+        track.Tracker(m, backend="numpy", max_face_scale=0)
+
+
+def test_cut_signature_is_the_grey_histogram():
+    """The integer grey of uint8 frames bins as the Rec. 601 float grey (16 bins of 16 levels)."""
+    rng = np.random.default_rng(3)
+    img = rng.integers(0, 256, (97, 131, 4), dtype=np.uint8)
+    a = img[::8, ::8].astype(np.float64)
+    g = a[..., 0] * 0.299 + a[..., 1] * 0.587 + a[..., 2] * 0.114
+    want = np.bincount(np.floor(g / 16).astype(int).ravel(), minlength=16) / g.size
+    np.testing.assert_allclose(track.cut_signature(img), want, atol=1e-12)
+    np.testing.assert_allclose(track.cut_signature(img[..., :3]), want, atol=1e-12)
+    assert track.cut_signature(np.full((16, 16, 3), 255, np.uint8))[15] == 1.0
+    assert track.cut_signature(np.zeros((16, 16), np.uint8))[0] == 1.0
+
+
 # ---------------------------------------------------------------------------
 # commands
 

@@ -71,6 +71,13 @@ MAX_CANDIDATES = 3
 #: Re-detection: "auto" (dlib's HOG + landmarks where the annotate extra is installed, else the
 #: Haar cascades), "dlib", "haar".
 FINDERS = ("auto", "dlib", "haar")
+#: A face larger than this many times the fine level's reference shape (its larger side) is fitted on
+#: a crop resized down to that size (:meth:`Tracker.fit`): at 1080p a face is ~4x the reference, and the
+#: fit's cost (the crop's grey and pyramid) would grow with the frame while the model samples no more
+#: pixels. At 640x480 and below the faces are smaller: nothing is resized.
+MAX_FACE_SCALE = 2.25
+#: The resized crop's margin around the starting shape, in face sizes (the fitter crops again inside it).
+PRESCALE_MARGIN = 0.5
 
 
 @dataclass
@@ -101,6 +108,7 @@ class Tracker:
         identity: bool | None = None,
         finder: str = "auto",
         cut_threshold: float = CUT_THRESHOLD,
+        max_face_scale: float | None = MAX_FACE_SCALE,
         **fit_options,
     ):
         if not 0.0 <= smoothing < 1.0:
@@ -134,6 +142,12 @@ class Tracker:
         self.descriptor = np.asarray(info["descriptor"], dtype=np.float64) if want_id and info and have_dlib else None
         self.id_threshold = float(info.get("threshold", idn.SAME_PERSON)) if info else idn.SAME_PERSON
         self.cut_threshold = float(cut_threshold)
+        if max_face_scale is not None and not max_face_scale > 0:
+            raise ValueError(f"max_face_scale must be > 0 or None, got {max_face_scale!r}")
+        # the face size (larger side of the landmarks' box, image pixels) above which fits run on a
+        # resized crop; None: never
+        ref = float(np.ptp(self.fitter.levels[0].s0, axis=0).max()) / self.fitter.levels[0].image_scale
+        self.max_face_px = None if max_face_scale is None else float(max_face_scale) * ref
         self.reset()
 
     @property
@@ -146,6 +160,7 @@ class Tracker:
         self._thumb: np.ndarray | None = None
         self._known: list[tuple[np.ndarray, float]] = []  # last detection's boxes and descriptor distances
         self.frames = 0
+        self.prescaled = 0  # fits run on a resized crop (a face larger than max_face_px)
         self.detections = 0
         self.cuts = 0
         self.descriptors = 0  # descriptor computations
@@ -228,7 +243,7 @@ class Tracker:
 
         def attempt(source, start) -> TrackResult | None:
             nonlocal reason, last, sigma_only
-            r = self.fitter.fit(image, start)
+            r = self.fit(image, start)
             last = r
             why = self.failure(r, np.shape(image))
             if not why and _inside_any(r.shape.mean(axis=0), exclude):
@@ -270,6 +285,45 @@ class Tracker:
         self._smooth_c = None
         q = None if last is None or not np.isfinite(last.quality) else float(last.quality)
         return TrackResult(False, None, q, "none", reason, last)
+
+    def fit(self, image: np.ndarray, start: np.ndarray) -> FitResult:
+        """The model fitted to ``image`` from the image-space shape ``start``.
+
+        A face larger than ``max_face_px`` (``max_face_scale`` × the fine level's reference) is
+        fitted on the crop around ``start`` (``PRESCALE_MARGIN`` face sizes on each side) shrunk
+        by the smallest integer factor ``k`` that brings the face to ``max_face_px`` or below
+        (``cv2.INTER_AREA``: the mean of each k×k block of the frame's own uint8 pixels); the
+        result's shape is carried back to the frame (pixel centres: ``p = k (p' + 0.5) - 0.5 +
+        origin``). So the fit's own work -- the grey
+        conversion and the pyramid of its crop -- does not grow with the frame: the reference
+        frame samples the same number of pixels of a larger face either way."""
+        s = np.asarray(start, dtype=np.float64)
+        if self.max_face_px is None or not np.all(np.isfinite(s)):
+            return self.fitter.fit(image, s)
+        lo, hi = s.min(axis=0), s.max(axis=0)
+        size = float(max(hi - lo))
+        if size <= self.max_face_px:
+            return self.fitter.fit(image, s)
+        import cv2
+
+        a = np.asarray(image)
+        h, w = a.shape[:2]
+        k = int(np.ceil(size / self.max_face_px))  # an integer factor: cv2's block-average fast path
+        m = PRESCALE_MARGIN * size
+        x0, y0 = max(0, int(np.floor(lo[0] - m))), max(0, int(np.floor(lo[1] - m)))
+        cw, ch = (min(w, int(np.ceil(hi[0] + m)) + 1) - x0) // k, (min(h, int(np.ceil(hi[1] + m)) + 1) - y0) // k
+        if cw < 2 or ch < 2:  # the shape is (almost) outside the image: nothing to resize
+            return self.fitter.fit(image, s)
+        small = cv2.resize(a[y0 : y0 + k * ch, x0 : x0 + k * cw], (cw, ch), interpolation=cv2.INTER_AREA)
+        scale = 1.0 / k
+        origin = np.array([x0, y0], dtype=np.float64)
+        r = self.fitter.fit(small, (s - origin + 0.5) * scale - 0.5)
+        self.prescaled += 1
+        r.shape = (r.shape + 0.5) / scale - 0.5 + origin
+        from .model import to_level
+
+        r.params = self.fitter.project(0, to_level(r.shape, self.fitter.levels[0].image_scale))
+        return r
 
     def _project(self, shape: np.ndarray) -> np.ndarray:
         """``shape`` (image pixels) projected on the fine level's shape model (similarity + modes,
@@ -324,10 +378,16 @@ class Tracker:
 
 
 def cut_signature(image) -> np.ndarray:
-    """A frame's shot signature: the normalised 16-bin histogram of the grey of every 8th pixel."""
+    """A frame's shot signature: the normalised 16-bin histogram of the grey (Rec. 601) of every 8th
+    pixel. For uint8 RGB(A) the grey is taken in integers, ``1000 g = 299 R + 587 G + 114 B`` (bin
+    ``⌊1000 g / 16000⌋``), counted by ``bincount``: the thumbnail of a 1080p frame costs tens of µs."""
     a = np.asarray(image)[::8, ::8]
-    g = a[..., 0] * 0.299 + a[..., 1] * 0.587 + a[..., 2] * 0.114 if a.ndim == 3 and a.shape[2] >= 3 else a
-    h, _ = np.histogram(g, bins=16, range=(0, 256))
+    if a.ndim == 3 and a.shape[2] >= 3 and a.dtype == np.uint8:
+        g = a[..., 0] * np.int32(299) + a[..., 1] * np.int32(587) + a[..., 2] * np.int32(114)
+        h = np.bincount((g // 16000).ravel(), minlength=16)[:16]
+    else:
+        g = a[..., 0] * 0.299 + a[..., 1] * 0.587 + a[..., 2] * 0.114 if a.ndim == 3 and a.shape[2] >= 3 else a
+        h, _ = np.histogram(g, bins=16, range=(0, 256))
     return h / max(1, h.sum())
 
 
