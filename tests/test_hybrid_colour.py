@@ -176,7 +176,8 @@ def test_layers_filter_the_colour_in_time_and_analyse_does_not(models, frames):
     own = {k: av.analyse(f, p).colour_matrices for k, (f, p) in enumerate(((f0, p0), (f1, p1)))}
     assert np.abs(own[0]["nose"] - own[1]["nose"]).max() > 1e-4  # the statistics move between the frames
     av.colour_filter.reset()
-    nose = 1 + int(av.forehead) + INNER_COMPONENTS.index("nose")  # layers: forehead, face, the inner ones, ...
+    # layers: the forehead band, the forehead blend, the face, the inner ones, ...
+    nose = int(av.forehead) + int(av.forehead_blend) + 1 + INNER_COMPONENTS.index("nose")
     first = [lay.color for lay in av.layers(f0, p0)]
     second = [lay.color for lay in av.layers(f1, p1)]
     np.testing.assert_allclose(first[nose], own[0]["nose"], atol=1e-3)  # a first frame is its own

@@ -290,6 +290,11 @@ def test_clone_and_reshape_textures(models, frames):
         np.testing.assert_allclose(got, subjects[name], atol=0.03)  # measured 0.005 (ogre), 0.015 (alice)
         assert min(subjects, key=lambda n: np.linalg.norm(subjects[n] - got)) == name
     # drawn: each mode's texture on the target shape; in reshape mode that is the source's texture there
+    # (where the bare face is opaque: inside its silhouette feather, colour.FACE_FEATHER)
+    from pyengine.avatar.transfer import _grid
+
+    skin &= _grid().alpha["face"].ravel()[src.components["face"].pixel_index] >= 1.0
+    assert skin.sum() > 10000
     pix = src.components["face"].pixel_index[skin]
     a_src = _bilinear(f, _on_shape(pts, "face", pix))
     for mode, ft in (("clone", clone), ("reshape", reshape)):

@@ -550,10 +550,19 @@ def silhouette_alpha(face_mask: np.ndarray, feather: float = 6.0) -> np.ndarray:
 #: gradient a little but uncover the bare face's own features under the
 #: components (ΔE up), so the paper's width, scaled, is kept.
 BLEND_KSIZE = 9
+#: The silhouette feather of the masks on the canonical grid (pixels; :func:`silhouette_alpha`):
+#: the skin the colour statistics use starts there, and the components fade with it.
+SILHOUETTE_FEATHER = 6.0
+#: The bare face layer's own feather (grid pixels, drawn at the face's size: ~0.12 of the
+#: outer-eye-corner distance), wider than the masks' so the avatar's outline does not show as
+#: an edge against the person's jaw, ears and hair (issue 13's ``seam``).
+FACE_FEATHER = 18.0
 
 
 @lru_cache(maxsize=4)
-def template_masks(ksize: int = BLEND_KSIZE, feather: float = 6.0, skin_margin: int = 4, ring: int = 14) -> Masks:
+def template_masks(
+    ksize: int = BLEND_KSIZE, feather: float = SILHOUETTE_FEATHER, skin_margin: int = 4, ring: int = 14
+) -> Masks:
     """The masks of the canonical template (computed once)."""
     t = canonical_template()
     comps = {c: coverage(t.component_triangles[c]) for c in INNER_COMPONENTS}

@@ -273,7 +273,7 @@ def _grid() -> _Grid:
         masks = colour.template_masks()
         tris = {c: component_triangles(t, c) for c in COMPONENT_NAMES}
         rasters = {c: rasterize(t.points, tris[c], t.grid_shape) for c in COMPONENT_NAMES}
-        alpha = {"face": masks.silhouette}
+        alpha = {"face": colour.silhouette_alpha(colour.coverage(t.triangles), colour.FACE_FEATHER)}
         for c in INNER_COMPONENTS:
             alpha[c] = np.where(rasters[c].mask(), masks.w_c, 0.0).astype(np.float32)
         face_mask = rasters["face"].mask()
@@ -403,6 +403,7 @@ class _Part:
     border_index: np.ndarray | None = None  # inner: box-flat index of its pixels near the bare face (Eq. 16 stats)
     border_weights: np.ndarray | None = None  # their W_c
     gain_index: np.ndarray | None = None  # face only: every _GAIN_SKIN_STRIDE-th skin pixel
+    upper_index: np.ndarray | None = None  # face only: every 3rd skin pixel above the eyes (the forehead blend)
 
 
 def _position_rows(raster: Raster, triangles: np.ndarray, which: np.ndarray, rows: np.ndarray, n_rows: int):
@@ -471,9 +472,10 @@ def _make_part(c: str) -> _Part:
         py_, px_ = np.divmod(r.pixel_index, ww)
         probe = np.flatnonzero((py_ + px_) % 2 == 0)
     n_pad = -(-len(probe) // _LIST_W) * _LIST_W
-    probe_skin = border_index = border_weights = gain_index = None
+    probe_skin = border_index = border_weights = gain_index = upper_index = None
     if c == "face":
         skin = np.flatnonzero(g.masks.skin)
+        upper_index = _readonly(local(_upper_skin()))
         stat_index, skin_index = local(skin[::_SKIN_STRIDE]), local(skin[::3])
         gain_index = _readonly(local(skin[::_GAIN_SKIN_STRIDE]))
         rings = {k: local(np.flatnonzero(m)) for k, m in g.masks.skin_rings.items()}
@@ -502,6 +504,7 @@ def _make_part(c: str) -> _Part:
         list_map=_position_rows(r, tris, probe, np.arange(len(probe)), n_pad),
         stat_index=stat_index,
         gain_index=gain_index,
+        upper_index=upper_index,
         stat_weights=weights,
         ring_index=rings,
         skin_index=skin_index,
@@ -509,6 +512,18 @@ def _make_part(c: str) -> _Part:
         border_index=border_index,
         border_weights=border_weights,
     )
+
+
+@lru_cache(maxsize=1)
+def _upper_skin() -> np.ndarray:
+    """Flat grid index of every 3rd bare-face skin pixel above the eyes' corners (the temples
+    and the skin between the brows): the skin whose colour the forehead blend carries up."""
+    g = _grid()
+    t = canonical_template()
+    top = int(np.floor(min(t.points[36, 1], t.points[45, 1])))
+    m = np.array(g.masks.skin, copy=True)
+    m[top:] = False
+    return _readonly(np.flatnonzero(m)[::3])
 
 
 _PARTS: dict[str, _Part] = {}
@@ -623,6 +638,7 @@ class Avatar:
         scaling: bool = True,
         color_face: str = "source",
         colour_smoothing: float = 0.6,
+        forehead_blend: bool = True,
     ):
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
@@ -640,6 +656,8 @@ class Avatar:
         self.reference = reference
         self.blend = blend
         self.forehead = forehead
+        # the avatar's skin faded into the person's forehead above its brows (forehead_blend_layer)
+        self.forehead_blend = bool(forehead_blend)
         if skin not in ("local", "global"):
             raise ValueError(f"skin must be 'local' or 'global', got {skin!r}")
         self.skin = skin
@@ -892,9 +910,24 @@ class Avatar:
         layers.append(missing_texture_layer(frame_rgb, pts, dst, g.hole_triangles))
         if occlusion is not None:  # the openings copied from the frame: not where the frame is covered
             layers[-1].keep = crop_keep(occlusion, layers[-1], pts)
+        if self.forehead_blend:
+            part = _part("face")
+            skin = self._forehead_skin(np.take(boxes["face"], part.upper_index, axis=0)[:, :3])
+            fl = forehead_blend_layer(pts, sh["target_points"], skin, matrices.get("face"),
+                                      silhouette_feather_px(sh["target_points"]), occlusion)  # fmt: skip
+            if fl is not None:
+                layers.insert(0, fl)
         if self.forehead:
             layers.insert(0, forehead_layer(frame_rgb, pts, dst))
         return {"shape": sh, "samples": samples, "lambda": lam, "matrices": matrices, "layers": layers}
+
+    @staticmethod
+    def _forehead_skin(pixels: np.ndarray) -> np.ndarray:
+        """The forehead blend's colour: the per-channel median of the bare face's skin above the
+        eyes (~900 pixels of its texture as drawn, before the colour matrix; the matrix, filtered
+        in time on the streaming path, takes it into the scene's light)."""
+        return np.clip(colour.median_distribution(np.maximum(np.asarray(pixels, dtype=np.float64), 0.0)).mean,
+                       0.0, 255.0)  # fmt: skip
 
     def _colour_plan(self, mode: str, method: str) -> tuple[list[str], bool]:
         """Which inner components Eq. 16 maps to the bare face (those whose
@@ -1027,6 +1060,13 @@ class Avatar:
                 )
             )
         layers.append(missing_texture_layer(frame_rgb, ft.image_points, dst, g.hole_triangles))
+        if self.forehead_blend:
+            flat = grid_image(ft.textures["face"], "face").reshape(-1, 3)
+            skin = self._forehead_skin(flat[_upper_skin()])
+            fl = forehead_blend_layer(ft.image_points, ft.target_points, skin, ft.colour_matrices.get("face"),
+                                      silhouette_feather_px(ft.target_points))  # fmt: skip
+            if fl is not None:
+                layers.insert(0, fl)
         if self.forehead:
             layers.insert(0, forehead_layer(frame_rgb, ft.image_points, dst))
         return layers
@@ -1063,6 +1103,10 @@ class Avatar:
         out[..., 3] = 255
         composite_reference(out, layers)
         return out[..., :3].copy()
+
+
+#: The soft edge of the person's outline that keeps a wider avatar inside (× the eye-corner distance).
+INSIDE_SOFT = 0.06
 
 
 def _outline(points: np.ndarray) -> np.ndarray:
@@ -1114,7 +1158,7 @@ def frame_keep(keep, occlusion, source_points, target_points, inside: bool) -> n
     looked up where the avatar's mesh puts it in the frame. ``keep`` (a grid mask or ``None``)
     is combined by the minimum."""
     if inside:
-        keep = inside_outline(keep, source_points, target_points)
+        keep = inside_outline(keep, source_points, target_points, INSIDE_SOFT)
     if occlusion is None:
         return keep
     part = _part("face")
@@ -1241,3 +1285,156 @@ def _band_triangles(n: int) -> np.ndarray:
     for k in range(n - 1):
         tris += [(k, k + 1, n + k), (k + 1, n + k + 1, n + k)]
     return _readonly(np.array(tris, dtype=np.int32))
+
+
+# --------------------------------------------------------------------------
+# The forehead blend (issue 13): the avatar's skin carried above its brows and faded out
+
+#: How far above the brows' middle the avatar's skin fades out, × the avatar's outer-eye-corner
+#: distance (the top of the fade is an arc over the forehead: ~2/3 of the way to a hairline).
+FOREHEAD_RISE = 0.5
+#: The fade's height at the ends of the arc (the temples), same unit.
+FOREHEAD_MIN_RISE = 0.06
+#: How far beyond each brow end the blend reaches sideways (it fades out there), same unit.
+FOREHEAD_SIDE = 0.15
+
+
+def silhouette_feather_px(target_points: np.ndarray) -> float:
+    """The bare face layer's silhouette feather (``colour.FACE_FEATHER`` grid pixels) in frame
+    pixels for an avatar drawn at ``target_points``."""
+    t = canonical_template().points
+    d_t = float(np.linalg.norm(t[45] - t[36]))
+    p = np.asarray(target_points, dtype=np.float64)
+    return colour.FACE_FEATHER * float(np.linalg.norm(p[45] - p[36])) / max(d_t, 1e-6)
+
+
+def _smoothstep(t: np.ndarray) -> np.ndarray:
+    t = np.clip(t, 0.0, 1.0)
+    return t * t * (3.0 - 2.0 * t)
+
+
+@dataclass
+class _ForeheadGeometry:
+    """The forehead blend's frame: origin ``c`` (the middle of the avatar's brows), unit
+    vectors ``e`` (its eye line) and ``up``, its outer-eye-corner distance ``d``, the brow line
+    ``(bu, bv)`` (sorted by ``u``), its ends and the blend's span ``[left, right]``."""
+
+    c: np.ndarray
+    e: np.ndarray
+    up: np.ndarray
+    d: float
+    bu: np.ndarray
+    bv: np.ndarray
+    u_lo: float
+    u_hi: float
+    left: float
+    right: float
+
+
+def _forehead_geometry(source_points: np.ndarray, target_points: np.ndarray) -> _ForeheadGeometry:
+    src = np.asarray(source_points, dtype=np.float64)
+    dst = np.asarray(target_points, dtype=np.float64)
+    eye = dst[45] - dst[36]
+    d = max(float(np.linalg.norm(eye)), 1e-6)
+    e = eye / d
+    up = np.array([e[1], -e[0]])  # y grows down the image: up the face
+    c = dst[17:27].mean(axis=0)
+    bu, bv = (dst[17:27] - c) @ e, (dst[17:27] - c) @ up
+    order = np.argsort(bu)
+    bu, bv = bu[order], bv[order]
+    u_lo, u_hi = float(bu[0]), float(bu[-1])
+    side = FOREHEAD_SIDE * d
+    left = max(u_lo - side, float((src[0] - c) @ e), float((dst[0] - c) @ e))
+    right = min(u_hi + side, float((src[16] - c) @ e), float((dst[16] - c) @ e))
+    return _ForeheadGeometry(c, e, up, d, bu, bv, u_lo, u_hi, min(left, u_lo), max(right, u_hi))
+
+
+def _forehead_alpha_uv(g: _ForeheadGeometry, u: np.ndarray, v: np.ndarray, feather_px: float) -> np.ndarray:
+    across = np.ones(np.broadcast(u, v).shape)
+    uu = np.broadcast_to(u, across.shape)
+    if g.u_lo > g.left:
+        across = np.where(uu < g.u_lo, _smoothstep((uu - g.left) / (g.u_lo - g.left)), across)
+    if g.right > g.u_hi:
+        across = np.where(uu > g.u_hi, _smoothstep((g.right - uu) / (g.right - g.u_hi)), across)
+    across = np.where((uu < g.left) | (uu > g.right), 0.0, across)
+    mid, half = 0.5 * (g.left + g.right), max(0.5 * (g.right - g.left), 1e-6)
+    arc = np.clip(1.0 - ((u - mid) / half) ** 2, 0.0, 1.0)
+    rise = g.d * (FOREHEAD_MIN_RISE + (FOREHEAD_RISE - FOREHEAD_MIN_RISE) * arc)
+    h = v - np.interp(u, g.bu, g.bv)  # height above the brow line
+    f = max(float(feather_px), 1.0)
+    a = np.where(h >= 0, 1.0 - _smoothstep(h / rise), _smoothstep((h + 2.0 * f) / f))
+    return (a * across).astype(np.float32)
+
+
+def forehead_alpha(xs: np.ndarray, ys: np.ndarray, source_points: np.ndarray, target_points: np.ndarray,
+                   feather_px: float) -> np.ndarray:  # fmt: skip
+    """The forehead blend's alpha (0..1, float32) at frame positions ``(xs, ys)``.
+
+    In the avatar's face frame (``u`` along its eye line, ``v`` up the face, from the middle of
+    its brows; ``d`` its outer-eye-corner distance): 1 on the brow line (the polyline through
+    points 17–26) and in a strip of ``feather_px`` below it (the bare face's own feather, so
+    the face fades onto the blend, never onto the source's brows), 0 on a curved top edge —
+    an arc ``v_brow(u) + T(u)`` with ``T = d · (FOREHEAD_MIN_RISE + (FOREHEAD_RISE −
+    FOREHEAD_MIN_RISE) · (1 − ((u − u_m) / w)²))`` over the span ``[L, R]`` (middle ``u_m``,
+    half-width ``w``) — and a smoothstep between, so the feather is narrow at the temples and
+    widest at the top of the face. Sideways the blend reaches ``FOREHEAD_SIDE · d`` beyond
+    each brow end and fades there, never past the person's or the avatar's temples (points 0
+    and 16): it stays inside both outlines. Below the strip it fades over another
+    ``feather_px`` (under the opaque face)."""
+    g = _forehead_geometry(source_points, target_points)
+    x = np.asarray(xs, dtype=np.float64) - g.c[0]
+    y = np.asarray(ys, dtype=np.float64) - g.c[1]
+    return _forehead_alpha_uv(g, x * g.e[0] + y * g.e[1], x * g.up[0] + y * g.up[1], feather_px)
+
+
+#: Texels of the forehead blend's texture per outer-eye-corner distance (its alpha is smooth;
+#: the compositor's bilinear sampling draws it at the frame's resolution).
+FOREHEAD_TEXELS = 40
+
+
+def forehead_blend_layer(
+    source_points: np.ndarray,
+    target_points: np.ndarray,
+    skin_rgb,
+    color: np.ndarray | None = None,
+    feather_px: float = 4.0,
+    occlusion=None,
+) -> Layer | None:
+    """The avatar's skin (``skin_rgb``, its own colours: the layer's ``color`` — the bare face's
+    colour matrix — takes it into the scene's light like the face) drawn above the avatar's
+    brows with :func:`forehead_alpha`, under the bare face: the avatar's face no longer stops
+    at the 68-point markup's brow line in a straight edge but fades into the person's
+    forehead along a curved edge, over a height that scales with the face.
+
+    The texture is a small grid in the face's own frame (``FOREHEAD_TEXELS`` texels per
+    eye-corner distance, rows down the face from the top of the arc, columns along the eye
+    line over the span), drawn as one quad through the similarity that puts it on the face;
+    ``occlusion`` (a :class:`~pyengine.aam.occlusion.FrameMask`) gives its keep mask at the
+    texels' frame positions. None when the blend is empty."""
+    g = _forehead_geometry(source_points, target_points)
+    step = g.d / FOREHEAD_TEXELS
+    f = max(float(feather_px), 1.0)
+    v_top = float(g.bv.max()) + FOREHEAD_RISE * g.d + step
+    v_bot = float(g.bv.min()) - 2.0 * f - step
+    u0 = g.left - step
+    nu = int(np.ceil((g.right + step - u0) / step)) + 1
+    nv = int(np.ceil((v_top - v_bot) / step)) + 1
+    u = u0 + step * np.arange(nu, dtype=np.float64)
+    v = v_top - step * np.arange(nv, dtype=np.float64)
+    a = _forehead_alpha_uv(g, u[None, :], v[:, None], f)
+    if not np.any(a > 0):
+        return None
+    tex = premultiply(np.broadcast_to(np.asarray(skin_rgb, dtype=np.float64).reshape(1, 1, 3), a.shape + (3,)), a)
+    corners_uv = np.array([[u[0], v[0]], [u[-1], v[0]], [u[-1], v[-1]], [u[0], v[-1]]])
+    dst = g.c + corners_uv[:, :1] * g.e + corners_uv[:, 1:] * g.up
+    src = np.array([[0, 0], [nu - 1, 0], [nu - 1, nv - 1], [0, nv - 1]], dtype=np.float32)
+    keep = None
+    if occlusion is not None:
+        x = g.c[0] + u[None, :] * g.e[0] + v[:, None] * g.up[0]
+        y = g.c[1] + u[None, :] * g.e[1] + v[:, None] * g.up[1]
+        occ = occlusion.sample(x.astype(np.float32), y.astype(np.float32))
+        keep = np.ascontiguousarray(np.rint(255.0 * (1.0 - np.clip(occ, 0.0, 1.0))).astype(np.uint8))
+    return Layer(texture=tex, src=src, dst=dst.astype(np.float32), triangles=_QUAD, color=color, keep=keep)
+
+
+_QUAD = _readonly(np.array([[0, 1, 2], [0, 2, 3]], dtype=np.int32))
