@@ -273,8 +273,8 @@ def test_appearance_reconstructs(dataset, model100, model98):
         assert 20 < lv100.A0.mean() < 235  # grey levels 0..255, not normalised away
         d = tex - lv100.A0
         lam = d @ lv100.A
-        assert np.abs(lam @ lv100.A.T - d).max() < 1e-6
-        np.testing.assert_allclose(lv100.app_sd, lam.std(axis=0, ddof=1), rtol=1e-9)
+        assert np.abs(lam @ lv100.A.T - d).max() < 1e-4  # A in float32 (grey levels 0..255)
+        np.testing.assert_allclose(lv100.app_sd, lam.std(axis=0, ddof=1), rtol=1e-6)  # sd of the float64 A
         d98 = tex - lv98.A0
         resid = d98 - (d98 @ lv98.A) @ lv98.A.T
         assert (resid**2).sum() / (d98**2).sum() <= 0.02 + 1e-9
@@ -310,7 +310,7 @@ def test_component_textures_reconstruct(dataset, model100, model98):
         np.testing.assert_allclose(cm.mean_texture, tex.mean(axis=0), atol=1e-9)
         d = (tex - cm.mean_texture).reshape(len(dataset), -1)
         lam = d @ cm.texture_basis
-        assert np.abs(lam @ cm.texture_basis.T - d).max() < 1e-3  # float32 eigentextures: 1/1000 grey level
+        assert np.abs(lam @ cm.texture_basis.T - d).max() < 0.15  # int16 eigentextures (measured 0.08 grey level)
         cm98 = model98.components[c]
         resid = d - (d @ cm98.texture_basis) @ cm98.texture_basis.T
         assert (resid**2).sum() / (d**2).sum() <= 0.02 + 1e-9
@@ -537,18 +537,30 @@ def test_load_rejects_bad_arrays(tmp_path, model_file):
 
     def tamper(a):
         a["component.mouth.mean_texture"] = a["component.mouth.mean_texture"].copy()
-        a["component.mouth.mean_texture"][7, 1] += 1e-9
+        a["component.mouth.mean_texture"][7, 1] += 1e-3  # (float32 in the file)
 
     _rewrite(model_file, p, edit_arrays=tamper, update_table=False)
     _expect(p, "checksum mismatch", "component.mouth.mean_texture")
 
-    def as_f4(a):
-        a["level0.A0"] = a["level0.A0"].astype(np.float32)
+    def as_f8(a):
+        a["level0.A0"] = a["level0.A0"].astype(np.float64)
 
-    _rewrite(model_file, p, edit_arrays=as_f4, update_table=False)
-    _expect(p, "'level0.A0' has dtype <f4, expected <f8")
-    _rewrite(model_file, p, edit_arrays=as_f4)
-    _expect(p, "header dtype '<f4'")
+    _rewrite(model_file, p, edit_arrays=as_f8, update_table=False)
+    _expect(p, "'level0.A0' has dtype <f8, expected <f4")
+    _rewrite(model_file, p, edit_arrays=as_f8)
+    _expect(p, "header dtype '<f8'")
+
+    def as_f4_basis(a):  # the eigentextures are int16 in the file
+        a["component.nose.texture_basis"] = a["component.nose.texture_basis"].astype(np.float32)
+
+    _rewrite(model_file, p, edit_arrays=as_f4_basis)
+    _expect(p, "'component.nose.texture_basis'", "expected <i2")
+
+    def bad_quantum(a):
+        a["component.nose.texture_quantum"] = -a["component.nose.texture_quantum"]
+
+    _rewrite(model_file, p, edit_arrays=bad_quantum)
+    _expect(p, "component nose", "texture_quantum out of range")
 
     def short_basis(a):
         a["level1.basis"] = a["level1.basis"][:134].copy()
@@ -780,3 +792,30 @@ def test_train_on_synth_training_set(tmp_path):
         np.testing.assert_allclose(lv.basis.T @ lv.basis, np.eye(lv.basis.shape[1]), atol=1e-6)
     save_model(m, tmp_path / "bob.npz")
     assert describe(load_model(tmp_path / "bob.npz")) == describe(m)
+
+
+def test_eigentextures_in_the_file_are_int16_steps_of_a_grey_level_fraction(model98, model_file):
+    """Format 3 (issue 14): each eigentexture column is int16 in steps of its texture_quantum,
+    TEXTURE_STEP grey levels at one standard deviation of the mode (finer where the column's
+    peak needs it), and the eigentextures in memory lie within the quantisation of the PCA basis."""
+    from pyengine.aam.model import TEXTURE_STEP, dequantise_texture, quantise_texture, texture_quantum
+
+    with np.load(model_file, allow_pickle=False) as z:
+        q = z["component.face.texture_basis"]
+        tq = z["component.face.texture_quantum"]
+    cm = model98.components["face"]
+    assert q.dtype == np.int16 and q.shape == cm.texture_basis.shape
+    assert np.all(tq <= TEXTURE_STEP / cm.texture_sd + 1e-18)  # never coarser than the grey-level step
+    np.testing.assert_array_equal(tq, cm.texture_quantum)
+    np.testing.assert_array_equal(cm.texture_int16, q)
+    np.testing.assert_array_equal(dequantise_texture(q, tq), cm.texture_basis)  # file -> memory
+    # an exactly orthonormal basis, quantised and restored, moves by about the quantisation only
+    rng = np.random.default_rng(5)
+    exact, _ = np.linalg.qr(rng.normal(size=(3000, 4)))
+    sd = np.array([400.0, 100.0, 30.0, 5.0])
+    tq2 = texture_quantum(exact, sd)
+    back = dequantise_texture(quantise_texture(exact, tq2), tq2).astype(np.float64)
+    np.testing.assert_allclose(back.T @ back, np.eye(4), atol=1e-6)
+    moved = np.abs(back - exact).max(axis=0)
+    assert np.all(moved <= 2 * tq2)  # the polar correction is of the quantisation's size
+    assert np.all(np.abs(back - exact).max(axis=0) * sd <= TEXTURE_STEP)  # ≤ TEXTURE_STEP grey levels a sd

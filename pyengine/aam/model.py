@@ -30,7 +30,7 @@ Model file (:func:`save_model`, :func:`load_model`): one zip archive written
 by ``numpy.savez_compressed`` (every member a ``.npy`` array, no pickles). The
 member ``header`` is a uint8 array holding UTF-8 JSON::
 
-    {"format": "pyengine-aam", "format_version": 2, "markup": "ibug68",
+    {"format": "pyengine-aam", "format_version": 3, "markup": "ibug68",
      "name": ..., "template_sha256": ..., "component_order": [...],
      "components": {name: {"indices": [...], "n_shape_modes", "n_texture_modes",
                            "n_pixels", "shape_variance_kept", "texture_variance_kept"}},
@@ -45,10 +45,17 @@ member ``header`` is a uint8 array holding UTF-8 JSON::
 Array members: ``mean_shape``, ``training_shapes`` (optional),
 ``level{k}.{s0,basis,shape_sd,pixel_index,pixel_tri,pixel_bary,A0,A,app_sd}``
 and ``component.{name}.{indices,mean_shape,shape_basis,shape_sd,pixel_index,
-mean_texture,texture_basis,texture_sd}``. Every array is float64 (``<f8``)
-or an integer type except the eigentextures ``component.*.texture_basis``,
-float32 (``<f4``) in the file and in memory (format version 2; version 1
-kept them in float64).
+mean_texture,texture_basis,texture_sd,texture_quantum}``. Arrays are float64
+(``<f8``) or integers except (format version 3, issue 14's ≤ 5 MB files):
+``level{k}.{A0,A}`` and ``component.*.mean_texture`` are float32
+(``<f4``; float64 in memory, holding the float32 values), and the
+eigentextures ``component.*.texture_basis`` are int16 (``<i2``, stored column
+by column), each column in steps of its ``texture_quantum``
+(:func:`texture_quantum`: 1/32 grey level at one standard deviation of the
+mode), float32 in memory (:func:`dequantise_texture`). Training rounds every
+one of these to the file's precision, so a trained model and the same model
+saved and loaded are equal. (Version 2 kept the eigentextures in float32 and
+the rest in float64; version 1 the eigentextures in float64.)
 """
 
 from __future__ import annotations
@@ -72,7 +79,14 @@ from .warp import rasterize, sample
 FORMAT_NAME = "pyengine-aam"
 #: 2: eigentextures (component texture_basis) in float32; the header gained ``tracking`` (the calibrated
 #: residual thresholds) and ``identity`` (the person's face descriptor; null when not trained from a clip).
-FORMAT_VERSION = 2
+#: 3: smaller files (issue 14): the eigentextures as int16 in steps of ``texture_quantum`` (a member per
+#: component, see :func:`texture_quantum`), the mean textures and the fitting levels' ``A0`` and ``A`` in
+#: float32.
+FORMAT_VERSION = 3
+#: The eigentextures' step in the file: grey levels at one standard deviation of the mode (1/32: the
+#: texture moves by at most 1/64 grey level per pixel and standard deviation of a mode, about float16's
+#: error at the largest entries of a face's eigentextures, far below the 8-bit output's step).
+TEXTURE_STEP = 1.0 / 32.0
 MARKUP = "ibug68"
 
 
@@ -96,8 +110,8 @@ class FitLevel:
     pixel_index: np.ndarray  # (P,) int64 flat indices into h*w
     pixel_tri: np.ndarray  # (P,) int32 triangle of each pixel (template.triangles)
     pixel_bary: np.ndarray  # (P, 3) float64 barycentrics
-    A0: np.ndarray  # (P,) float64 mean grey appearance, 0..255
-    A: np.ndarray  # (P, m) float64 orthonormal appearance eigenvectors
+    A0: np.ndarray  # (P,) float64 mean grey appearance, 0..255 (float32 in the file)
+    A: np.ndarray  # (P, m) float64 orthonormal appearance eigenvectors (float32 in the file)
     app_sd: np.ndarray  # (m,) standard deviation of each appearance parameter
     # added by training (defaults keep hand-built levels valid):
     blur_sigma: float = 0.0  # Gaussian blur (level pixels) applied after resizing, see level_image()
@@ -127,12 +141,16 @@ class ComponentModel:
     shape_basis: np.ndarray  # (2L, n) orthonormal eigenshapes, [x0, y0, ...]
     shape_sd: np.ndarray  # (n,)
     pixel_index: np.ndarray  # (Pc,) flat indices into the canonical grid (holes excluded)
-    mean_texture: np.ndarray  # (Pc, 3) float64 RGB 0..255
+    mean_texture: np.ndarray  # (Pc, 3) float64 RGB 0..255 (float32 values: the file's precision)
     texture_basis: np.ndarray  # (3*Pc, k) float32 orthonormal eigentextures over the flattened (Pc, 3) texture
     texture_sd: np.ndarray  # (k,)
     # added by training:
     shape_variance_kept: float = 1.0
     texture_variance_kept: float = 1.0
+    # the file's eigentextures: int16 (3*Pc, k) in steps of texture_quantum (k,) (texture_quantum());
+    # None (hand-built components): quantised when saved
+    texture_quantum: np.ndarray | None = None
+    texture_int16: np.ndarray | None = None
 
 
 @dataclass
@@ -550,8 +568,8 @@ def _train_level(
         pixel_index=raster.pixel_index.astype(np.int64),
         pixel_tri=raster.tri.astype(np.int32),
         pixel_bary=raster.bary.astype(np.float64),
-        A0=a0,
-        A=a,
+        A0=_f32_values(a0),
+        A=_f32_values(a),
         app_sd=app_sd,
         blur_sigma=float(blur),
         shape_variance_kept=kept,
@@ -688,6 +706,8 @@ def train(
         mshape, sbasis, ssd, skept = pca(cs, shape_var)
         flat = tex[c].reshape(n, -1)
         mtex, tbasis, tsd, tkept = pca(flat, cfg.texture_variance, cfg.max_texture_modes)
+        tq = texture_quantum(tbasis, tsd)
+        tqi = quantise_texture(tbasis, tq)
         comps[c] = ComponentModel(
             name=c,
             indices=idx,
@@ -695,11 +715,13 @@ def train(
             shape_basis=sbasis,
             shape_sd=ssd,
             pixel_index=rasters[c].pixel_index.astype(np.int64),
-            mean_texture=mtex.reshape(-1, 3),
-            texture_basis=np.ascontiguousarray(tbasis, dtype=np.float32),  # the file's precision
+            mean_texture=_f32_values(mtex.reshape(-1, 3)),  # the file's precision (float32)
+            texture_basis=dequantise_texture(tqi, tq),  # the file's precision
             texture_sd=tsd,
             shape_variance_kept=skept,
             texture_variance_kept=tkept,
+            texture_quantum=tq,
+            texture_int16=tqi,
         )
         prog.step(f"component {c}")
     from .. import __version__
@@ -744,15 +766,15 @@ def _subject_name(hint) -> str:
 # --------------------------------------------------------------------------
 # Model file
 
-_LEVEL_ARRAYS = {  # name: (dtype, ndim)
+_LEVEL_ARRAYS = {  # name: (dtype in the file, ndim); float32 members are float64 in memory
     "s0": ("<f8", 2),
     "basis": ("<f8", 2),
     "shape_sd": ("<f8", 1),
     "pixel_index": ("<i8", 1),
     "pixel_tri": ("<i4", 1),
-    "pixel_bary": ("<f8", 2),
-    "A0": ("<f8", 1),
-    "A": ("<f8", 2),
+    "pixel_bary": ("<f8", 2),  # float64: Σ bary·s0 is the pixel centre (the fitter's x0) to 1e-12 px
+    "A0": ("<f4", 1),
+    "A": ("<f4", 2),
     "app_sd": ("<f8", 1),
 }
 _COMPONENT_ARRAYS = {
@@ -761,12 +783,53 @@ _COMPONENT_ARRAYS = {
     "shape_basis": ("<f8", 2),
     "shape_sd": ("<f8", 1),
     "pixel_index": ("<i8", 1),
-    "mean_texture": ("<f8", 2),
-    "texture_basis": ("<f4", 2),
+    "mean_texture": ("<f4", 2),
+    "texture_basis": ("<i2", 2),  # quantised: texture_basis × texture_quantum (dequantise_texture)
     "texture_sd": ("<f8", 1),
+    "texture_quantum": ("<f8", 1),
 }
 _MAX_ARRAY_BYTES = 1 << 31  # no sane model array is this large: refuse before allocating
 _MAX_HEADER_BYTES = 1 << 24
+
+
+def _f32_values(a) -> np.ndarray:
+    """``a`` as float64 holding float32 values (what a float32 file member gives back)."""
+    return np.asarray(a, dtype=np.float32).astype(np.float64)
+
+
+def texture_quantum(basis: np.ndarray, sd: np.ndarray) -> np.ndarray:
+    """The int16 step (k,) of each eigentexture column in the file: ``TEXTURE_STEP / sd`` (the
+    texture ``basis × λ`` then moves by at most ``TEXTURE_STEP / 2`` grey levels per pixel and
+    standard deviation of ``λ``), no coarser than 1/1024 of the column's peak (10 bits for a mode
+    of almost no variance) and no finer than 1/32767 of it (int16)."""
+    b = np.asarray(basis, dtype=np.float64)
+    if b.ndim != 2 or b.shape[1] == 0:
+        return np.zeros(0 if b.ndim != 2 else b.shape[1])
+    peak = np.abs(b).max(axis=0)
+    sd = np.asarray(sd, dtype=np.float64)
+    fine = np.where(sd > 0, TEXTURE_STEP / np.maximum(sd, 1e-300), np.inf)
+    q = np.maximum(np.minimum(fine, peak / 1024.0), peak / 32767.0)
+    return np.where(peak > 0, q, 1.0)
+
+
+def quantise_texture(basis: np.ndarray, quantum: np.ndarray) -> np.ndarray:
+    """The file's int16 eigentextures: ``round(basis / quantum)`` column by column."""
+    b = np.asarray(basis, dtype=np.float64)
+    return np.clip(np.round(b / np.asarray(quantum, dtype=np.float64)), -32767, 32767).astype(np.int16)
+
+
+def dequantise_texture(q: np.ndarray, quantum: np.ndarray) -> np.ndarray:
+    """The eigentextures in memory (float32) from the file's int16 ones: ``q × quantum``, made
+    orthonormal again by the nearest orthonormal matrix (the polar factor ``B (BᵀB)^-½``; the
+    quantisation leaves ``BᵀB`` off the identity by ~1e-4, the correction is of the quantisation's
+    size), so the transfer's projections ``Bᵀt`` and maps ``B_Oᵀ B_I`` stay exact for a model with
+    itself. Training applies the same to its PCA basis, so trained and loaded models are equal."""
+    b = np.asarray(q, dtype=np.float64) * np.asarray(quantum, dtype=np.float64)
+    if b.ndim == 2 and b.shape[1]:
+        w, v = np.linalg.eigh(b.T @ b)
+        if w.min() > 0.5:  # (a degenerate basis, e.g. a zero column, is left as it is)
+            b = b @ ((v / np.sqrt(w)) @ v.T)
+    return b.astype(np.float32)
 
 
 def template_digest() -> str:
@@ -813,8 +876,18 @@ def _model_arrays(model: Model) -> dict[str, np.ndarray]:
         for name, (dt, _) in _LEVEL_ARRAYS.items():
             arrays[f"level{k}.{name}"] = np.ascontiguousarray(getattr(lv, name), dtype=dt)
     for c, cm in model.components.items():
+        tq, tqi = cm.texture_quantum, cm.texture_int16
+        if tq is None or tqi is None or not np.array_equal(dequantise_texture(tqi, tq), cm.texture_basis):
+            # hand-built, or texture_basis replaced since: quantise what is in memory
+            tq = texture_quantum(cm.texture_basis, cm.texture_sd)
+            tqi = quantise_texture(cm.texture_basis, tq)
         for name, (dt, _) in _COMPONENT_ARRAYS.items():
-            arrays[f"component.{c}.{name}"] = np.ascontiguousarray(getattr(cm, name), dtype=dt)
+            if name == "texture_basis":  # column by column in the file (Fortran order): it deflates better
+                arrays[f"component.{c}.{name}"] = np.asfortranarray(tqi)
+            elif name == "texture_quantum":
+                arrays[f"component.{c}.{name}"] = np.ascontiguousarray(tq, dtype=dt)
+            else:
+                arrays[f"component.{c}.{name}"] = np.ascontiguousarray(getattr(cm, name), dtype=dt)
     return arrays
 
 
@@ -1132,8 +1205,8 @@ def _build_model(r: _Reader, header: dict) -> Model:
                 pixel_index=pi,
                 pixel_tri=pt,
                 pixel_bary=a["pixel_bary"],
-                A0=a["A0"],
-                A=a["A"],
+                A0=a["A0"].astype(np.float64),
+                A=a["A"].astype(np.float64),
                 app_sd=a["app_sd"],
                 blur_sigma=float(blur),
                 shape_variance_kept=_fraction(lh, "shape_variance_kept", w),
@@ -1164,6 +1237,9 @@ def _build_model(r: _Reader, header: dict) -> Model:
         check(a["mean_texture"].shape == (pc, 3), f"{w}: mean_texture does not match pixel_index")
         check(a["texture_basis"].shape[0] == 3 * pc, f"{w}: texture basis rows do not match 3 x pixels")
         check(a["texture_sd"].shape == (a["texture_basis"].shape[1],), f"{w}: texture_sd does not match the basis")
+        tq = a["texture_quantum"]
+        check(tq.shape == (a["texture_basis"].shape[1],), f"{w}: texture_quantum does not match the basis")
+        check(bool(np.all(tq > 0) and np.all(tq <= 1)), f"{w}: texture_quantum out of range")
         pi = a["pixel_index"]
         check(bool(np.all(pi >= 0) and np.all(pi < grid)), f"{w}: pixel_index out of range of the canonical grid")
         check(bool(np.all(np.diff(pi) > 0)), f"{w}: pixel_index is not strictly increasing")
@@ -1174,11 +1250,13 @@ def _build_model(r: _Reader, header: dict) -> Model:
             shape_basis=a["shape_basis"],
             shape_sd=a["shape_sd"],
             pixel_index=pi,
-            mean_texture=a["mean_texture"],
-            texture_basis=a["texture_basis"],
+            mean_texture=a["mean_texture"].astype(np.float64),
+            texture_basis=dequantise_texture(a["texture_basis"], tq),
             texture_sd=a["texture_sd"],
             shape_variance_kept=_fraction(ch, "shape_variance_kept", w),
             texture_variance_kept=_fraction(ch, "texture_variance_kept", w),
+            texture_quantum=tq,
+            texture_int16=a["texture_basis"],
         )
     return Model(
         name=name,
