@@ -117,3 +117,33 @@ def test_bench_transfer_reports_both_paths(models, frames):
     for mode in ("clone", "reshape"):
         r = out["modes"][mode]
         assert r["ms_median"] > 0 and r["reference_ms_median"] > 0 and r["frames"] == len(frames)
+
+
+def test_bench_transfer_costs_time_the_variants_in_turn(models, frames, tmp_path, monkeypatch):
+    from pyengine.aam.model import save_model
+    from pyengine.tools import bench
+
+    for name in ("ogre", "goblin", "joker"):
+        save_model(models[name], tmp_path / f"{name}.npz")
+    spec = "face=ogre,mouth=goblin,nose=ogre,eyes=joker"
+    calls = []
+    real_layers = Avatar.layers
+
+    def layers(self, rgb, pts, **kw):  # which variant draws, in which order
+        calls.append((self.colour_method, self.color_face, self.colour_filter.smoothing, self.forehead_blend))
+        return real_layers(self, rgb, pts, **kw)
+
+    monkeypatch.setattr(Avatar, "layers", layers)
+    rgb, pts = [f for f, _ in frames], [p for _, p in frames]
+    out = bench.transfer_costs(rgb, pts, models["alice"], spec, subject_dir=tmp_path, rounds=2, warmup=1)
+    assert out["frames"] == 2 * len(frames) and set(out["ms_median"]) == set(bench.COST_VARIANTS)
+    assert all(v > 0 for v in out["ms_median"].values())
+    for k in ("colour_ms", "issue16_colour_ms", "forehead_blend_ms"):
+        assert np.isfinite(out[k])
+    timed = calls[len(bench.COST_VARIANTS):]  # after one warm-up frame each
+    assert len(timed) == 2 * len(frames) * len(bench.COST_VARIANTS)
+    variants = {("none", "source", 0.6, True), ("pca", "avatar", 0.0, True), ("pca", "source", 0.6, True),
+                ("pca", "source", 0.6, False)}  # fmt: skip
+    assert set(timed) == variants
+    firsts = [timed[i] for i in range(0, len(timed), len(variants))]
+    assert len(set(firsts[: len(variants)])) == len(variants)  # the order rotates from frame to frame

@@ -1350,20 +1350,21 @@ def _forehead_geometry(source_points: np.ndarray, target_points: np.ndarray) -> 
 
 
 def _forehead_alpha_uv(g: _ForeheadGeometry, u: np.ndarray, v: np.ndarray, feather_px: float) -> np.ndarray:
-    across = np.ones(np.broadcast(u, v).shape)
-    uu = np.broadcast_to(u, across.shape)
-    if g.u_lo > g.left:
-        across = np.where(uu < g.u_lo, _smoothstep((uu - g.left) / (g.u_lo - g.left)), across)
-    if g.right > g.u_hi:
-        across = np.where(uu > g.u_hi, _smoothstep((g.right - uu) / (g.right - g.u_hi)), across)
-    across = np.where((uu < g.left) | (uu > g.right), 0.0, across)
+    """:func:`forehead_alpha` at face-frame positions ``(u, v)`` (broadcast together; the
+    blend's texture passes a row of ``u`` and a column of ``v``: only the last steps are 2-D)."""
+    u = np.asarray(u, dtype=np.float64)
+    v = np.asarray(v, dtype=np.float64)
+    ramp_l = (u - g.left) / (g.u_lo - g.left) if g.u_lo > g.left else np.where(u >= g.left, 1.0, 0.0)
+    ramp_r = (g.right - u) / (g.right - g.u_hi) if g.right > g.u_hi else np.where(u <= g.right, 1.0, 0.0)
+    across = _smoothstep(np.minimum(ramp_l, ramp_r))  # 1 over the brows, fading to 0 at left / right
     mid, half = 0.5 * (g.left + g.right), max(0.5 * (g.right - g.left), 1e-6)
     arc = np.clip(1.0 - ((u - mid) / half) ** 2, 0.0, 1.0)
-    rise = g.d * (FOREHEAD_MIN_RISE + (FOREHEAD_RISE - FOREHEAD_MIN_RISE) * arc)
+    inv_rise = 1.0 / (g.d * (FOREHEAD_MIN_RISE + (FOREHEAD_RISE - FOREHEAD_MIN_RISE) * arc))
     h = v - np.interp(u, g.bu, g.bv)  # height above the brow line
     f = max(float(feather_px), 1.0)
-    a = np.where(h >= 0, 1.0 - _smoothstep(h / rise), _smoothstep((h + 2.0 * f) / f))
-    return (a * across).astype(np.float32)
+    above = 1.0 - _smoothstep(h * inv_rise)
+    below = _smoothstep((h + 2.0 * f) / f)
+    return (np.where(h >= 0, above, below) * across).astype(np.float32)
 
 
 def forehead_alpha(xs: np.ndarray, ys: np.ndarray, source_points: np.ndarray, target_points: np.ndarray,
@@ -1424,7 +1425,9 @@ def forehead_blend_layer(
     a = _forehead_alpha_uv(g, u[None, :], v[:, None], f)
     if not np.any(a > 0):
         return None
-    tex = premultiply(np.broadcast_to(np.asarray(skin_rgb, dtype=np.float64).reshape(1, 1, 3), a.shape + (3,)), a)
+    tex = np.empty(a.shape + (4,), dtype=np.uint8)  # premultiplied: (skin · a, 255 a)
+    tex[..., :3] = np.rint(a[..., None] * np.clip(np.asarray(skin_rgb, dtype=np.float32), 0, 255))
+    tex[..., 3] = np.rint(a * 255.0)
     corners_uv = np.array([[u[0], v[0]], [u[-1], v[0]], [u[-1], v[-1]], [u[0], v[-1]]])
     dst = g.c + corners_uv[:, :1] * g.e + corners_uv[:, 1:] * g.up
     src = np.array([[0, 0], [nu - 1, 0], [nu - 1, nv - 1], [0, nv - 1]], dtype=np.float32)

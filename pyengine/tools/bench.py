@@ -871,8 +871,9 @@ REAL_SPECS = ("REAL", "face=REAL,mouth=ogre,eyes=joker,nose=goblin", "face=REAL,
 SYNTH_SPECS = ("face=ogre,mouth=goblin,nose=ogre,eyes=joker", "face=goblin,eyes=REAL,nose=joker,mouth=REAL")
 
 
-@bench("transfer", "per-frame transfer ms (clone, reshape) vs the float64 reference path, one run; "
-                   "the one-face measure of real and synthetic hybrids (seams)", _transfer_args)  # fmt: skip
+@bench("transfer", "per-frame transfer ms (clone, reshape) vs the float64 reference path, one run; the costs "
+                   "of the colour work and the forehead blend (costs); the one-face measure of real and synthetic "
+                   "hybrids (seams)", _transfer_args)  # fmt: skip
 def bench_transfer(args) -> dict:
     import os
     import tempfile
@@ -885,6 +886,9 @@ def bench_transfer(args) -> dict:
     frames, points = zip(*performance(args.source, n_frames=args.frames, seed=1))
     source = load_model(os.path.join(models, f"{args.source}.npz"))
     out = transfer_timings(frames, points, source, args.avatar, subject_dir=models)
+    # what the colour work (issue 16) and the forehead blend (issue 13) cost: the hybrid, and one subject
+    specs = [args.avatar] + ["ogre"] * (args.avatar != "ogre" and os.path.exists(os.path.join(models, "ogre.npz")))
+    out["costs"] = {spec: transfer_costs(frames, points, source, spec, subject_dir=models) for spec in specs}
     out["landmarks"] = "ground truth of the synthetic performance"
     out["fit_backend"] = None  # driven by the ground truth: nothing is fitted
     if args.seam_frames > 0:
@@ -1400,6 +1404,62 @@ def transfer_timings(
             out["modes"][mode] = r
     finally:
         cv2.setNumThreads(old_threads)
+    return out
+
+
+#: The variants :func:`transfer_costs` times against each other (``Avatar`` settings, clone mode).
+COST_VARIANTS = {
+    "no_colour": {"colour_method": "none"},  # the transfer without any colour work (--color none)
+    # the paper's Eq. 16 alone (the foreign components to the bare face), before issue 16's colour work
+    "paper_colour": {"color_face": "avatar", "colour_smoothing": 0.0},
+    "default": {},  # Eq. 16 for the foreign components, the face in the person's light, filtered in time
+    "no_forehead_blend": {"forehead_blend": False},  # the default without issue 13's forehead blend
+}
+
+
+def transfer_costs(frames, points, source, avatar: str, subject_dir=None, rounds: int = 3, warmup: int = 2,
+                   cv_threads: int | None = 1) -> dict:  # fmt: skip
+    """What the colour work and the forehead blend cost per frame, each against the same
+    transfer without it, in one run: :meth:`Avatar.layers` (clone mode, the streaming path)
+    of every variant of :data:`COST_VARIANTS`, timed frame by frame in turn (the order
+    rotated each frame, ``rounds`` passes over ``frames``), so a busy machine slows them
+    alike. Medians in ms, and the medians of the paired per-frame differences: ``colour_ms`` =
+    default − no_colour (all the colour work), ``issue16_colour_ms`` = default − paper_colour
+    (the face in the person's light, the temporal filter, over the paper's Eq. 16),
+    ``forehead_blend_ms`` = default − no_forehead_blend."""
+    import cv2
+    import numpy as np
+
+    from ..avatar.transfer import Avatar
+
+    frames = list(frames)
+    points = [np.asarray(p, dtype=np.float64) for p in points]
+    avatars = {k: Avatar.from_spec(avatar, source, subject_dir=subject_dir, **kw) for k, kw in COST_VARIANTS.items()}
+    old_threads = cv2.getNumThreads()
+    if cv_threads is not None:
+        cv2.setNumThreads(int(cv_threads))
+    times = {k: [] for k in avatars}
+    try:
+        for av in avatars.values():
+            for k in range(min(warmup, len(frames))):
+                av.layers(frames[k], points[k])
+        names = list(avatars)
+        n = 0
+        for _ in range(max(1, int(rounds))):
+            for rgb, pts in zip(frames, points):
+                for k in names[n % len(names):] + names[: n % len(names)]:
+                    t = time.perf_counter()
+                    avatars[k].layers(rgb, pts)
+                    times[k].append(time.perf_counter() - t)
+                n += 1
+    finally:
+        cv2.setNumThreads(old_threads)
+    ms = {k: np.asarray(v) * 1e3 for k, v in times.items()}
+    out = {"avatar": avatars["default"].label, "frames": len(ms["default"]), "mode": "clone",
+           "ms_median": {k: round(float(np.median(v)), 3) for k, v in ms.items()}}  # fmt: skip
+    out["colour_ms"] = round(float(np.median(ms["default"] - ms["no_colour"])), 3)
+    out["issue16_colour_ms"] = round(float(np.median(ms["default"] - ms["paper_colour"])), 3)
+    out["forehead_blend_ms"] = round(float(np.median(ms["default"] - ms["no_forehead_blend"])), 3)
     return out
 
 

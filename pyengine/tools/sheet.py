@@ -232,7 +232,7 @@ def make_sheet(
             if single and method != "none" and reference is None and face == "avatar":
                 continue  # one subject and the skin reference: nothing to correct, the row would repeat
             av.color_face = face
-            cells = [render_avatar(av, frames[i], pts[i], mode=mode, colour_method=method) for i in idx]
+            cells = [render_avatar(av, frames[i], pts[i], mode=mode, colour_method=method, inside=True) for i in idx]
             av.color_face = color_face
             what = mode if method == "none" else f"{mode} + colour ({method})"
             if method != "none" and mode == "clone" and reference is None:
