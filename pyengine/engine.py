@@ -129,7 +129,7 @@ class Engine:
         occ = self.options.occlusion  # robust fit + occlusion mask (pyengine.aam.occlusion)
         tracker = Tracker(source, backend=backend, device=device, smoothing=self.options.smoothing,
                           **({"robust": OCCLUSION_ROBUST} if occ else {}))  # fmt: skip
-        return Person(source, avatar, tracker, label or source.name, OcclusionTracker() if occ else None)
+        return Person(source, avatar, tracker, label or source.name, OcclusionTracker(source) if occ else None)
 
     # ---- the pipeline steps (one thread each in `run`)
     @property
@@ -162,7 +162,7 @@ class Engine:
                     p.occlusion.reset()
                 else:  # the occlusion mask, carried into the frame by the fit itself
                     lv = p.source.levels[0]
-                    occ = p.occlusion.update(r.fit, lv)
+                    occ = p.occlusion.update(r.fit, lv, rgba)
                     occ = None if occ is None else to_frame(occ, lv, r.fit.shape, np.shape(rgba)[:2])
             found.append((k, r.shape, occ))
         if not found:

@@ -19,19 +19,28 @@ def _residual_fit(level, score, sigma=2.0):
                          robust_scale=sigma)  # fmt: skip
 
 
+def _pixel_spread(lv):
+    """The appearance model's standard deviation per reference pixel over its median, at least
+    0.25 (the grey cue's per-pixel scale), written out."""
+    v = np.array([np.sqrt(sum((lv.A[p, i] * lv.app_sd[i]) ** 2 for i in range(lv.A.shape[1])))
+                  for p in range(lv.n_pixels)])  # fmt: skip
+    return np.maximum(v / np.median(v), 0.25)
+
+
 def test_mask_scores_cleans_and_is_stable_in_time():
     lv = trained().levels[0]
     h, w = lv.frame_shape
     ys, xs = np.divmod(np.asarray(lv.pixel_index), w)
     block = (ys > 0.6 * h) & (xs > 0.3 * w) & (xs < 0.7 * w)  # an occluder over the lower face
     rng = np.random.default_rng(0)
-    score = np.abs(rng.normal(0, 1, lv.n_pixels))  # inliers: |r| ~ σ
+    spread = _pixel_spread(lv)
+    score = np.abs(rng.normal(0, 1, lv.n_pixels))  # inliers: |r| ~ σ at the pixel's own spread
     score[block] = 8.0
     speck = np.zeros(lv.n_pixels, dtype=bool)
     speck[rng.choice(np.flatnonzero(~block), 5, replace=False)] = True  # isolated outliers
     score[speck] = 9.0
     ot = occlusion.OcclusionTracker()
-    o = ot.update(_residual_fit(lv, score), lv)
+    o = ot.update(_residual_fit(lv, score * spread), lv)
     m = o.mask.ravel()[lv.pixel_index]
     inner = block & (ys > 0.65 * h) & (xs > 0.35 * w) & (xs < 0.65 * w)
     assert m[inner].min() > 0.9  # the occluder's inside
@@ -39,11 +48,11 @@ def test_mask_scores_cleans_and_is_stable_in_time():
     assert m[far & ~speck].max() < 0.05 and m[speck & far].max() < 0.5  # specks opened away
     assert o.fraction == pytest.approx(m.mean())
     # time: a rising score is taken at once, a falling one decays (no flash of avatar over the hand)
-    o2 = ot.update(_residual_fit(lv, np.abs(rng.normal(0, 1, lv.n_pixels))), lv)
+    o2 = ot.update(_residual_fit(lv, np.abs(rng.normal(0, 1, lv.n_pixels)) * spread), lv)
     m2 = o2.mask.ravel()[lv.pixel_index]
     assert 0.3 < m2[inner].mean() < 0.8
     for _ in range(10):
-        o3 = ot.update(_residual_fit(lv, np.abs(rng.normal(0, 1, lv.n_pixels))), lv)
+        o3 = ot.update(_residual_fit(lv, np.abs(rng.normal(0, 1, lv.n_pixels)) * spread), lv)
     assert o3 is None  # decayed below min_fraction: nothing to do downstream
     assert ot.update(None, lv) is None and ot._prev is None
 

@@ -1,4 +1,5 @@
-"""Occlusion masks from the robust fit's residual (DESIGN §10; Gross, Matthews & Baker 2006).
+"""Occlusion masks from the robust fit's residual and the person's colour (DESIGN §10; Gross,
+Matthews & Baker 2006).
 
 A robust fit (:class:`pyengine.aam.fit.Fitter` with ``robust=``) leaves, on
 the fine level's reference pixels, the residual ``r = e − Qλ_w`` of the
@@ -6,21 +7,34 @@ weighted appearance fit and its robust scale ``σ`` (1.4826 median |r|).
 Pixels the person's own model cannot explain — a hand, a microphone, hair —
 have ``|r| ≫ σ``. Per frame (:meth:`OcclusionTracker.update`):
 
-1. a soft score per reference pixel, ``s = clip((|r|/σ − lo) / (hi − lo), 0, 1)``
-   (``lo``, ``hi`` in robust standard deviations; Tukey's weight is 0 beyond 4.685);
-2. scattered into the reference frame (the fine level's ``frame_shape``),
-   morphologically opened (specks out) and closed (holes in) with OpenCV, then
-   blurred by a normalised Gaussian (the mask's edge, not the face's border, is
-   what softens);
+1. a soft score per reference pixel, the larger of two cues:
+   * grey: ``clip((|r| / (σ v_p) − lo) / (hi − lo), 0, 1)`` (``lo``, ``hi`` in robust
+     standard deviations; ``v_p`` the appearance model's own spread at the pixel over its
+     median, at least 0.25: the eyes and the mouth vary more than the cheeks, and so do their
+     residuals), 0 on the eyes' and mouth's openings (the transfer copies them from the frame);
+   * colour (with the person's model and the frame): the chroma distance of the frame at the
+     pixel from the model's RGB face texture there (:class:`ColourModel`), so an occluder of
+     another colour is found even where its grey matches (a patch of another person's skin);
+2. scattered into the reference frame (the fine level's ``frame_shape``) and cleaned with
+   OpenCV on uint8: opened (specks out), gated in time (a pixel enters the mask when it scored
+   in the previous frame too, or lies in the previous mask: a speck of one frame does not
+   flash), blobs under ``min_area`` of the face removed, closed at a quarter of the
+   resolution (a skin-coloured hand shows mostly at its edges and where it hides the face's
+   structure: the closing fills it in), grown (to the occluder's edges, where a pixel half on
+   the occluder scores low), and blurred by a normalised Gaussian (the mask's edge, not the
+   face's border, is what softens);
 3. stabilised in time in the reference frame (it moves with the face, so a
-   still occluder on a moving face stays put): a rising score is taken at once
-   (an occluder is never painted over while it comes in), a falling one decays
-   as ``m ← d·m + (1 − d)·s``;
+   still occluder on a moving face stays put): a rising score is taken at once, a falling one
+   decays as ``m ← d·m + (1 − d)·s``;
 4. below ``min_fraction`` of the face the mask is empty (no work downstream).
 
-The mask is carried to the avatar's layers through the canonical grid: a
-canonical-grid pixel lies in a template triangle, the same triangle of the
-reference frame's mesh ``s0`` gives its reference position
+The per-level constants (the warp matrix, the inside and its blurred normaliser, the
+openings, ``v_p``, the colour model) are computed once per level and model.
+
+The mask is carried to the avatar's layers through the frame (:func:`to_frame` →
+:class:`FrameMask`, sampled on the avatar's texture grid by :meth:`FrameMask.on_grid`) or
+through the canonical grid: a canonical-grid pixel lies in a template triangle, the same
+triangle of the reference frame's mesh ``s0`` gives its reference position
 (:func:`grid_map`), and :meth:`Occlusion.keep_grid` is ``255 (1 − m)`` on the
 whole grid; each layer's ``keep`` (:class:`pyengine.avatar.render.Layer`) is
 its box of it, so the compositor draws the avatar with alpha × (1 − occlusion)
@@ -45,6 +59,8 @@ class Occlusion:
     mask: np.ndarray  # (h, w) float32 in [0, 1], the reference frame (frame_shape)
     fraction: float  # the mean of the mask over the face's reference pixels
     level_key: int  # id of the FitLevel whose reference frame it is in
+    points: np.ndarray | None = None  # (68, 2) the fit's shape it came from (image coordinates)
+    positions: np.ndarray | None = None  # (P, 2) the reference pixels' frame positions under ``points``
 
     def keep_grid(self, level) -> np.ndarray:
         """``255 (1 − m)`` (uint8) on the whole canonical grid (the layers' texture grid)."""
@@ -93,71 +109,201 @@ def _grid_raster():
 class OcclusionTracker:
     """Per-frame occlusion masks of one tracked face, stable in time (see the module doc).
 
-    ``lo``, ``hi``: the soft threshold in robust standard deviations; ``open_frac``,
-    ``close_frac``: the structuring elements' sizes as fractions of the reference frame's
-    width (a skin-coloured hand shows mostly at its edges and where it hides the face's
-    structure: the closing fills it in; the opening removes specks); ``blur``: the
-    Gaussian's σ (pixels); ``decay``: the falling score's memory per frame;
+    ``model``: the person's :class:`~pyengine.aam.model.Model`; with it, and the frame given to
+    :meth:`update`, the colour cue is on. ``lo``, ``hi``: the grey residual's soft threshold in
+    robust standard deviations; ``pixel_scale``: the power of ``v_p`` that divides the residual
+    (0: none); ``colour_lo``, ``colour_hi``: the chroma distance's, in the colour model's
+    per-pixel standard deviations; ``open_frac``, ``close_frac``, ``grow_frac``: the
+    structuring elements' sizes as fractions of the reference frame's width; ``min_area``: the
+    smallest blob kept, as a fraction of the face's pixels; ``confirm``: the gate in time,
+    ``motion_frac`` how far (a fraction of the width) an occluder may move in a frame and pass it;
+    ``blur``: the Gaussian's σ (pixels); ``decay``: the falling score's memory per frame;
     ``min_fraction``: below it the mask is empty. The defaults are the trade-off measured on
-    ``bench look``'s scenes (a real skin patch on the real clip: 0.55 of its reference pixels
-    found at 0.9 % false positives; a clean synthetic face: < 1 %).
+    ``bench look``'s scenes (occluders kept against the masked fraction of clean frames).
     """
 
-    def __init__(self, lo: float = 2.0, hi: float = 3.5, open_frac: float = 0.04, close_frac: float = 0.3,
-                 blur: float = 1.5, decay: float = 0.6, min_fraction: float = 0.005):  # fmt: skip
-        if not 0 < lo < hi:
-            raise ValueError("need 0 < lo < hi")
-        self.lo, self.hi = float(lo), float(hi)
-        self.open_frac, self.close_frac = float(open_frac), float(close_frac)
+    def __init__(self, model=None, lo: float = 2.0, hi: float = 3.5, pixel_scale: float = 1.0,
+                 colour_lo: float = 2.0, colour_hi: float = 3.5, open_frac: float = 0.025,
+                 close_frac: float = 0.3, grow_frac: float = 0.03, min_area: float = 0.015,
+                 confirm: bool = True, motion_frac: float = 0.08, blur: float = 1.5, decay: float = 0.6,
+                 min_fraction: float = 0.005):  # fmt: skip
+        if not 0 < lo < hi or not 0 < colour_lo < colour_hi:
+            raise ValueError("need 0 < lo < hi and 0 < colour_lo < colour_hi")
+        self.model = model
+        self.lo, self.hi, self.pixel_scale = float(lo), float(hi), float(pixel_scale)
+        self.colour_lo, self.colour_hi = float(colour_lo), float(colour_hi)
+        self.open_frac, self.close_frac, self.grow_frac = float(open_frac), float(close_frac), float(grow_frac)
+        self.min_area, self.confirm, self.motion_frac = float(min_area), bool(confirm), float(motion_frac)
         self.blur = float(blur)
         self.decay = float(decay)
         self.min_fraction = float(min_fraction)
         self.reset()
 
     def reset(self) -> None:
-        self._prev: np.ndarray | None = None
+        self._prev: np.ndarray | None = None  # the last mask (float32, the reference frame)
+        self._prev_u8: np.ndarray | None = None  # the same as uint8 (the gate in time)
+        self._raw: np.ndarray | None = None  # the last opened score (uint8)
         self._key: int | None = None
+        self.last: Occlusion | None = None  # the last update's mask (None: nothing occluded)
 
-    def update(self, fit, level) -> Occlusion | None:
+    def update(self, fit, level, frame=None) -> Occlusion | None:
         """The mask of a robust fit ``fit`` (:class:`~pyengine.aam.fit.FitResult` with
         ``residual`` and ``robust_scale``) on ``level`` (the fine :class:`FitLevel`), or
-        ``None`` (no fit, not robust, or nothing occluded). ``None`` for a frame without a
-        fit also resets the memory."""
+        ``None`` (no fit, not robust, or nothing occluded). ``frame``: the frame fitted (RGB or
+        RGBA uint8, image coordinates of ``fit.shape``), for the colour cue. ``None`` for a
+        frame without a fit also resets the memory."""
+        self.last = None
         if fit is None or fit.residual is None or not fit.robust_scale or not np.isfinite(fit.robust_scale):
             self.reset()
             return None
         import cv2
 
+        g = _geometry(level)
         h, w = level.frame_shape
-        pix = np.asarray(level.pixel_index)
-        a = np.abs(np.asarray(fit.residual, dtype=np.float32)) / np.float32(fit.robust_scale)
-        s = np.clip((a - self.lo) / (self.hi - self.lo), 0.0, 1.0)
-        img = np.zeros(h * w, dtype=np.float32)
-        img[pix] = s
-        img = img.reshape(h, w)
-        inside = _inside(level)
-        op, cl = int(round(self.open_frac * w)), int(round(self.close_frac * w / 2))
-        u = np.rint(img * 255.0).astype(np.uint8)  # (uint8 morphology: several times faster)
+        sig = float(fit.robust_scale)
+        a = np.abs(np.asarray(fit.residual, dtype=np.float32)[: g.P])
+        a *= g.grey_weight(self.pixel_scale)  # 1 / v_p^power, 0 on the openings
+        s = (a - np.float32(self.lo * sig)) * np.float32(1.0 / ((self.hi - self.lo) * sig))
+        pts = np.asarray(fit.shape, dtype=np.float64)
+        pos = None
+        cm = None if self.model is None or frame is None else colour_model(self.model, level)
+        if cm is not None:
+            pos = g.positions(pts)
+            d = cm.distance(frame, pos)
+            d -= np.float32(self.colour_lo)
+            d *= np.float32(1.0 / (self.colour_hi - self.colour_lo))
+            np.maximum(s, d, out=s)
+        u = g.scratch
+        u[g.pix] = np.rint(np.clip(s, 0.0, 1.0) * np.float32(255.0)).astype(np.uint8)
+        img = u.reshape(h, w)
+        op, cl, gr = (int(round(f * w)) for f in (self.open_frac, self.close_frac / 4, self.grow_frac))
         if op > 1:
-            u = cv2.morphologyEx(u, cv2.MORPH_OPEN, _ellipse(op))
-        if cl > 1:  # the large closing at half resolution (its size is a fraction of the face anyway)
-            small = cv2.resize(u, ((w + 1) // 2, (h + 1) // 2), interpolation=cv2.INTER_AREA)
-            small = cv2.morphologyEx(small, cv2.MORPH_CLOSE, _ellipse(cl))
-            u = np.maximum(u, cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR))
-        img = u.astype(np.float32) * (inside / 255.0)  # the closing does not grow the mask past the face
-        if self.blur > 0:  # normalised: the face's border does not darken the mask
-            num = cv2.GaussianBlur(img * inside, (0, 0), self.blur)
-            den = cv2.GaussianBlur(inside, (0, 0), self.blur)
-            img = np.where(inside > 0, num / np.maximum(den, 1e-6), 0.0).astype(np.float32)
+            img = cv2.morphologyEx(img, cv2.MORPH_OPEN, _ellipse(op))
         key = id(level)
-        if self._prev is not None and self._key == key:
-            fall = self.decay * self._prev + (1.0 - self.decay) * img
-            img = np.maximum(img, fall)
+        same = self._prev is not None and self._key == key
+        if self.confirm:  # enters when it scored in the previous frame, or lay in its mask, nearby
+            raw = img
+            if same and self._raw is not None:
+                gate = np.maximum(self._raw, self._prev_u8)
+                mv = int(round(self.motion_frac * w))
+                img = np.minimum(raw, cv2.dilate(gate, _ellipse(mv)) if mv > 1 else gate)
+            self._raw = raw
+        if self.min_area > 0:  # blobs of less than min_area of the face are specks, not occluders
+            _, lab, st, _ = cv2.connectedComponentsWithStats((img > 0).view(np.uint8), connectivity=8)
+            small = st[:, cv2.CC_STAT_AREA] < self.min_area * g.P
+            small[0] = False
+            if small.any():
+                img = np.where(small[lab], np.uint8(0), img)
+        if cl > 1:  # the large closing at a quarter of the resolution (its size is a fraction of the face)
+            small = cv2.resize(img, ((w + 3) // 4, (h + 3) // 4), interpolation=cv2.INTER_AREA)
+            small = cv2.morphologyEx(small, cv2.MORPH_CLOSE, _ellipse(cl))
+            img = np.maximum(img, cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR))
+        if gr > 1:
+            img = cv2.dilate(img, _ellipse(gr))
+        img = img.astype(np.float32)
+        img *= g.inside_255  # the closing and growth do not take the mask past the face
+        if self.blur > 0:  # normalised: the face's border does not darken the mask
+            img = cv2.GaussianBlur(img, (0, 0), self.blur)
+            img *= g.inv_den(self.blur)
+        if same:
+            fall = self.decay * self._prev
+            fall += (1.0 - self.decay) * img
+            np.maximum(img, fall, out=img)
         self._prev, self._key = img, key
-        frac = float(img.ravel()[pix].mean())
-        if frac < self.min_fraction:
-            return None
-        return Occlusion(img, frac, key)
+        if self.confirm:
+            self._prev_u8 = np.rint(np.minimum(img, 1.0) * 255.0).astype(np.uint8)
+        frac = float(img.ravel()[g.pix].mean())
+        self.last = None if frac < self.min_fraction else Occlusion(img, frac, key, pts, pos)
+        return self.last
+
+
+# BT.601 chroma (Cr, Cb) of RGB, without the offset of 128
+_CHROMA = np.array([[0.5, -0.418688, -0.081312], [-0.168736, -0.331264, 0.5]], dtype=np.float32)
+COLOUR_FLOOR = 3.0  # chroma levels added in quadrature to the model's spread (camera noise, compression)
+
+
+@dataclass
+class ColourModel:
+    """The person's chroma on the fine level's reference pixels, from the model's own RGB
+    face texture (:class:`~pyengine.aam.model.ComponentModel` ``face``: mean and
+    eigentextures on the canonical grid, carried to each reference pixel through its
+    triangle): the mean ``(Cr, Cb)`` per pixel, and ``1 / sqrt(s² + COLOUR_FLOOR²)`` with ``s``
+    the per-pixel standard deviation of the texture model's chroma (``Σ_i sd_i² (C b_i)²``).
+    ``valid``: the pixels the face texture covers (not the eyes' and mouth's openings)."""
+
+    mean: np.ndarray  # (2, P) float32: Cr, Cb
+    inv_sd: np.ndarray  # (2, P) float32
+    valid: np.ndarray  # (P,) bool
+    probe: np.ndarray  # (≤ 512,) indices of valid pixels spread over the face: the offset's median
+
+    def __post_init__(self):
+        self._valid_f = self.valid.astype(np.float32)
+
+    def distance(self, frame, pos: np.ndarray) -> np.ndarray:
+        """Per reference pixel (P,) float32: the chroma distance of ``frame`` at ``pos`` (P, 2)
+        from the model, ``‖(c − μ − δ) / sd‖`` with ``δ`` the face's median offset (the
+        camera's white balance and the light's colour), 0 on the openings."""
+        import cv2
+
+        f = np.asarray(frame)
+        if f.ndim != 3 or f.shape[2] < 3:
+            return np.zeros(len(self.valid), np.float32)
+        xy = np.asarray(pos, dtype=np.float32)
+        px = cv2.remap(f, np.ascontiguousarray(xy[:, 0])[None], np.ascontiguousarray(xy[:, 1])[None],
+                       cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)[0]  # fmt: skip
+        c = _CHROMA @ px[:, :3].T.astype(np.float32)  # (2, P)
+        c -= self.mean
+        c -= np.median(c[:, self.probe], axis=1, keepdims=True)
+        c *= self.inv_sd
+        d = cv2.magnitude(c[0], c[1]).ravel()
+        d *= self._valid_f
+        return d
+
+
+_COLOUR: dict[tuple, tuple] = {}
+
+
+def colour_model(model, level) -> ColourModel | None:
+    """The :class:`ColourModel` of ``model`` on ``level`` (cached), or ``None`` without a face
+    texture."""
+    key = (id(model), id(level))
+    hit = _COLOUR.get(key)
+    if hit is not None and hit[0] is model and hit[1] is level:
+        return hit[2]
+    comp = getattr(model, "components", {}).get("face")
+    cm = None if comp is None else _colour_model(comp, level)
+    if len(_COLOUR) > 16:
+        _COLOUR.clear()
+    _COLOUR[key] = (model, level, cm)
+    return cm
+
+
+def _colour_model(comp, level) -> ColourModel:
+    import cv2
+
+    t = canonical_template()
+    gh, gw = t.grid_shape
+    tri = t.triangles[np.asarray(level.pixel_tri)]
+    gp = np.einsum("pk,pkd->pd", np.asarray(level.pixel_bary, dtype=np.float64), t.points[tri]).astype(np.float32)
+    idx = np.asarray(comp.pixel_index)
+    mean = np.asarray(comp.mean_texture, dtype=np.float32) @ _CHROMA.T  # (Pc, 2)
+    basis = np.asarray(comp.texture_basis, dtype=np.float32).reshape(len(idx), 3, -1)  # (Pc, 3, k)
+    cb = np.einsum("cj,pjk->pck", _CHROMA, basis) * np.asarray(comp.texture_sd, dtype=np.float32)
+    sd = np.sqrt(np.einsum("pck,pck->pc", cb, cb))  # (Pc, 2)
+    grid = np.zeros((gh * gw, 5), np.float32)
+    grid[idx, :2] = mean
+    grid[idx, 2:4] = sd
+    grid[idx, 4] = 1.0
+    smp = cv2.remap(grid.reshape(gh, gw, 5)[..., :4].copy(), gp[:, 0][None], gp[:, 1][None], cv2.INTER_LINEAR)[0]
+    cover = cv2.remap(grid.reshape(gh, gw, 5)[..., 4].copy(), gp[:, 0][None], gp[:, 1][None], cv2.INTER_LINEAR)[0]
+    valid = cover > 0.99
+    with np.errstate(divide="ignore", invalid="ignore"):
+        m = np.where(valid[:, None], smp[:, :2] / np.maximum(cover[:, None], 1e-6), 0.0)
+    inv = 1.0 / np.sqrt(smp[:, 2:4] ** 2 + COLOUR_FLOOR**2)
+    vi = np.flatnonzero(valid)
+    probe = vi[:: max(1, len(vi) // 512)]
+    return ColourModel(np.ascontiguousarray(m.T, dtype=np.float32), np.ascontiguousarray(inv.T, dtype=np.float32),
+                       valid, probe)  # fmt: skip
 
 
 @lru_cache(maxsize=32)
@@ -167,21 +313,75 @@ def _ellipse(n: int) -> np.ndarray:
     return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (n, n))
 
 
-_INSIDE: dict[int, tuple] = {}
+class _Geometry:
+    """Per level, computed once: the reference pixels, the face's inside (and its blurred
+    normaliser), the piecewise-affine warp matrix, a scratch image."""
+
+    def __init__(self, level):
+        import scipy.sparse as sp
+
+        h, w = level.frame_shape
+        self.pix = np.asarray(level.pixel_index)
+        self.P = len(self.pix)
+        m = np.zeros(h * w, dtype=np.float32)
+        m[self.pix] = 1.0
+        self.inside = m.reshape(h, w)
+        self.inside_255 = self.inside / np.float32(255.0)
+        self.scratch = np.zeros(h * w, dtype=np.uint8)  # (zero outside the face: only pix is written)
+        tri = canonical_template().triangles[np.asarray(level.pixel_tri)]
+        self.warp = sp.csr_matrix((np.asarray(level.pixel_bary, dtype=np.float64).ravel(),
+                                   (np.repeat(np.arange(self.P), 3), tri.ravel())), shape=(self.P, 68))  # fmt: skip
+        self._den: dict = {}
+        self._level = level
+
+    def positions(self, pts: np.ndarray) -> np.ndarray:
+        """(P, 2): where the piecewise-affine warp onto ``pts`` (68, 2) puts each reference pixel."""
+        return self.warp @ pts
+
+    def grey_weight(self, power: float) -> np.ndarray:
+        """(P,) float32: ``1 / max(v_p / median v, 0.25)^power``, ``v_p = ‖(A diag(sd))_p‖`` the
+        appearance model's standard deviation at each pixel; 0 on the eyes' and mouth's openings
+        (the template's hole triangles)."""
+        d = self._den.get(("grey", power))
+        if d is None:
+            lv = self._level
+            A = np.asarray(lv.A, dtype=np.float64)
+            v = np.sqrt(((A * np.asarray(lv.app_sd, dtype=np.float64)) ** 2).sum(axis=1)) if A.size else np.ones(self.P)
+            v = v / max(float(np.median(v)), 1e-12)
+            t = canonical_template()
+            holes = {tuple(sorted(tr)) for hs in t.hole_triangles.values() for tr in np.asarray(hs).tolist()}
+            hole_tri = np.array([tuple(sorted(tr)) in holes for tr in t.triangles.tolist()], dtype=bool)
+            skin = ~hole_tri[np.asarray(lv.pixel_tri)]
+            d = self._den[("grey", power)] = (skin / np.maximum(v, 0.25) ** power).astype(np.float32)
+        return d
+
+    def inv_den(self, sigma: float) -> np.ndarray:
+        """``inside / blur(inside)`` (0 outside the face): the normalised blur's factor."""
+        d = self._den.get(sigma)
+        if d is None:
+            import cv2
+
+            den = cv2.GaussianBlur(self.inside, (0, 0), sigma)
+            d = self._den[sigma] = np.where(self.inside > 0, 1.0 / np.maximum(den, 1e-6), 0.0).astype(np.float32)
+        return d
+
+
+_GEOM: dict[int, tuple] = {}
+
+
+def _geometry(level) -> _Geometry:
+    hit = _GEOM.get(id(level))
+    if hit is not None and hit[0] is level:
+        return hit[1]
+    g = _Geometry(level)
+    if len(_GEOM) > 16:
+        _GEOM.clear()
+    _GEOM[id(level)] = (level, g)
+    return g
 
 
 def _inside(level) -> np.ndarray:
-    hit = _INSIDE.get(id(level))
-    if hit is not None and hit[0] is level:
-        return hit[1]
-    h, w = level.frame_shape
-    m = np.zeros(h * w, dtype=np.float32)
-    m[np.asarray(level.pixel_index)] = 1.0
-    m = m.reshape(h, w)
-    if len(_INSIDE) > 16:
-        _INSIDE.clear()
-    _INSIDE[id(level)] = (level, m)
-    return m
+    return _geometry(level).inside
 
 
 @dataclass
@@ -201,6 +401,46 @@ class FrameMask:
         my = ((np.asarray(y, np.float32) - self.origin[1]) * self.scale).astype(np.float32)
         return cv2.remap(self.mask, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
 
+    def on_grid(self, grid_map, h: int, w: int, points: np.ndarray) -> np.ndarray:
+        """The mask on an ``(h, w)`` texture grid drawn onto the frame by ``points`` (68, 2):
+        ``grid_map`` (sparse ``(h·w, 68)``) gives each grid pixel's frame position as
+        ``grid_map @ points``. Sampled at every 2×2 block's centre (the mean of its four rows:
+        exact inside a triangle) and brought back to ``(h, w)`` by bilinear interpolation,
+        whose pixel centres are those: a quarter of the work, and the mask is smooth at that
+        scale (its blur is wider than one frame pixel)."""
+        import cv2
+
+        sub, h2, w2 = _half_rows(grid_map, h, w)
+        dst = np.asarray(points, dtype=np.float64)
+        mx = (sub @ dst[:, 0]).astype(np.float32).reshape(h2, w2)
+        my = (sub @ dst[:, 1]).astype(np.float32).reshape(h2, w2)
+        small = self.sample(mx, my)
+        return cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)
+
+
+_HALF: dict[int, tuple] = {}
+
+
+def _half_rows(grid_map, h: int, w: int):
+    """``(S, h2, w2)``: S (sparse ``(h2·w2, 68)``) the mean of ``grid_map``'s rows over each 2×2
+    block of the ``(h, w)`` grid (the last row/column repeated where ``h``, ``w`` are odd)."""
+    hit = _HALF.get(id(grid_map))
+    if hit is not None and hit[0] is grid_map and hit[1] == (h, w):
+        return hit[2]
+    import scipy.sparse as sp
+
+    h2, w2 = (h + 1) // 2, (w + 1) // 2
+    ys = np.minimum(np.arange(2 * h2), h - 1).reshape(h2, 2)
+    xs = np.minimum(np.arange(2 * w2), w - 1).reshape(w2, 2)
+    rows = (ys[:, None, :, None] * w + xs[None, :, None, :]).reshape(h2 * w2, 4)
+    avg = sp.csr_matrix((np.full(rows.size, 0.25), (np.repeat(np.arange(h2 * w2), 4), rows.ravel())),
+                        shape=(h2 * w2, h * w))  # fmt: skip
+    out = ((avg @ sp.csr_matrix(grid_map)).tocsr(), h2, w2)
+    if len(_HALF) > 16:
+        _HALF.clear()
+    _HALF[id(grid_map)] = (grid_map, (h, w), out)
+    return out
+
 
 def to_frame(occ: Occlusion, level, shape: np.ndarray, frame_hw: tuple[int, int]) -> FrameMask:
     """``occ`` carried into the frame by the fitted ``shape`` (image coordinates, the fit's own):
@@ -209,41 +449,31 @@ def to_frame(occ: Occlusion, level, shape: np.ndarray, frame_hw: tuple[int, int]
     (a normalised Gaussian)."""
     import cv2
 
+    g = _geometry(level)
     pts = np.asarray(shape, dtype=np.float64)
-    pos = _warp_matrix(level) @ pts  # (P, 2): the fit's piecewise-affine warp of every reference pixel
+    pos = occ.positions
+    if pos is None or occ.points is None or not np.array_equal(occ.points, pts):
+        pos = g.positions(pts)  # (P, 2): the fit's piecewise-affine warp of every reference pixel
     lo = np.floor(pts.min(axis=0)) - 4  # (the reference pixels lie inside the mesh of the 68 points)
     hi = np.ceil(pts.max(axis=0)) + 4
     area = float(np.prod(np.maximum(hi - lo, 1.0)))
-    scale = min(1.0, float(np.sqrt(1.5 * level.n_pixels / area)))  # ~ one reference pixel per cell or more
+    scale = min(1.0, float(np.sqrt(1.5 * g.P / area)))  # ~ one reference pixel per cell or more
     size = np.ceil((hi - lo) * scale).astype(int) + 2
-    img = np.zeros((size[1], size[0]), np.float32)
-    hit = np.zeros_like(img)
-    cell = np.rint((pos - lo) * scale).astype(np.int64)
-    img[cell[:, 1], cell[:, 0]] = occ.mask.ravel()[np.asarray(level.pixel_index)]
-    hit[cell[:, 1], cell[:, 0]] = 1.0
+    both = np.zeros((size[1], size[0], 2), np.float32)  # the value and the hit count, blurred together
+    cell = np.rint((pos - lo) * scale).astype(np.intp)
+    flat = cell[:, 1] * size[0] + cell[:, 0]
+    view = both.reshape(-1, 2)
+    view[flat, 0] = occ.mask.ravel()[g.pix]
+    view[flat, 1] = 1.0
     # normalised convolution: the cells no reference pixel landed on take their neighbours' value
-    num = cv2.GaussianBlur(img, (0, 0), 0.8)
-    den = cv2.GaussianBlur(hit, (0, 0), 0.8)
-    img = np.where(den > 0.05, num / np.maximum(den, 1e-6), 0.0).astype(np.float32)
+    both = cv2.GaussianBlur(both, (0, 0), 0.8)
+    num, den = both[..., 0], both[..., 1]
+    img = np.zeros_like(num)
+    np.divide(num, den, out=img, where=den > 0.05)
     del frame_hw  # (positions outside the frame are sampled as 0 by FrameMask.sample)
     return FrameMask(img, lo, scale)
 
 
-_WARPS: dict[int, tuple] = {}
-
-
 def _warp_matrix(level):
     """Sparse (P, 68): row p holds reference pixel p's barycentric weights on its triangle's vertices."""
-    hit = _WARPS.get(id(level))
-    if hit is not None and hit[0] is level:
-        return hit[1]
-    import scipy.sparse as sp
-
-    tri = canonical_template().triangles[np.asarray(level.pixel_tri)]
-    P = len(tri)
-    m = sp.csr_matrix((np.asarray(level.pixel_bary, dtype=np.float64).ravel(), (np.repeat(np.arange(P), 3),
-                       tri.ravel())), shape=(P, 68))  # fmt: skip
-    if len(_WARPS) > 16:
-        _WARPS.clear()
-    _WARPS[id(level)] = (level, m)
-    return m
+    return _geometry(level).warp

@@ -1162,10 +1162,7 @@ def frame_keep(keep, occlusion, source_points, target_points, inside: bool) -> n
     if occlusion is None:
         return keep
     part = _part("face")
-    dst = np.asarray(target_points, dtype=np.float32)
-    mx = (part.grid_map @ np.ascontiguousarray(dst[:, 0])).reshape(part.h, part.w)
-    my = (part.grid_map @ np.ascontiguousarray(dst[:, 1])).reshape(part.h, part.w)
-    occ = occlusion.sample(mx, my)
+    occ = occlusion.on_grid(part.grid_map, part.h, part.w, target_points)
     g = _grid()
     out = np.full(g.shape, 255, np.uint8) if keep is None else np.array(keep, dtype=np.uint8, copy=True)
     box = out[part.y0 : part.y0 + part.h, part.x0 : part.x0 + part.w]

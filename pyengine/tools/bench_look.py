@@ -167,9 +167,29 @@ def _engine(model, avatar, occlusion: bool, smoothing: float = 0.0):
     return Engine(model, avatar, smoothing=smoothing, occlusion=occlusion)
 
 
-def _run(engine, frames):
-    outs = [engine.process(f) for f in frames]
+def _run(engine, frames, fractions=None):
+    """The engine's output frames and the fraction of frames tracked; ``fractions``: a list to
+    append each frame's masked fraction of the face to (0 where nothing is masked)."""
+    outs = []
+    for f in frames:
+        outs.append(engine.process(f))
+        if fractions is not None:
+            last = None if engine.occlusion is None else engine.occlusion.last
+            fractions.append(0.0 if last is None else last.fraction)
     return outs, engine.tracked / max(engine.frames, 1)
+
+
+def _changed(a_outs, b_outs, frames) -> float:
+    """Of the pixels the transfer changes (``b_outs`` against ``frames``), the fraction where
+    ``a_outs`` differs from ``b_outs`` (any channel by more than 8 levels)."""
+    import numpy as np
+
+    n = d = 0
+    for a, b, f in zip(a_outs, b_outs, frames):
+        foot = np.abs(b.astype(np.int16) - f.astype(np.int16)).max(axis=2) > 8
+        n += int(foot.sum())
+        d += int((foot & (np.abs(a.astype(np.int16) - b.astype(np.int16)).max(axis=2) > 8)).sum())
+    return d / n if n else float("nan")
 
 
 def _track_errors(tracker, frames, truths):
@@ -233,7 +253,13 @@ def bench_look(args) -> dict:
     out: dict = {"synthetic": {}, "frames": len(frames)}
 
     # occluders on the synthetic performance
-    clean_outs, _ = _run(_engine(model, avatar, True), frames)
+    clean_fr: list = []
+    clean_outs, _ = _run(_engine(model, avatar, True), frames, clean_fr)
+    clean_off, _ = _run(_engine(model, avatar, False), frames)
+    out["synthetic"]["clean"] = {"masked_fraction": round(float(np.mean(clean_fr)), 4),
+                                 "frames_masked": round(float(np.mean(np.asarray(clean_fr) > 0)), 4),
+                                 "changed_by_occlusion": round(_changed(clean_outs, clean_off, frames), 4)}  # fmt: skip
+    _log(args, f"clean: {out['synthetic']['clean']}")
     kinds = {"hand": _hand, "mic": _mic, "hair": _hair}
     for name, make in kinds.items():
         occ_frames, masks = [], []
@@ -319,7 +345,7 @@ def _costs(model, frames, smoothing) -> dict:
 
     tr = Tracker(model, robust=OCCLUSION_ROBUST)
     plain = Tracker(model)
-    occ = OcclusionTracker()
+    occ = OcclusionTracker(model)
     lv = model.levels[0]
     t_mask, t_filter, t_rob, t_plain = [], [], [], []
     from ..aam.track import ONE_EURO_BETA
@@ -336,7 +362,7 @@ def _costs(model, frames, smoothing) -> dict:
         if not r.tracked:
             continue
         a = time.perf_counter()
-        o = occ.update(r.fit, lv)
+        o = occ.update(r.fit, lv, f)
         if o is not None:  # into the frame, and the avatar layers' keep through the (here: source's) mesh
             frame_keep(None, to_frame(o, lv, r.fit.shape, f.shape[:2]), r.shape, r.shape, False)
         t_mask.append(time.perf_counter() - a)
@@ -353,10 +379,8 @@ def _costs(model, frames, smoothing) -> dict:
 
 def _real(args, rng) -> dict:
     """face_clip.mp4 with a real skin patch from man_clip.mp4 pasted over the lower face."""
-    import cv2
     import numpy as np
 
-    from ..aam import detect
     from ..aam.model import load_model
     from ..avatar.transfer import Avatar
     from ..video.io import Reader, frame_to_rgb
@@ -378,16 +402,51 @@ def _real(args, rng) -> dict:
             rd.close()
         return out
 
-    man = read(DATA / "man_clip.mp4", 10)[5]
+    frames, occ_frames, masks, ok = real_patch_frames(
+        model, read(DATA / "man_clip.mp4", 10)[5], read(DATA / "face_clip.mp4", args.real_frames)
+    )
+    from ..aam.model import TrainingConfig, train
+    from . import synth
+
+    og = synth.training_set("ogre", 8, 0)
+    ogre = train([a for a, _ in og], [b for _, b in og], TrainingConfig(n_levels=1, target_pixels=2000),
+                 name_hint="ogre", progress=False)  # fmt: skip
+    avatar = Avatar(model, {c: ogre for c in ("face", "right_eye", "left_eye", "nose", "mouth")})
+    on, tracked_on = _run(_engine(model, avatar, True), occ_frames)
+    off, tracked_off = _run(_engine(model, avatar, False), occ_frames)
+    clean_fr: list = []
+    clean_outs, _ = _run(_engine(model, avatar, True), frames, clean_fr)
+    clean_off, _ = _run(_engine(model, avatar, False), frames)
+    kept, n = _kept(on, clean_outs, occ_frames, frames, masks)
+    res = {"frames": len(frames), "tracked_unoccluded": round(ok / max(len(frames), 1), 4),
+           "clean_masked_fraction": round(float(np.mean(clean_fr)), 4),
+           "clean_frames_masked": round(float(np.mean(np.asarray(clean_fr) > 0)), 4),
+           "clean_changed_by_occlusion": round(_changed(clean_outs, clean_off, frames), 4),
+           "occluder_kept": round(kept, 4), "covered_px": n, "avatar_frames": round(tracked_on, 4),
+           "avatar_frames_no_occlusion": round(tracked_off, 4), "seam": round(_seam(on, occ_frames), 3)}  # fmt: skip
+    _log(args, f"real: {res}")
+    if getattr(args, "sheet", None):
+        _sheet(args.sheet, model, avatar, frames, occ_frames, on, off)
+    return res
+
+
+def real_patch_frames(model, man, frames):
+    """``frames`` (the woman's) with a patch of real skin cut from ``man`` (a frame of
+    man_clip.mp4: an ellipse of his cheek and nose, ~1.1 of her eye-corner distances wide)
+    pasted over her lower face, sliding from left to right over the clip; placed on the least
+    squares tracker's shape. ``(frames, occluded frames, exact masks (uint8), frames tracked)``."""
+    import cv2
+    import numpy as np
+
+    from ..aam import detect
+    from ..aam.track import Tracker
+
     boxes = detect.detect(man)
     x, y, w, h = (int(v) for v in boxes[0][:4])
     patch = man[y + h // 3 : y + h * 5 // 6, x + w // 5 : x + w * 4 // 5].copy()
     ph, pw = patch.shape[:2]
     pm = np.zeros((ph, pw), np.uint8)
     cv2.ellipse(pm, (pw // 2, ph // 2), (pw // 2 - 1, ph // 2 - 1), 0, 0, 360, 255, -1)
-    frames = read(DATA / "face_clip.mp4", args.real_frames)
-    from ..aam.track import Tracker
-
     tr = Tracker(model)
     occ_frames, masks = [], []
     ok = 0
@@ -413,24 +472,7 @@ def _real(args, rng) -> dict:
                 m[y0:y1, x0:x1][sel] = 255
         occ_frames.append(g)
         masks.append(m)
-    from ..aam.model import TrainingConfig, train
-    from . import synth
-
-    og = synth.training_set("ogre", 8, 0)
-    ogre = train([a for a, _ in og], [b for _, b in og], TrainingConfig(n_levels=1, target_pixels=2000),
-                 name_hint="ogre", progress=False)  # fmt: skip
-    avatar = Avatar(model, {c: ogre for c in ("face", "right_eye", "left_eye", "nose", "mouth")})
-    on, tracked_on = _run(_engine(model, avatar, True), occ_frames)
-    off, tracked_off = _run(_engine(model, avatar, False), occ_frames)
-    clean_outs, _ = _run(_engine(model, avatar, True), frames)
-    kept, n = _kept(on, clean_outs, occ_frames, frames, masks)
-    res = {"frames": len(frames), "tracked_unoccluded": round(ok / max(len(frames), 1), 4),
-           "occluder_kept": round(kept, 4), "covered_px": n, "avatar_frames": round(tracked_on, 4),
-           "avatar_frames_no_occlusion": round(tracked_off, 4), "seam": round(_seam(on, occ_frames), 3)}  # fmt: skip
-    _log(args, f"real: {res}")
-    if getattr(args, "sheet", None):
-        _sheet(args.sheet, model, avatar, frames, occ_frames, on, off)
-    return res
+    return frames, occ_frames, masks, ok
 
 
 def _sheet(path, model, avatar, frames, occ_frames, on, off) -> None:
