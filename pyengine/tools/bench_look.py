@@ -261,12 +261,15 @@ def bench_look(args) -> dict:
                                  "changed_by_occlusion": round(_changed(clean_outs, clean_off, frames), 4)}  # fmt: skip
     _log(args, f"clean: {out['synthetic']['clean']}")
     kinds = {"hand": _hand, "mic": _mic, "hair": _hair}
+    hand_frames = None
     for name, make in kinds.items():
         occ_frames, masks = [], []
         for i, (f, p) in enumerate(perf):
             m, col = make(size, p, i / max(len(perf) - 1, 1), rng)
             occ_frames.append(_paste(f, m, col, rng))
             masks.append(m)
+        if name == "hand":
+            hand_frames = occ_frames
         on, tracked_on = _run(_engine(model, avatar, True), occ_frames)
         off, tracked_off = _run(_engine(model, avatar, False), occ_frames)
         kept, n = _kept(on, clean_outs, occ_frames, frames, masks)
@@ -325,7 +328,7 @@ def bench_look(args) -> dict:
     eng = _engine(model, avatar, True, default_s)
     outs, _ = _run(eng, frames)
     out["seam"] = round(_seam(outs, frames), 3)
-    out["ms"] = _costs(model, frames, default_s)
+    out["ms"] = _costs(model, frames, default_s, hand_frames)
     _log(args, f"seam {out['seam']}, ms {out['ms']}")
 
     if not args.no_real:
@@ -334,47 +337,59 @@ def bench_look(args) -> dict:
     return out
 
 
-def _costs(model, frames, smoothing) -> dict:
+def _costs(model, frames, smoothing, occluded=None) -> dict:
+    """Median ms per frame of the occlusion mask (scored and cleaned, carried into the frame,
+    sampled on the avatar's face grid through its mesh: here the source's shape) and of the
+    filter, on ``frames``; with ``occluded`` (frames with an occluder) the same there
+    (``*_occluded``: the mask is drawn on most of them); and the track step robust / least
+    squares."""
     import numpy as np
 
     from ..aam.filter import OneEuroFilter, cutoff_for_alpha
     from ..aam.occlusion import OcclusionTracker, to_frame
-    from ..aam.track import Tracker
+    from ..aam.track import ONE_EURO_BETA, Tracker
     from ..avatar.transfer import frame_keep
     from ..engine import OCCLUSION_ROBUST
 
-    tr = Tracker(model, robust=OCCLUSION_ROBUST)
-    plain = Tracker(model)
-    occ = OcclusionTracker(model)
     lv = model.levels[0]
-    t_mask, t_filter, t_rob, t_plain = [], [], [], []
-    from ..aam.track import ONE_EURO_BETA
-
-    groups = [slice(0, 4), slice(4, lv.basis.shape[1])]
-    flt = OneEuroFilter(groups, cutoff_for_alpha(1 - smoothing, 1 / 30), ONE_EURO_BETA)
-    for f in frames:
-        a = time.perf_counter()
-        r = tr.step(f)
-        t_rob.append(time.perf_counter() - a)
-        a = time.perf_counter()
-        plain.step(f)
-        t_plain.append(time.perf_counter() - a)
-        if not r.tracked:
-            continue
-        a = time.perf_counter()
-        o = occ.update(r.fit, lv, f)
-        if o is not None:  # into the frame, and the avatar layers' keep through the (here: source's) mesh
-            frame_keep(None, to_frame(o, lv, r.fit.shape, f.shape[:2]), r.shape, r.shape, False)
-        t_mask.append(time.perf_counter() - a)
-        c = tr.fitter.project(0, r.shape)
-        a = time.perf_counter()
-        tr.fitter.shape_of(0, flt(c, 60.0))
-        tr.fitter.project(0, r.shape)
-        t_filter.append(time.perf_counter() - a)
     ms = lambda v: round(1000 * float(np.median(v)), 3) if len(v) else None  # noqa: E731
-    return {"mask": ms(t_mask), "filter": ms(t_filter), "mask_plus_filter": ms(np.add(t_mask, t_filter)) if
-            len(t_mask) == len(t_filter) else None, "track_robust": ms(t_rob), "track_least_squares": ms(t_plain),
-            "fit_backend": tr.backend}  # fmt: skip
+    out: dict = {}
+    for suffix, scene in (("", frames), ("_occluded", occluded)):
+        if scene is None:
+            continue
+        tr = Tracker(model, robust=OCCLUSION_ROBUST)
+        plain = Tracker(model)
+        occ = OcclusionTracker(model)
+        t_mask, t_filter, t_rob, t_plain = [], [], [], []
+        drawn = 0
+        flt = OneEuroFilter([slice(0, 4), slice(4, lv.basis.shape[1])], cutoff_for_alpha(1 - smoothing, 1 / 30),
+                            ONE_EURO_BETA)  # fmt: skip
+        for f in scene:
+            a = time.perf_counter()
+            r = tr.step(f)
+            t_rob.append(time.perf_counter() - a)
+            a = time.perf_counter()
+            plain.step(f)
+            t_plain.append(time.perf_counter() - a)
+            if not r.tracked:
+                continue
+            a = time.perf_counter()
+            o = occ.update(r.fit, lv, f)
+            if o is not None:  # into the frame, and the avatar layers' keep through the (here: source's) mesh
+                frame_keep(None, to_frame(o, lv, r.fit.shape, f.shape[:2]), r.shape, r.shape, False)
+                drawn += 1
+            t_mask.append(time.perf_counter() - a)
+            c = tr.fitter.project(0, r.shape)
+            a = time.perf_counter()
+            tr.fitter.shape_of(0, flt(c, 60.0))
+            tr.fitter.project(0, r.shape)
+            t_filter.append(time.perf_counter() - a)
+        out.update({f"mask{suffix}": ms(t_mask), f"filter{suffix}": ms(t_filter),
+                    f"mask_plus_filter{suffix}": ms(np.add(t_mask, t_filter)),
+                    f"frames_masked{suffix}": round(drawn / max(len(t_mask), 1), 4)})  # fmt: skip
+        if not suffix:
+            out.update({"track_robust": ms(t_rob), "track_least_squares": ms(t_plain), "fit_backend": tr.backend})
+    return out
 
 
 def _real(args, rng) -> dict:
