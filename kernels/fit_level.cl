@@ -12,7 +12,7 @@
 // (the similarity-alone update, zero rows for the shape modes).
 //
 // consts: basis (136, NK) | rot (NK, NK) | sim rows 0, 1 (2 x 4) | Q^T 1 (NQ) |
-//         Q^T A0 (NQ) | a0var = |A0|^2 - (sum A0)^2 / P | sum A0 | P
+//         Q^T A0 (NQ) | a0var = |A0|^2 - (sum A0)^2 / P | sum A0 | P | sim rows 2, 3 (2 x 4)
 //
 // Per iteration, every work-item warps its share of the reference pixels (8
 // at a time) at x = x0 + J c, samples the face's level image (bilinear, edge
@@ -44,6 +44,7 @@
 #define C_A0VAR (C_QA0 + NQ)
 #define C_A0SUM (C_A0VAR + 1)
 #define C_P (C_A0SUM + 1)
+#define C_SIM2 (C_P + 1)
 
 // Plain loads and vector ternaries in the per-pixel loop, no builtins: PoCL's CPU build
 // calls vload8, select, clamp, min, isfinite out of line (~2x slower). Rows start at multiples
@@ -57,12 +58,24 @@
 // This work-item's partial sums of [R; Q^T] e and |e|^2 (NS values, into red[r * LS + lid])
 // for the face at parameters c_l, 8 reference pixels at a time. (No barriers in helper
 // functions: PoCL miscompiles them inside the iteration loop.)
+// The displacement J c: its similarity part (columns 0..3 of the basis) in closed form,
+// (a - 1) x0 + b rot90(x0) + t with [a - 1, b, tx, ty] = sim c[0..3] (the similarity of s0
+// interpolated by the pixel's barycentrics is the similarity of the pixel centre x0, so
+// J_k x c_k summed over k < 4 is exactly this), which saves 8 of the 2 NK rows of J a pixel
+// streams per iteration; the shape modes by their rows of J.
 static void partial_sums(__global const float *im, const int w, const int h, __global const float *x0,
                          __global const float *J, __global const float *A0, __global const float *M, const int P,
-                         const int PP, __local const float *c_l, __local float *red) {
+                         const int PP, __local const float *c_l, __local float *red, __global const float *cs) {
     const int lid = get_local_id(0);
     float cp[NK];
     for (int k = 0; k < NK; ++k) cp[k] = c_l[k];
+    float sa = 0.0f, sb = 0.0f, stx = 0.0f, sty = 0.0f;
+    for (int k = 0; k < 4; ++k) {
+        sa += cs[C_SIM + k] * cp[k];
+        sb += cs[C_SIM + 4 + k] * cp[k];
+        stx += cs[C_SIM2 + k] * cp[k];
+        sty += cs[C_SIM2 + 4 + k] * cp[k];
+    }
     float8 acc[NS];
     for (int r = 0; r < NS; ++r) acc[r] = (float8)(0.0f);
     const int n8 = PP / 8;
@@ -70,14 +83,14 @@ static void partial_sums(__global const float *im, const int w, const int h, __g
     const int8 lane = (int8)(0, 1, 2, 3, 4, 5, 6, 7);
     for (int j = lid; j < n8; j += LS) {
         // the displacement J c first (small numbers), then cell + fraction (as warp_error)
-        float8 dx = (float8)(0.0f), dy = (float8)(0.0f);
-        for (int k = 0; k < NK; ++k) {
+        const float8 px = LOAD8(x0, j), py = LOAD8(x0 + PP, j);
+        float8 dx = px * sa - py * sb + stx, dy = px * sb + py * sa + sty;
+        for (int k = 4; k < NK; ++k) {
             dx += LOAD8(J + (2 * k) * PP, j) * cp[k];
             dy += LOAD8(J + (2 * k + 1) * PP, j) * cp[k];
         }
         dx = FINITE8(dx) ? dx : (float8)(0.0f);
         dy = FINITE8(dy) ? dy : (float8)(0.0f);
-        const float8 px = LOAD8(x0, j), py = LOAD8(x0 + PP, j);
         const float8 xs = px + dx, ys = py + dy;
         const float8 xc = xs > wm1 ? (float8)(wm1) : (xs < 0.0f ? (float8)(0.0f) : xs);
         const float8 yc = ys > hm1 ? (float8)(hm1) : (ys < 0.0f ? (float8)(0.0f) : ys);
@@ -171,6 +184,8 @@ __kernel __attribute__((reqd_work_group_size(LS, 1, 1))) void fit_level(
     const int lid = get_local_id(0);
     __local float red[NS * LS];
     __local float tot[NS];
+    __local float best_tot[NS];  // the statistics of the best evaluated parameters (the final pass's when
+                                 // a stage ends back at them)
     __local float c_l[NK];
     __local float best_c[NK];
     __local float st_best_q;
@@ -192,7 +207,7 @@ __kernel __attribute__((reqd_work_group_size(LS, 1, 1))) void fit_level(
     barrier(CLK_LOCAL_MEM_FENCE);
     while (st_phase != PH_DONE) {
         const int phase = st_phase;
-        partial_sums(im, w, h, x0, J, A0, phase == PH_SIM ? RQ4 : RQ, P, PP, c_l, red);
+        partial_sums(im, w, h, x0, J, A0, phase == PH_SIM ? RQ4 : RQ, P, PP, c_l, red, cs);
         barrier(CLK_LOCAL_MEM_FENCE);
         for (int r = lid; r < NS; r += LS) {
             float s = 0.0f;
@@ -210,6 +225,7 @@ __kernel __attribute__((reqd_work_group_size(LS, 1, 1))) void fit_level(
                 if (q < st_best_q) {
                     st_best_q = q;
                     for (int k = 0; k < NK; ++k) best_c[k] = c_l[k];
+                    for (int r = 0; r < NS; ++r) best_tot[r] = tot[r];
                     st_worse = 0;
                 } else {
                     st_worse += 1;
@@ -266,7 +282,17 @@ __kernel __attribute__((reqd_work_group_size(LS, 1, 1))) void fit_level(
                     }
                 }
                 if (st_it >= (phase == PH_SIM ? sim_iters : max_iters)) st_run = 0;
-                if (!st_run) SETTLE;
+                if (!st_run) {
+                    const int back = phase == PH_FULL && (st_stop == STOP_STALLED || st_stop == STOP_MAXIT) &&
+                                     isfinite(st_best_q);
+                    SETTLE;
+                    if (back && st_phase == PH_FINAL) {
+                        // the level ends at its best evaluated parameters, whose Q^T e and |e|^2 are
+                        // known: no final evaluation (the same numbers it would give)
+                        for (int r = 0; r < NS; ++r) tot[r] = best_tot[r];
+                        st_phase = PH_DONE;
+                    }
+                }
             }
         }
         barrier(CLK_LOCAL_MEM_FENCE);
@@ -451,7 +477,7 @@ __kernel __attribute__((reqd_work_group_size(LS, 1, 1))) void fit_level_robust(
     while (st_phase != PH_DONE) {
         const int phase = st_phase;
         if (phase == PH_SIM) {  // least squares, as fit_level
-            partial_sums(im, w, h, x0, J, A0, RQ4, P, PP, c_l, red);
+            partial_sums(im, w, h, x0, J, A0, RQ4, P, PP, c_l, red, cs);
             REDUCE(NS);
         } else {
             // A: e, Q^T (w e), Q^T e, |e|^2

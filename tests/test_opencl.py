@@ -444,3 +444,43 @@ def test_robust_fit_level_kernel_matches_the_numpy_loop(robust, ls):
             x.plain_quality, abs=1e-3
         )
         assert y.robust_scale == pytest.approx(x.robust_scale, rel=2e-3)
+
+
+def test_similarity_part_of_the_warp_is_the_similarity_of_the_pixel_centres():
+    """fit_level computes J c's similarity part (basis columns 0..3) in closed form: the similarity
+    of s0 interpolated by a pixel's barycentrics is that similarity applied to the pixel centre
+    x0, (a − 1) x0 + b rot90(x0) + t with [a − 1, b, tx, ty] = sim c[:4] (level_consts' rows)."""
+    lv = trained().levels[0]
+    ld = fit.precompute(lv)
+    rng = np.random.default_rng(2)
+    c4 = rng.normal(0, 20, 4)
+    want = np.einsum("k,kdp->dp", c4, ld.J[:4])  # Σ_k J_k c_k over the similarity columns
+    a1, b, tx, ty = ld.sim @ c4
+    x, y = ld.x0
+    got = np.stack([a1 * x - b * y + tx, b * x + a1 * y + ty])
+    np.testing.assert_allclose(got, want, atol=1e-9 * np.abs(want).max())
+    consts = fit.level_consts(ld)
+    np.testing.assert_allclose(consts[-8:], ld.sim[2:].ravel(), rtol=1e-6)  # rows 2, 3 at the end
+
+
+@needs_cl
+def test_fit_level_final_statistics_are_those_of_the_final_parameters():
+    """A level that ends back at its best evaluated parameters (stalled, out of iterations) reports
+    that evaluation's Qᵀe and ‖e‖² instead of evaluating again: they must be the statistics of the
+    final parameters, as a fresh numpy evaluation there gives them."""
+    model = trained()
+    imgs, truths = held_out()
+    fc = fit.Fitter(model, backend="opencl")
+    rng = np.random.default_rng(12)
+    shapes = np.stack([perturb(model, s, rng, 0.10, 10.0, 0.08) for s in truths])
+    per_face, origins = fc._level_images(imgs, shapes)
+    ld, lv = fc.data[0], fc.levels[0]
+    c = fc.project(0, M.to_level(shapes - origins[:, None, :], lv.image_scale))
+    F = len(imgs)
+    for args in ((0, 0.2, 30, 0.0, 2, "similarity", True), (0, 0.2, 3, 0.0, 1000, "similarity", True)):
+        got = fc.kernels.fit_levels([(ld.device, args, None)], [[pf[0]] for pf in per_face], c, np.zeros(F, bool))[0]
+        assert set(got.stop) <= {"stalled", "max_iters"}  # tol 0: every face ends back at its best
+        e = fit.warp_error_ref([pf[0] for pf in per_face], np.arange(F), got.c, ld.x0, ld.J, lv.A0)
+        np.testing.assert_allclose(got.ee, fit.row_sqnorms_ref(e), rtol=1e-4)
+        qe = fit.row_dots_ref(ld.Q.T, e)
+        np.testing.assert_allclose(got.qe, qe, atol=1e-4 * np.abs(qe).max())

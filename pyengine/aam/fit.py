@@ -26,6 +26,11 @@ not per iteration):
 * ``Δc = R e`` and ``Qᵀe`` (``R`` and ``Qᵀ`` share one matrix, ``row_dots_ref``)
   and ``‖e‖²`` (``row_sqnorms_ref``).
 
+(In ``fit_level`` the similarity part of ``J c`` is computed in closed form from the pixel
+centres, and a level that ends back at its best evaluated parameters reports that
+evaluation's ``Qᵀe`` and ``‖e‖²`` instead of a final evaluation; both give the reference's
+numbers.)
+
 From ``Qᵀe`` and ``‖e‖²`` comes the residual of every iterate (:func:`quality_ref`):
 a face keeps its best iterate and stops when the residual has not improved for
 ``patience`` iterations ("stalled"; project-out IC otherwise creeps uphill when
@@ -894,7 +899,8 @@ def precompute(level: FitLevel, kernels: CLKernels | None = None, robust: str | 
 
 def level_consts(ld: LevelData) -> np.ndarray:
     """The ``consts`` buffer of kernel ``fit_level`` (float32): basis (136, K), ``BᵀΩB`` (K, K),
-    similarity rows 0 and 1 (2, 4), ``Qᵀ1``, ``QᵀA0``, ``‖A0 − mean A0‖²``, ``1ᵀA0``, ``P``."""
+    similarity rows 0 and 1 (2, 4), ``Qᵀ1``, ``QᵀA0``, ``‖A0 − mean A0‖²``, ``1ᵀA0``, ``P``, similarity
+    rows 2 and 3 (2, 4; the kernel's closed-form similarity displacement)."""
     parts = [
         np.asarray(ld.level.basis, dtype=np.float64).ravel(),
         ld.rot.ravel(),
@@ -902,6 +908,7 @@ def level_consts(ld: LevelData) -> np.ndarray:
         ld.q_one,
         ld.q_a0,
         [ld.a0_var, ld.a0_sum, float(ld.P)],
+        ld.sim[2:].ravel(),
     ]
     return _f32(np.concatenate([np.ravel(p) for p in parts]))
 
