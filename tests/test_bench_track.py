@@ -97,3 +97,37 @@ def test_perturb_stays_within_its_ranges():
         a = np.degrees(np.arctan2(m[1, 0], m[0, 0]))
         shift = np.abs(p.mean(axis=0) - shape.mean(axis=0)) / normalisation_distance(shape)
         assert 0.9 - 1e-9 <= s <= 1.1 + 1e-9 and abs(a) <= 10 + 1e-9 and np.all(shift <= 0.08 + 1e-9)
+
+
+def test_basin_perturbs_within_its_ranges_and_scores_by_its_definition():
+    """The basin's starts: scale within ±10 %, turn within ±10°, shift within ±8 % of the
+    eye-corner distance; ``converged`` = the fraction of fits within 0.05 of the reference
+    (recomputed here from the same fits), ``restarted`` the fits that went past the threshold."""
+    from pyengine.aam import fit
+    from pyengine.aam.landmarks import normalisation_distance, normalised_error
+
+    from .test_fit import held_out, trained
+
+    rng = np.random.default_rng(3)
+    s = held_out()[1][0]
+    d = normalisation_distance(s)
+    for _ in range(50):
+        p = BT.perturb(s, rng)
+        v0, v = s[45] - s[36], p[45] - p[36]
+        assert 0.9 - 1e-9 <= np.linalg.norm(v) / np.linalg.norm(v0) <= 1.1 + 1e-9
+        turn = np.degrees(np.arctan2(v[1], v[0]) - np.arctan2(v0[1], v0[0]))
+        assert abs((turn + 180) % 360 - 180) <= 10 + 1e-9
+        assert np.all(np.abs(p.mean(0) - s.mean(0)) <= 0.08 * d + 1e-9)
+    model = trained()
+    imgs, truths = held_out()
+    out = BT.basin(model, imgs[:4], truths[:4], {}, "numpy", every=1, tries=2, seed=5)
+    f = fit.get_fitter(model, "numpy", None)
+    rng = np.random.default_rng(5)
+    errs, restarted = [], 0
+    for img, t in zip(imgs[:4], truths[:4]):
+        for _ in range(2):
+            r = f.fit(img, BT.perturb(t, rng))
+            errs.append(normalised_error(r.shape, t))
+            restarted += r.restarts > 0
+    assert out["fits"] == 8 and out["converged"] == round(float(np.mean(np.array(errs) < 0.05)), 4)
+    assert out["restarted"] == restarted and out["ms_per_fit"] > 0

@@ -404,3 +404,57 @@ def test_robust_fit_holds_under_30_percent_occlusion(robust):
     r = rob.fit(occ[0], truths[0])
     assert r.plain_quality is not None and r.quality < r.plain_quality  # the occluder is left out of it
     assert r.residual.shape == (model.levels[0].n_pixels,) and r.robust_scale > 0
+
+
+# ---------------------------------------------------------------------------
+# restarts (the basin, issue 12)
+
+
+def test_restart_starts_scale_and_turn_the_start_about_its_centre():
+    s = synth.similarity(trained().levels[0].s0 - 50.0, 1.3, 12.0, 200.0, 150.0)
+    starts = fit.restart_starts(s)
+    assert starts.shape == (len(fit.RESTARTS), 68, 2)
+    v0 = s[45] - s[36]
+    for (sc, deg), t in zip(fit.RESTARTS, starts, strict=True):
+        np.testing.assert_allclose(t.mean(axis=0), s.mean(axis=0), atol=1e-9)
+        v = t[45] - t[36]
+        assert np.linalg.norm(v) == pytest.approx(sc * np.linalg.norm(v0))
+        turn = np.degrees(np.arctan2(v[1], v[0]) - np.arctan2(v0[1], v0[0]))
+        assert turn == pytest.approx(deg, abs=1e-9)
+
+
+@pytest.mark.parametrize("backend", ["numpy", "opencl"])
+def test_restarts_only_above_the_threshold_and_never_worse(backend):
+    """A fit that scores above the restart threshold is fitted again from RESTARTS variations of
+    its start and keeps the lowest residual (never worse than the first); a fit below it runs no
+    restart (the tracker's frame-to-frame fits cost what they did)."""
+    from pyengine.aam.opencl import get_context
+
+    if backend == "opencl" and get_context(None) is None:
+        pytest.skip("no OpenCL device")
+    model = trained()
+    imgs, truths = held_out()
+    rng = np.random.default_rng(21)
+    # starts turned by 14-18 degrees and scaled down: many first fits end far from the face
+    inits = [synth.similarity(perturb(model, t, rng) - t.mean(0), 0.88, rng.choice([-1, 1]) * rng.uniform(14, 18),
+                              *t.mean(0)) for t in truths]  # fmt: skip
+    plain = fit.Fitter(model, backend=backend, restarts=False)
+    first = plain.fit_batch(imgs, inits)
+    qs = np.array([r.quality for r in first])
+    thr = float(np.median(qs))  # half of them above
+    fr = fit.Fitter(model, backend=backend, restart_quality=thr)
+    got = fr.fit_batch(imgs, inits)
+    for a, b in zip(first, got, strict=True):
+        if a.quality <= thr:
+            assert b.restarts == 0
+            np.testing.assert_allclose(b.shape, a.shape, atol=1e-9)
+        else:
+            assert b.restarts == len(fit.RESTARTS)
+            assert b.quality <= a.quality + 1e-12
+    err_first = [landmarks.normalised_error(r.shape, t) for r, t in zip(first, truths, strict=True)]
+    err_got = [landmarks.normalised_error(r.shape, t) for r, t in zip(got, truths, strict=True)]
+    assert np.mean(np.array(err_got) < 0.05) > np.mean(np.array(err_first) < 0.05)  # the basin widens (7 -> 11 of 12)
+    # the model's own threshold by default (calibrated at training), none for a bare level
+    assert fit.Fitter(model, backend="numpy").restart_quality == model.max_quality
+    assert fit.Fitter(model, backend="numpy", robust="tukey").restart_quality == model.max_robust_quality
+    assert fit.Fitter(model.levels[0], backend="numpy").restart_quality is None

@@ -58,6 +58,12 @@ whole image's pyramid up to the blur at the crop border); shapes
 move between levels through image coordinates and are projected on each
 level's basis (``c = Bᵀ(s − s0)``; the basis is orthonormal).
 
+Restarts (:meth:`Fitter.fit_batch`, on by default): a face whose fit scores above the model's
+calibrated residual threshold (``Model.max_quality``, ``max_robust_quality`` for robust fits:
+the threshold above which the tracker rejects a fit as not this person) is fitted again, in one
+batch, from :data:`RESTARTS` (scale, rotation) variations of its start, and keeps the fit with
+the lowest residual; a fit below the threshold costs nothing more.
+
 At the end: ``λ = Aᵀ(I(W) − A0)`` and the **quality** score, the normalised
 residual ``‖r‖ / ‖I(W) − mean I(W)‖`` where ``r`` is the part of the warped
 texture outside ``span{1, A0, A}``. It lies in [0, 1], 0 is a perfect
@@ -1006,6 +1012,7 @@ class FitResult:
     diverged: bool = False  # parameters became non-finite
     shape_sigmas: np.ndarray | None = None  # shape_params / shape_sd (the ±3σ test)
     stop: str = ""  # why the fine level stopped: tolerance, stalled, max_iters, diverged
+    restarts: int = 0  # restarts tried (the first fit's residual was above the model's threshold)
     # robust fits: ``quality`` is the robust score (robust_quality_ref), ``plain_quality`` the least-squares one
     plain_quality: float | None = None
     robust_scale: float | None = None  # σ = 1.4826 median |r| at the fine level (grey levels)
@@ -1054,6 +1061,24 @@ def _at_least_2x2(img: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(img, dtype=np.float32)
 
 
+#: The restarts' starts: the first start scaled by ``s`` and turned by ``deg`` degrees about its
+#: centre (the corners and edges of ±8 % scale × ±8°; measured with ``pyengine bench track``'s
+#: basin: the woman 92.0 % → 94.1 %).
+RESTARTS = ((0.92, 0.0), (1.08, 0.0), (1.0, -8.0), (1.0, 8.0), (0.92, -8.0), (0.92, 8.0), (1.08, -8.0), (1.08, 8.0))
+
+
+def restart_starts(shape: np.ndarray) -> np.ndarray:
+    """The restarts' start shapes (len(RESTARTS), 68, 2) from one start ``shape`` (image coordinates)."""
+    s = np.asarray(shape, dtype=np.float64)
+    c = s.mean(axis=0)
+    out = np.empty((len(RESTARTS), 68, 2))
+    for i, (sc, deg) in enumerate(RESTARTS):
+        a = math.radians(deg)
+        r = np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+        out[i] = (s - c) @ r.T * sc + c
+    return out
+
+
 class Fitter:
     """Coarse-to-fine project-out IC fitting of one model (or one level).
 
@@ -1062,7 +1087,9 @@ class Fitter:
     never falls back: with no usable device it raises
     :class:`~pyengine.errors.OpenCLDeviceError` (exit 17). ``device`` names
     the OpenCL device (see :func:`pyengine.aam.opencl.get_context`).
-    :attr:`backend` is the backend that runs.
+    :attr:`backend` is the backend that runs. ``restarts``: refit from :data:`RESTARTS`
+    variations of the start when the first fit scores above ``restart_quality`` (default: the
+    model's calibrated threshold; none for a bare :class:`FitLevel`).
     """
 
     def __init__(
@@ -1079,6 +1106,8 @@ class Fitter:
         similarity_first: bool = True,
         robust: str | None = None,
         robust_levels: int = ROBUST_LEVELS,
+        restarts: bool = True,
+        restart_quality: float | None = None,
     ):
         if isinstance(model, FitLevel):
             self.levels = [model]
@@ -1117,6 +1146,12 @@ class Fitter:
         self.crop_margin = float(crop_margin)
         self.patience = int(patience)
         self.similarity_first = bool(similarity_first)
+        # restarts (the basin, issue 12): a face whose first fit scores above the model's calibrated
+        # residual threshold (the one the tracker rejects fits by) is fitted again from RESTARTS
+        # (scale, rotation) variations of its start, and keeps the fit with the lowest residual
+        if restart_quality is None and restarts and self.model is not None:
+            restart_quality = self.model.max_robust_quality if robust else self.model.max_quality
+        self.restart_quality = float(restart_quality) if restarts and restart_quality is not None else None
         scales = [lv.image_scale for lv in self.levels]
         self._factor = max(1, int(round(1.0 / min(scales))))
         # level li's parameters to level li − 1's (coarse to fine)
@@ -1180,8 +1215,27 @@ class Fitter:
         shapes = np.stack([np.asarray(s, dtype=np.float64).reshape(68, 2) for s in initial_shapes])
         if self.kernels is not None:
             with self.kernels.lock:
-                return self._fit_batch(images, shapes)
-        return self._fit_batch(images, shapes)
+                return self._with_restarts(images, shapes)
+        return self._with_restarts(images, shapes)
+
+    def _with_restarts(self, images, shapes: np.ndarray) -> list[FitResult]:
+        """:meth:`_fit_batch`, then the restarts of the faces whose fit scored above
+        ``restart_quality`` (all of them in one batch), each face keeping its lowest residual."""
+        results = self._fit_batch(images, shapes)
+        if self.restart_quality is None:
+            return results
+        redo = [f for f, r in enumerate(results) if r.diverged or not r.quality <= self.restart_quality]
+        if not redo:
+            return results
+        starts = [restart_starts(shapes[f]) for f in redo]
+        n = len(RESTARTS)
+        again = self._fit_batch([images[f] for f in redo for _ in range(n)], np.concatenate(starts))
+        for i, f in enumerate(redo):
+            cands = [results[f]] + [r for r in again[i * n : (i + 1) * n] if not r.diverged]
+            best = min(cands, key=lambda r: r.quality if np.isfinite(r.quality) else np.inf)
+            best.restarts = n
+            results[f] = best
+        return results
 
     def _level_args(self, li: int) -> tuple:
         """:func:`fit_level_ref`'s stage arguments for level ``li``."""
