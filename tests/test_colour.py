@@ -175,18 +175,23 @@ def _gaussian(img, n):
     return ndimage.convolve1d(g, k, axis=1, mode="constant", cval=0.0)
 
 
-def test_component_weight_is_the_gaussian_of_the_component_mask():
+@pytest.mark.parametrize("foreign", [False, True])
+def test_component_weight_is_the_gaussian_of_the_component_mask(foreign):
     """Eq. 17's W_c recomputed with scipy from the template mesh: the binary
     mask of the components (the openings and the outside of the face count
     as component: the ramp is only where a component meets bare face), inset
     by the kernel's radius, the paper's 7×7 Gaussian scaled from its faces' 220 px
     to the template's 256 px jaw width (the next odd size), normalised to
-    [0, 1], faded with the silhouette, kept inside the components' own coverage."""
+    [0, 1], faded with the silhouette, kept inside the components' own coverage.
+    ``foreign``: the same with the wider kernel of components from other subjects."""
     t = canonical_template()
     jaw = np.linalg.norm(t.points[16] - t.points[0])
     n = int(np.ceil(7 * jaw / 220)) | 1
     assert colour.BLEND_KSIZE == n == 9
-    m = colour.template_masks()
+    if foreign:
+        n = colour.FOREIGN_KSIZE
+        assert n == 11
+    m = colour.template_masks(ksize=n)
     inner = np.any([_coverage(t.component_triangles[c]) for c in INNER_COMPONENTS], axis=0)
     holes = np.any([_coverage(tris) for tris in t.hole_triangles.values()], axis=0)
     face = _coverage(t.triangles)

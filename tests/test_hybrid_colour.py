@@ -232,3 +232,25 @@ def test_ring_measure_of_an_unchanged_frame_is_the_input(models):
     res = seams.summarise([seams.frame_seams(img, img, pts)])
     for c in ("face",) + INNER_COMPONENTS:
         assert res[c]["de_excess"] == 0.0 and res[c]["grad_ratio"] == 1.0 and res[c]["ok"]
+
+
+def test_components_from_other_subjects_take_the_wider_ramp(models, frames):
+    """A component whose texture is another subject's (clone mode) meets the bare face with the
+    ramp of colour.FOREIGN_KSIZE; one of the bare face's own subject, and every component in
+    reshape mode (all the source's texture), with Eq. 17's own."""
+    from pyengine.avatar.transfer import _grid, _part
+
+    av = Avatar(models["alice"], _parts(models, nose="joker"))  # the face and the rest: ogre; the nose: joker
+    rgb, pts = frames[0]
+    g = _grid()
+    wide = colour.template_masks(ksize=colour.FOREIGN_KSIZE).w_c
+    for mode in ("clone", "reshape"):
+        layers = av.analyse(rgb, pts, mode=mode).layers
+        first = int(av.forehead) + int(av.forehead_blend) + 1  # the forehead band, the blend, the face
+        for k, c in enumerate(INNER_COMPONENTS):
+            p = _part(c)
+            box = np.s_[p.y0 : p.y0 + p.h, p.x0 : p.x0 + p.w]
+            w_c = wide if (c == "nose" and mode == "clone") else g.masks.w_c
+            want = np.rint(255 * np.where(g.rasters[c].mask(), w_c, 0.0)[box])
+            np.testing.assert_array_equal(layers[first + k].texture[..., 3], want, err_msg=f"{mode} {c}")
+    assert not np.array_equal(wide, g.masks.w_c)

@@ -85,7 +85,8 @@ def test_native_synthesis_is_eq_14_15(models, frames):
         coef = np.append(b.texture_map @ lam, 1.0)
         x = np.minimum(coef @ np.concatenate(b.rebuild.blocks, axis=1).astype(np.float64), 255.0)
         np.testing.assert_allclose(box.reshape(-1), x, atol=2e-2)
-        want = np.clip(np.rint(np.maximum(x, 0.0) * part.alpha4[True].reshape(-1)), 0, 255)
+        a4 = part.alpha4[av._alpha_key(c, "clone", True)]  # (a component from another subject: the wider ramp)
+        want = np.clip(np.rint(np.maximum(x, 0.0) * a4.reshape(-1)), 0, 255)
         assert np.abs(tex.reshape(-1).astype(np.float64) - want).max() <= 1
 
 

@@ -142,4 +142,35 @@ def test_blend_layer_contract_and_occlusion(subject_models, alice_performance):
 
     keep = T.forehead_blend_layer(pts, tp, skin, None, f, occlusion=Covered()).keep
     assert keep.shape == a.shape and keep.dtype == np.uint8
-    np.testing.assert_array_equal(keep, np.where(fx < tp[27, 0], 0, 255))
+    # (a tilted face: above the brows a texel is also hidden where its column's brow line is covered)
+    c, e, up, d = _face_frame(tp)
+    u = (fx - c[0]) * e[0] + (fy - c[1]) * e[1]
+    v = (fx - c[0]) * up[0] + (fy - c[1]) * up[1]
+    bu = (tp[17:27] - c) @ e
+    vb = np.interp(u, np.sort(bu), ((tp[17:27] - c) @ up)[np.argsort(bu)]) - 0.5 * f
+    xb = c[0] + u * e[0] + vb * up[0]
+    hidden = (fx < tp[27, 0]) | ((v > vb) & (xb < tp[27, 0]))
+    np.testing.assert_array_equal(keep, np.where(hidden, 0, 255))
+    assert np.any(hidden & (fx >= tp[27, 0]))  # the tilt makes the two differ somewhere
+
+
+def test_hair_over_the_brows_stays_in_front_on_the_forehead(subject_models, alice_performance):
+    """A strand that covers the brows goes on up the forehead, where the fit's mask knows
+    nothing: the blend leaves the whole strand."""
+    rgb, pts = alice_performance[0]
+    tp = Avatar(subject_models["alice"], {c: subject_models["ogre"] for c in
+                ("face", "right_eye", "left_eye", "nose", "mouth")}).transfer_shape(pts)["target_points"]  # fmt: skip
+    x0 = float(tp[19, 0])
+    lo_y = float(tp[17:27, 1].max())  # the mask ends at the brows: nothing above them
+
+    class Strand:
+        def sample(self, x, y):
+            return ((np.abs(np.asarray(x) - x0) < 5) & (np.asarray(y) > lo_y - 20)).astype(np.float32)
+
+    layer = T.forehead_blend_layer(pts, tp, np.array([90.0, 160.0, 70.0]), None, 4.0, occlusion=Strand())
+    frame = np.zeros((rgb.shape[0], rgb.shape[1], 4), np.uint8)
+    frame[..., 3] = 255
+    composite_reference(frame, [layer])
+    column = frame[: int(lo_y), int(round(x0)) - 2 : int(round(x0)) + 3, :3]
+    assert column.max() <= 2, column.max()  # nothing drawn on the strand, above the brows included
+    assert frame[: int(lo_y), int(round(x0)) + 12, 1].max() > 100  # beside it the blend is drawn

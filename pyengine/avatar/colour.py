@@ -550,6 +550,13 @@ def silhouette_alpha(face_mask: np.ndarray, feather: float = 6.0) -> np.ndarray:
 #: gradient a little but uncover the bare face's own features under the
 #: components (ΔE up), so the paper's width, scaled, is kept.
 BLEND_KSIZE = 9
+#: The ramp of a component from another subject (clone mode: its texture is not the bare face's
+#: subject's) where it meets the bare face, on the grid: a little wider than Eq. 17's, the short
+#: extra blend at a foreign border issue 16 allows. Measured on the real hybrids (``bench
+#: transfer`` seams, with the 18-pixel silhouette): 9 → 11 takes the man's foreign eye borders
+#: from 1.26–1.31× the input's gradient to 1.19–1.20× (target 1.3) with every ring ΔE still
+#: within target (the ogre's mouth on the woman's face: excess −2.6 → −1.4).
+FOREIGN_KSIZE = 11
 #: The silhouette feather of the masks on the canonical grid (pixels; :func:`silhouette_alpha`):
 #: the skin the colour statistics use starts there, and the components fade with it.
 SILHOUETTE_FEATHER = 6.0

@@ -56,6 +56,8 @@ def clone_synth(avatar):
     from .transfer import _part
 
     comps = []
+    # the blended alpha of each component: Eq. 17's, or the wider ramp of a component from another subject
+    blended = {c: avatar._alpha_key(c, "clone", True) for c in COMPONENT_NAMES}
     for c in COMPONENT_NAMES:
         part = _part(c)
         b = avatar._clone(c)
@@ -81,7 +83,7 @@ def clone_synth(avatar):
                 rows.astype(np.int32),
                 compact,
                 np.ascontiguousarray(part.alpha4[False].reshape(-1), dtype=np.float32),
-                np.ascontiguousarray(part.alpha4[True].reshape(-1), dtype=np.float32),
+                np.ascontiguousarray(part.alpha4[blended[c]].reshape(-1), dtype=np.float32),
             )
         )
     return _native.CloneSynth(comps, N_POINTS)

@@ -258,6 +258,7 @@ class _Grid:
     hole_triangles: np.ndarray
     masks: colour.Masks
     alpha: dict[str, np.ndarray]  # component -> (h, w) float alpha of its layer
+    alpha_foreign: dict[str, np.ndarray]  # inner component -> its alpha when it comes from another subject
     face_fill: np.ndarray  # (h*w,) flat index of the nearest face-texture pixel (fills the holes)
 
 
@@ -274,8 +275,11 @@ def _grid() -> _Grid:
         tris = {c: component_triangles(t, c) for c in COMPONENT_NAMES}
         rasters = {c: rasterize(t.points, tris[c], t.grid_shape) for c in COMPONENT_NAMES}
         alpha = {"face": colour.silhouette_alpha(colour.coverage(t.triangles), colour.FACE_FEATHER)}
+        wide = colour.template_masks(ksize=colour.FOREIGN_KSIZE).w_c
+        alpha_foreign = {}
         for c in INNER_COMPONENTS:
             alpha[c] = np.where(rasters[c].mask(), masks.w_c, 0.0).astype(np.float32)
+            alpha_foreign[c] = np.where(rasters[c].mask(), wide, 0.0).astype(np.float32)
         face_mask = rasters["face"].mask()
         _, labels = cv2.distanceTransformWithLabels(
             (~face_mask).astype(np.uint8), cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL
@@ -293,6 +297,7 @@ def _grid() -> _Grid:
             hole_triangles=hole_tris,
             masks=masks,
             alpha=alpha,
+            alpha_foreign=alpha_foreign,
             face_fill=lut[labels.ravel()],
         )
     return _GRID
@@ -388,7 +393,8 @@ class _Part:
     w: int
     src: np.ndarray  # (68, 2) float32 template points in box pixels (the layer's ``src``)
     triangles: np.ndarray  # (T, 3) int32
-    alpha4: dict  # blend (bool) -> (h, w*4) float32 per-channel factors a, a, a, rint(255 a) / 255
+    alpha4: dict  # blend (bool, or "foreign": blended from another subject) -> (h, w*4) float32
+    # per-channel factors a, a, a, rint(255 a) / 255
     grid_map: object  # scipy CSR (h*w, 68): frame position of every box pixel = rows @ image points
     raster: np.ndarray  # (Pc,) box-flat index of each raster pixel (raster order)
     source_rows: np.ndarray  # (Nn,) box-flat index of the pixels with alpha > 0
@@ -438,7 +444,8 @@ def _make_part(c: str) -> _Part:
     tris = np.ascontiguousarray(g.triangles[c], dtype=np.int32)
     alphas = {True: g.alpha[c].astype(np.float32)}
     alphas[False] = alphas[True] if c == "face" else r.mask().astype(np.float32)
-    need = (alphas[True] > 0) | (alphas[False] > 0)
+    alphas["foreign"] = alphas[True] if c == "face" else g.alpha_foreign[c].astype(np.float32)
+    need = (alphas[True] > 0) | (alphas[False] > 0) | (alphas["foreign"] > 0)
     ys, xs = np.nonzero(need)
     used = g.points[np.unique(tris)].astype(np.float64)
     x0 = max(0, min(int(np.floor(used[:, 0].min())) - 1, int(xs.min())))
@@ -822,7 +829,7 @@ class Avatar:
             textures=tex,
             colour_matrices=matrices,
         )
-        ft.layers = self._layers(frame_rgb, ft, blend)
+        ft.layers = self._layers(frame_rgb, ft, blend, mode=mode)
         return ft
 
     # ------------------------------------------------------------ fast path
@@ -882,14 +889,15 @@ class Avatar:
                 x2 = x.reshape(part.h, part.w * 4)
                 cv2.min(x2, 255.0, dst=x2)  # (negatives saturate to 0 below)
                 boxes[c] = x.reshape(-1, 4)
-                texture = cv2.multiply(x2, part.alpha4[blend], dtype=cv2.CV_8U)
+                texture = cv2.multiply(x2, part.alpha4[self._alpha_key(c, mode, blend)], dtype=cv2.CV_8U)
             else:
                 mx = (part.grid_map @ px).reshape(part.h, part.w)
                 my = (part.grid_map @ py).reshape(part.h, part.w)
                 s = cv2.remap(crop, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
                 samples[c] = s
                 boxes[c] = s.reshape(-1, 4)
-                texture = cv2.multiply(s.reshape(part.h, part.w * 4), part.alpha4[blend], dtype=cv2.CV_8U)
+                a4 = part.alpha4[self._alpha_key(c, mode, blend)]
+                texture = cv2.multiply(s.reshape(part.h, part.w * 4), a4, dtype=cv2.CV_8U)
             textures[c] = texture.reshape(part.h, part.w, 4)
         matrices = self._fast_colour(boxes, samples.pop("source_skin", None), mode, method, temporal)
         dst = sh["target_points"].astype(np.float32)
@@ -920,6 +928,14 @@ class Avatar:
         if self.forehead:
             layers.insert(0, forehead_layer(frame_rgb, pts, dst))
         return {"shape": sh, "samples": samples, "lambda": lam, "matrices": matrices, "layers": layers}
+
+    def _alpha_key(self, c: str, mode: str, blend: bool):
+        """Which of a component's alphas (``_Part.alpha4``) its layer takes: ``"foreign"`` (the
+        wider ramp, ``colour.FOREIGN_KSIZE``) for a blended inner component whose texture comes
+        from another subject than the bare face's (clone mode), else ``blend``."""
+        if blend and mode == "clone" and c != "face" and self.models[c] is not self.models["face"]:
+            return "foreign"
+        return blend
 
     @staticmethod
     def _forehead_skin(pixels: np.ndarray) -> np.ndarray:
@@ -1037,7 +1053,8 @@ class Avatar:
         return self._matrices(dists, foreign, to_source, method)
 
     # --------------------------------------------------------------- layers
-    def _layers(self, frame_rgb: np.ndarray, ft: FrameTransfer, blend: bool = True, keep=None) -> list[Layer]:
+    def _layers(self, frame_rgb: np.ndarray, ft: FrameTransfer, blend: bool = True, keep=None,
+                mode: str | None = None) -> list[Layer]:  # fmt: skip
         """The layers of the reference path; ``keep``: the occlusion keep mask on the whole
         canonical grid (:meth:`pyengine.aam.occlusion.Occlusion.keep_grid`) or ``None``."""
         g = _grid()
@@ -1048,7 +1065,13 @@ class Avatar:
             if c == "face":  # give the openings a colour, so sampling next to them does not pull in black
                 flat = img.reshape(-1, 3)
                 img = flat[g.face_fill].reshape(img.shape)
-            alpha = g.alpha[c] if blend or c == "face" else g.rasters[c].mask().astype(np.float32)
+            key = self._alpha_key(c, self.mode if mode is None else mode, blend)
+            if key == "foreign":  # (a component from another subject: the wider ramp)
+                alpha = g.alpha_foreign[c]
+            elif blend or c == "face":
+                alpha = g.alpha[c]
+            else:
+                alpha = g.rasters[c].mask().astype(np.float32)
             layers.append(
                 Layer(
                     texture=premultiply(img, alpha),
@@ -1408,7 +1431,9 @@ def forehead_blend_layer(
     eye-corner distance, rows down the face from the top of the arc, columns along the eye
     line over the span), drawn as one quad through the similarity that puts it on the face;
     ``occlusion`` (a :class:`~pyengine.aam.occlusion.FrameMask`) gives its keep mask at the
-    texels' frame positions. None when the blend is empty."""
+    texels' frame positions, and above the brows at least the mask's value at the column's
+    brow line (the fit's mask ends at the brows: hair or a hand over them goes on up). None
+    when the blend is empty."""
     g = _forehead_geometry(source_points, target_points)
     step = g.d / FOREHEAD_TEXELS
     f = max(float(feather_px), 1.0)
@@ -1433,6 +1458,12 @@ def forehead_blend_layer(
         x = g.c[0] + u[None, :] * g.e[0] + v[:, None] * g.up[0]
         y = g.c[1] + u[None, :] * g.e[1] + v[:, None] * g.up[1]
         occ = occlusion.sample(x.astype(np.float32), y.astype(np.float32))
+        # above the brows the mask knows nothing (the fit's face ends there): what covers the brows
+        # of a column (hair, a hand) is taken to go on up it
+        vb = np.interp(u, g.bu, g.bv) - 0.5 * f
+        col = occlusion.sample((g.c[0] + u * g.e[0] + vb * g.up[0]).astype(np.float32)[None, :],
+                               (g.c[1] + u * g.e[1] + vb * g.up[1]).astype(np.float32)[None, :])  # fmt: skip
+        occ = np.where(v[:, None] > vb[None, :], np.maximum(occ, col), occ)
         keep = np.ascontiguousarray(np.rint(255.0 * (1.0 - np.clip(occ, 0.0, 1.0))).astype(np.uint8))
     return Layer(texture=tex, src=src, dst=dst.astype(np.float32), triangles=_QUAD, color=color, keep=keep)
 
