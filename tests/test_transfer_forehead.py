@@ -174,3 +174,36 @@ def test_hair_over_the_brows_stays_in_front_on_the_forehead(subject_models, alic
     column = frame[: int(lo_y), int(round(x0)) - 2 : int(round(x0)) + 3, :3]
     assert column.max() <= 2, column.max()  # nothing drawn on the strand, above the brows included
     assert frame[: int(lo_y), int(round(x0)) + 12, 1].max() > 100  # beside it the blend is drawn
+
+
+def test_the_forehead_band_leaves_what_covers_the_brows(subject_models, alice_performance):
+    """The source's forehead band (drawn above the avatar's brows) is not drawn over an occluder
+    that covers the brows, above them included; elsewhere it is."""
+    rgb, pts = alice_performance[0]
+    rgb = np.asarray(rgb)[..., :3]
+    tp = Avatar(subject_models["alice"], {c: subject_models["ogre"] for c in
+                ("face", "right_eye", "left_eye", "nose", "mouth")}).transfer_shape(pts)["target_points"]  # fmt: skip
+    x0, top = float(pts[19, 0]), float(pts[19, 1]) - 2.0  # a strand over the brow at 19 and down, not above
+
+    class Strand:
+        def sample(self, x, y):
+            return ((np.abs(np.asarray(x) - x0) < 6) & (np.asarray(y) > top)).astype(np.float32)
+
+    plain = T.forehead_layer(rgb, pts, tp)
+    layer = T.forehead_layer(rgb, pts, tp, occlusion=Strand())
+    assert plain.keep is None and layer.keep.shape == layer.texture.shape[:2]
+    drawn = {}
+    for k, ly in (("plain", plain), ("kept", layer)):
+        frame = np.zeros(rgb.shape[:2] + (4,), np.uint8)
+        frame[..., 3] = 255
+        composite_reference(frame, [ly])
+        drawn[k] = frame[..., :3].max(axis=2) > 0
+    # drawn: in the strand's columns of the frame, next to nothing; above the brows included
+    xi = int(round(x0))
+    strand = np.s_[:, xi - 2 : xi + 3]
+    assert drawn["plain"][strand].sum() > 20
+    # (the band's texture is looked up through its source mesh, which may fold where the source's
+    # brows sit higher than the avatar's: a texel there serves two frame pixels, so a few remain)
+    assert drawn["kept"][strand].sum() <= 0.25 * drawn["plain"][strand].sum()
+    far = np.s_[:, xi + 20 : xi + 30]
+    assert drawn["kept"][far].sum() >= 0.9 * drawn["plain"][far].sum() > 0  # beside the strand: drawn

@@ -926,7 +926,7 @@ class Avatar:
             if fl is not None:
                 layers.insert(0, fl)
         if self.forehead:
-            layers.insert(0, forehead_layer(frame_rgb, pts, dst))
+            layers.insert(0, forehead_layer(frame_rgb, pts, dst, occlusion=occlusion))
         return {"shape": sh, "samples": samples, "lambda": lam, "matrices": matrices, "layers": layers}
 
     def _alpha_key(self, c: str, mode: str, blend: bool):
@@ -1254,7 +1254,12 @@ def _opaque_crop(crop: np.ndarray) -> np.ndarray:
 
 
 def forehead_layer(
-    frame_rgb: np.ndarray, source_points: np.ndarray, target_points: np.ndarray, lift: float = 0.06, band: float = 0.1
+    frame_rgb: np.ndarray,
+    source_points: np.ndarray,
+    target_points: np.ndarray,
+    lift: float = 0.06,
+    band: float = 0.1,
+    occlusion=None,
 ) -> Layer:
     """A band of the source's own forehead skin drawn just above the avatar's
     brow line, under the bare face, so the source's brows do not show above
@@ -1263,7 +1268,10 @@ def forehead_layer(
     Its lower edge lies on the avatar's brows (points 17–26) and samples the
     source's skin ``lift`` × the outer-eye-corner distance above the source's
     brows; its upper edge, ``band`` further up, maps onto itself, so the band
-    joins the untouched forehead without an edge.
+    joins the untouched forehead without an edge. ``occlusion`` (a
+    :class:`~pyengine.aam.occlusion.FrameMask`): the band is not drawn over what covers the
+    frame where it draws, nor, above the brows (where the fit's mask ends), over what covers the
+    source's brow line in that column (hair, a hand going on up): :func:`_band_keep`.
     """
     rgb = np.asarray(frame_rgb)[..., :3]
     h, w = rgb.shape[:2]
@@ -1293,9 +1301,57 @@ def forehead_layer(
     lo = np.clip(np.floor(verts_src.min(axis=0)) - 2, 0, lim).astype(int)
     hi = np.clip(np.ceil(verts_src.max(axis=0)) + 2, 0, lim).astype(int)
     tex = _opaque_crop(rgb[lo[1] : hi[1] + 1, lo[0] : hi[0] + 1])
+    keep = None
+    if occlusion is not None:
+        keep = _band_keep(occlusion, tex.shape[:2], (verts_src - lo).astype(np.float32), verts_dst, tris, src, e, up, d)
     return Layer(
-        texture=tex, src=(verts_src - lo).astype(np.float32), dst=verts_dst.astype(np.float32), triangles=tris
+        texture=tex, src=(verts_src - lo).astype(np.float32), dst=verts_dst.astype(np.float32), triangles=tris,
+        keep=keep,
     )
+
+
+def _band_keep(occlusion, shape, src_tex, verts_dst, tris, source_points, e, up, d) -> np.ndarray:
+    """The forehead band's keep mask (texture-sized uint8): each texel is looked up where the
+    band's mesh puts it in the frame (its triangle's affine), and hidden where the frame is
+    covered there, or where the source's brow line in that frame column is (the fit's mask
+    ends at the brows: hair or a hand over them goes on up). On every 3rd texel, then resized
+    (the mask is smooth at that scale)."""
+    import cv2
+
+    th, tw = shape
+    ids = np.full((th, tw), -1, np.int32)
+    aff = np.zeros((len(tris), 2, 3))
+    for k, t in enumerate(tris):
+        cv2.fillConvexPoly(ids, np.rint(src_tex[t]).astype(np.int32), int(k))
+        a = np.vstack([src_tex[t].T.astype(np.float64), np.ones(3)])
+        if abs(np.linalg.det(a)) > 1e-9:
+            aff[k] = np.asarray(verts_dst[t], dtype=np.float64).T @ np.linalg.inv(a)
+    out = ids < 0  # texels no triangle covers (the crop's margin): their nearest triangle's affine
+    if out.any() and not out.all():
+        _, lab = cv2.distanceTransformWithLabels(out.astype(np.uint8), cv2.DIST_L2, 3, labelType=cv2.DIST_LABEL_PIXEL)
+        zy, zx = np.nonzero(~out)
+        lut = np.zeros(lab.max() + 1, np.int32)
+        lut[lab[zy, zx]] = ids[zy, zx]
+        ids = lut[lab]
+    gy = np.rint(np.linspace(0, th - 1, -(-th // 3))).astype(int)
+    gx = np.rint(np.linspace(0, tw - 1, -(-tw // 3))).astype(int)
+    tid = ids[np.ix_(gy, gx)]
+    xs, ys = np.meshgrid(gx.astype(np.float64), gy.astype(np.float64))
+    m = aff[np.maximum(tid, 0)]  # (gh, gw, 2, 3)
+    fx = (m[..., 0, 0] * xs + m[..., 0, 1] * ys + m[..., 0, 2]).astype(np.float32)
+    fy = (m[..., 1, 0] * xs + m[..., 1, 1] * ys + m[..., 1, 2]).astype(np.float32)
+    occ = occlusion.sample(fx, fy)
+    src = np.asarray(source_points, dtype=np.float64)[17:27]
+    c = src.mean(axis=0)
+    u = (fx - c[0]) * e[0] + (fy - c[1]) * e[1]
+    bu, bv = (src - c) @ e, (src - c) @ up
+    order = np.argsort(bu)
+    vb = np.interp(u, bu[order], bv[order]) - 0.03 * d  # a little inside the face, below the brow line
+    col = occlusion.sample((c[0] + u * e[0] + vb * up[0]).astype(np.float32),
+                           (c[1] + u * e[1] + vb * up[1]).astype(np.float32))  # fmt: skip
+    occ = np.maximum(occ, col).astype(np.float32)
+    occ = cv2.resize(occ, (tw, th), interpolation=cv2.INTER_LINEAR)
+    return np.ascontiguousarray(np.rint(255.0 * (1.0 - np.clip(occ, 0.0, 1.0))).astype(np.uint8))
 
 
 @lru_cache(maxsize=4)
