@@ -56,18 +56,32 @@ from .warp import rasterize
 class Occlusion:
     """One frame's occlusion mask in the fine level's reference frame."""
 
-    mask: np.ndarray  # (h, w) float32 in [0, 1], the reference frame (frame_shape)
-    fraction: float  # the mean of the mask over the face's reference pixels
+    mask: np.ndarray  # float32 in [0, 1]: the reference frame (frame_shape) every `step`-th pixel (cell (i, j)
+    fraction: float  # is reference pixel (step·i, step·j)); the mean of the mask over the face's cells
     level_key: int  # id of the FitLevel whose reference frame it is in
     points: np.ndarray | None = None  # (68, 2) the fit's shape it came from (image coordinates)
-    positions: np.ndarray | None = None  # (P, 2) the reference pixels' frame positions under ``points``
+    positions: np.ndarray | None = None  # (n, 2) the frame positions of the cells' pixels (OcclusionTracker's)
+    step: int = 1
+
+    def at(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """The mask at reference-frame positions ``(x, y)`` (float32 arrays of one shape;
+        bilinear between cells, 0 outside)."""
+        import cv2
+
+        sx = np.asarray(x, np.float32) * np.float32(1.0 / self.step)
+        sy = np.asarray(y, np.float32) * np.float32(1.0 / self.step)
+        return cv2.remap(self.mask, sx, sy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+
+    def at_pixels(self, level) -> np.ndarray:
+        """(P,) the mask at ``level``'s reference pixels."""
+        h, w = level.frame_shape
+        ys, xs = np.divmod(np.asarray(level.pixel_index), w)
+        return self.at(xs[None].astype(np.float32), ys[None].astype(np.float32))[0]
 
     def keep_grid(self, level) -> np.ndarray:
         """``255 (1 − m)`` (uint8) on the whole canonical grid (the layers' texture grid)."""
-        import cv2
-
         mx, my = grid_map(level)
-        occ = cv2.remap(self.mask, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+        occ = self.at(mx, my)
         return np.ascontiguousarray(np.rint(255.0 * (1.0 - np.clip(occ, 0.0, 1.0))).astype(np.uint8))
 
 
@@ -124,7 +138,7 @@ class OcclusionTracker:
 
     def __init__(self, model=None, lo: float = 2.0, hi: float = 3.5, pixel_scale: float = 1.0,
                  colour_lo: float = 2.0, colour_hi: float = 3.5, open_frac: float = 0.025,
-                 close_frac: float = 0.3, grow_frac: float = 0.03, min_area: float = 0.015,
+                 close_frac: float = 0.3, grow_frac: float = 0.03, min_area: float = 0.02,
                  confirm: bool = True, motion_frac: float = 0.08, blur: float = 1.5, decay: float = 0.6,
                  min_fraction: float = 0.005):  # fmt: skip
         if not 0 < lo < hi or not 0 < colour_lo < colour_hi:
@@ -151,7 +165,8 @@ class OcclusionTracker:
         ``residual`` and ``robust_scale``) on ``level`` (the fine :class:`FitLevel`), or
         ``None`` (no fit, not robust, or nothing occluded). ``frame``: the frame fitted (RGB or
         RGBA uint8, image coordinates of ``fit.shape``), for the colour cue. ``None`` for a
-        frame without a fit also resets the memory."""
+        frame without a fit also resets the memory. The mask is on every 2nd reference pixel
+        (``Occlusion.step`` 2): the cleaning's sizes are fractions of the face anyway."""
         self.last = None
         if fit is None or fit.residual is None or not fit.robust_scale or not np.isfinite(fit.robust_scale):
             self.reset()
@@ -160,51 +175,63 @@ class OcclusionTracker:
 
         g = _geometry(level)
         h, w = level.frame_shape
+        h2, w2 = g.cells
         sig = float(fit.robust_scale)
         a = np.abs(np.asarray(fit.residual, dtype=np.float32)[: g.P])
         a *= g.grey_weight(self.pixel_scale)  # 1 / v_p^power, 0 on the openings
-        s = (a - np.float32(self.lo * sig)) * np.float32(1.0 / ((self.hi - self.lo) * sig))
+        a -= np.float32(self.lo * sig)
+        a *= np.float32(255.0 / ((self.hi - self.lo) * sig))
+        np.clip(a, 0.0, 255.0, out=a)
+        u = g.scratch  # full resolution (zero outside the face)
+        u.ravel()[g.pix] = a  # (float32 → uint8 truncates)
         pts = np.asarray(fit.shape, dtype=np.float64)
         pos = None
         cm = None if self.model is None or frame is None else colour_model(self.model, level)
-        if cm is not None:
+        if cm is not None:  # on the cells' own pixels, each standing for its 2×2 block
             pos = g.positions(pts)
             d = cm.distance(frame, pos)
             d -= np.float32(self.colour_lo)
-            d *= np.float32(1.0 / (self.colour_hi - self.colour_lo))
-            np.maximum(s, d, out=s)
-        u = g.scratch
-        u[g.pix] = np.rint(np.clip(s, 0.0, 1.0) * np.float32(255.0)).astype(np.uint8)
-        img = u.reshape(h, w)
-        op, cl, gr = (int(round(f * w)) for f in (self.open_frac, self.close_frac / 4, self.grow_frac))
-        if op > 1:
-            img = cv2.morphologyEx(img, cv2.MORPH_OPEN, _ellipse(op))
+            d *= np.float32(255.0 / (self.colour_hi - self.colour_lo))
+            np.clip(d, 0.0, 255.0, out=d)
+            c = g.scratch2
+            c.ravel()[g.pix[g.sub]] = d
+            np.maximum(u, cv2.dilate(c, _POOL2, anchor=(0, 0)), out=u)
+            u *= g.inside_u8  # (the blocks of the face's last row and column)
+        op, mv = int(round(self.open_frac * w)), int(round(self.motion_frac * w2))
+        img = cv2.morphologyEx(u, cv2.MORPH_OPEN, _ellipse(op)) if op > 1 else u.copy()  # specks out
         key = id(level)
         same = self._prev is not None and self._key == key
         if self.confirm:  # enters when it scored in the previous frame, or lay in its mask, nearby
-            raw = img
-            if same and self._raw is not None:
+            if same and self._raw is not None:  # (the gate on the cells, brought to the pixels)
                 gate = np.maximum(self._raw, self._prev_u8)
-                mv = int(round(self.motion_frac * w))
-                img = np.minimum(raw, cv2.dilate(gate, _ellipse(mv)) if mv > 1 else gate)
-            self._raw = raw
+                if mv > 1:
+                    gate = cv2.dilate(gate, _ellipse(mv))
+                gate = cv2.warpAffine(gate, _HALF_UP, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                      borderMode=cv2.BORDER_REPLICATE)  # fmt: skip
+                self._raw = _pool(img)
+                img = np.minimum(img, gate)
+            else:
+                self._raw = _pool(img)
         if self.min_area > 0:  # blobs of less than min_area of the face are specks, not occluders
             _, lab, st, _ = cv2.connectedComponentsWithStats((img > 0).view(np.uint8), connectivity=8)
             small = st[:, cv2.CC_STAT_AREA] < self.min_area * g.P
             small[0] = False
             if small.any():
                 img = np.where(small[lab], np.uint8(0), img)
-        if cl > 1:  # the large closing at a quarter of the resolution (its size is a fraction of the face)
-            small = cv2.resize(img, ((w + 3) // 4, (h + 3) // 4), interpolation=cv2.INTER_AREA)
+        img = _pool(img)
+        gr = int(round(self.grow_frac * w2))
+        cl = int(round(self.close_frac * w2 / 2))
+        if cl > 1:  # the large closing at half the cells' resolution (its size is a fraction of the face)
+            small = cv2.resize(img, ((w2 + 1) // 2, (h2 + 1) // 2), interpolation=cv2.INTER_AREA)
             small = cv2.morphologyEx(small, cv2.MORPH_CLOSE, _ellipse(cl))
-            img = np.maximum(img, cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR))
+            img = np.maximum(img, cv2.resize(small, (w2, h2), interpolation=cv2.INTER_LINEAR))
         if gr > 1:
             img = cv2.dilate(img, _ellipse(gr))
         img = img.astype(np.float32)
         img *= g.inside_255  # the closing and growth do not take the mask past the face
         if self.blur > 0:  # normalised: the face's border does not darken the mask
-            img = cv2.GaussianBlur(img, (0, 0), self.blur)
-            img *= g.inv_den(self.blur)
+            img = cv2.GaussianBlur(img, (0, 0), self.blur / 2)
+            img *= g.inv_den(self.blur / 2)
         if same:
             fall = self.decay * self._prev
             fall += (1.0 - self.decay) * img
@@ -212,8 +239,8 @@ class OcclusionTracker:
         self._prev, self._key = img, key
         if self.confirm:
             self._prev_u8 = np.rint(np.minimum(img, 1.0) * 255.0).astype(np.uint8)
-        frac = float(img.ravel()[g.pix].mean())
-        self.last = None if frac < self.min_fraction else Occlusion(img, frac, key, pts, pos)
+        frac = float(img.ravel()[g.face_cells].mean())
+        self.last = None if frac < self.min_fraction else Occlusion(img, frac, key, pts, pos, 2)
         return self.last
 
 
@@ -224,23 +251,24 @@ COLOUR_FLOOR = 3.0  # chroma levels added in quadrature to the model's spread (c
 
 @dataclass
 class ColourModel:
-    """The person's chroma on the fine level's reference pixels, from the model's own RGB
+    """The person's chroma on the mask's cells (every 2nd reference pixel of the fine level),
+    from the model's own RGB
     face texture (:class:`~pyengine.aam.model.ComponentModel` ``face``: mean and
     eigentextures on the canonical grid, carried to each reference pixel through its
     triangle): the mean ``(Cr, Cb)`` per pixel, and ``1 / sqrt(s² + COLOUR_FLOOR²)`` with ``s``
     the per-pixel standard deviation of the texture model's chroma (``Σ_i sd_i² (C b_i)²``).
     ``valid``: the pixels the face texture covers (not the eyes' and mouth's openings)."""
 
-    mean: np.ndarray  # (2, P) float32: Cr, Cb
-    inv_sd: np.ndarray  # (2, P) float32
-    valid: np.ndarray  # (P,) bool
-    probe: np.ndarray  # (≤ 512,) indices of valid pixels spread over the face: the offset's median
+    mean: np.ndarray  # (2, n) float32: Cr, Cb
+    inv_sd: np.ndarray  # (2, n) float32
+    valid: np.ndarray  # (n,) bool
+    probe: np.ndarray  # (≤ 255,) indices of valid pixels spread over the face: the offset's median
 
     def __post_init__(self):
         self._valid_f = self.valid.astype(np.float32)
 
     def distance(self, frame, pos: np.ndarray) -> np.ndarray:
-        """Per reference pixel (P,) float32: the chroma distance of ``frame`` at ``pos`` (P, 2)
+        """Per cell (n,) float32: the chroma distance of ``frame`` at ``pos`` (n, 2)
         from the model, ``‖(c − μ − δ) / sd‖`` with ``δ`` the face's median offset (the
         camera's white balance and the light's colour), 0 on the openings."""
         import cv2
@@ -253,7 +281,8 @@ class ColourModel:
                        cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)[0]  # fmt: skip
         c = _CHROMA @ px[:, :3].T.astype(np.float32)  # (2, P)
         c -= self.mean
-        c -= np.median(c[:, self.probe], axis=1, keepdims=True)
+        k = len(self.probe) // 2
+        c -= np.partition(c[:, self.probe], k, axis=1)[:, k : k + 1]  # the median (an odd count of probes)
         c *= self.inv_sd
         d = cv2.magnitude(c[0], c[1]).ravel()
         d *= self._valid_f
@@ -271,20 +300,21 @@ def colour_model(model, level) -> ColourModel | None:
     if hit is not None and hit[0] is model and hit[1] is level:
         return hit[2]
     comp = getattr(model, "components", {}).get("face")
-    cm = None if comp is None else _colour_model(comp, level)
+    cm = None if comp is None else _colour_model(comp, level, _geometry(level).sub)
     if len(_COLOUR) > 16:
         _COLOUR.clear()
     _COLOUR[key] = (model, level, cm)
     return cm
 
 
-def _colour_model(comp, level) -> ColourModel:
+def _colour_model(comp, level, which: np.ndarray) -> ColourModel:
     import cv2
 
     t = canonical_template()
     gh, gw = t.grid_shape
-    tri = t.triangles[np.asarray(level.pixel_tri)]
-    gp = np.einsum("pk,pkd->pd", np.asarray(level.pixel_bary, dtype=np.float64), t.points[tri]).astype(np.float32)
+    tri = t.triangles[np.asarray(level.pixel_tri)[which]]
+    bary = np.asarray(level.pixel_bary, dtype=np.float64)[which]
+    gp = np.einsum("pk,pkd->pd", bary, t.points[tri]).astype(np.float32)
     idx = np.asarray(comp.pixel_index)
     mean = np.asarray(comp.mean_texture, dtype=np.float32) @ _CHROMA.T  # (Pc, 2)
     basis = np.asarray(comp.texture_basis, dtype=np.float32).reshape(len(idx), 3, -1)  # (Pc, 3, k)
@@ -301,7 +331,7 @@ def _colour_model(comp, level) -> ColourModel:
         m = np.where(valid[:, None], smp[:, :2] / np.maximum(cover[:, None], 1e-6), 0.0)
     inv = 1.0 / np.sqrt(smp[:, 2:4] ** 2 + COLOUR_FLOOR**2)
     vi = np.flatnonzero(valid)
-    probe = vi[:: max(1, len(vi) // 512)]
+    probe = vi[:: max(1, len(vi) // 255)][:255]
     return ColourModel(np.ascontiguousarray(m.T, dtype=np.float32), np.ascontiguousarray(inv.T, dtype=np.float32),
                        valid, probe)  # fmt: skip
 
@@ -314,29 +344,42 @@ def _ellipse(n: int) -> np.ndarray:
 
 
 class _Geometry:
-    """Per level, computed once: the reference pixels, the face's inside (and its blurred
-    normaliser), the piecewise-affine warp matrix, a scratch image."""
+    """Per level, computed once: the reference pixels, the cells (every 2nd pixel: the mask's
+    grid), the face's inside on them (and its blurred normaliser), the piecewise-affine warp
+    matrices (every pixel, and the cells' own pixels), a scratch image."""
 
     def __init__(self, level):
+        import cv2
         import scipy.sparse as sp
 
         h, w = level.frame_shape
         self.pix = np.asarray(level.pixel_index)
         self.P = len(self.pix)
-        m = np.zeros(h * w, dtype=np.float32)
-        m[self.pix] = 1.0
-        self.inside = m.reshape(h, w)
+        ys, xs = np.divmod(self.pix, w)
+        h2, w2 = self.cells = ((h + 1) // 2, (w + 1) // 2)
+        self.scratch = np.zeros((h, w), dtype=np.uint8)  # (zero outside the face: only pix is written)
+        self.scratch2 = np.zeros((h, w), dtype=np.uint8)  # (only the cells' pixels are written)
+        full = np.zeros(h * w, dtype=np.uint8)
+        full[self.pix] = 1
+        self.inside_u8 = full.reshape(h, w)
+        inside = (cv2.dilate(full.reshape(h, w), _SQUARE3)[::2, ::2] > 0).astype(np.float32)  # a face pixel near
+        self.face_cells = np.flatnonzero(inside)
+        self.n_cells = len(self.face_cells)
+        self.inside = np.ascontiguousarray(inside)
+        cell = (ys // 2) * w2 + xs // 2
         self.inside_255 = self.inside / np.float32(255.0)
-        self.scratch = np.zeros(h * w, dtype=np.uint8)  # (zero outside the face: only pix is written)
+        self.sub = np.flatnonzero((ys % 2 == 0) & (xs % 2 == 0))  # the cells' own pixels (indices into P)
+        self.sub_cell = cell[self.sub]
         tri = canonical_template().triangles[np.asarray(level.pixel_tri)]
         self.warp = sp.csr_matrix((np.asarray(level.pixel_bary, dtype=np.float64).ravel(),
                                    (np.repeat(np.arange(self.P), 3), tri.ravel())), shape=(self.P, 68))  # fmt: skip
+        self.warp_sub = self.warp[self.sub]
         self._den: dict = {}
         self._level = level
 
     def positions(self, pts: np.ndarray) -> np.ndarray:
-        """(P, 2): where the piecewise-affine warp onto ``pts`` (68, 2) puts each reference pixel."""
-        return self.warp @ pts
+        """(n, 2): where the piecewise-affine warp onto ``pts`` (68, 2) puts each cell's pixel."""
+        return self.warp_sub @ pts
 
     def grey_weight(self, power: float) -> np.ndarray:
         """(P,) float32: ``1 / max(v_p / median v, 0.25)^power``, ``v_p = ‖(A diag(sd))_p‖`` the
@@ -380,10 +423,6 @@ def _geometry(level) -> _Geometry:
     return g
 
 
-def _inside(level) -> np.ndarray:
-    return _geometry(level).inside
-
-
 @dataclass
 class FrameMask:
     """An occlusion mask in frame coordinates: ``mask`` (float32 in [0, 1]) covers the frame
@@ -401,69 +440,79 @@ class FrameMask:
         my = ((np.asarray(y, np.float32) - self.origin[1]) * self.scale).astype(np.float32)
         return cv2.remap(self.mask, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
 
-    def on_grid(self, grid_map, h: int, w: int, points: np.ndarray) -> np.ndarray:
-        """The mask on an ``(h, w)`` texture grid drawn onto the frame by ``points`` (68, 2):
-        ``grid_map`` (sparse ``(h·w, 68)``) gives each grid pixel's frame position as
-        ``grid_map @ points``. Sampled at every 2×2 block's centre (the mean of its four rows:
-        exact inside a triangle) and brought back to ``(h, w)`` by bilinear interpolation,
-        whose pixel centres are those: a quarter of the work, and the mask is smooth at that
-        scale (its blur is wider than one frame pixel)."""
+    def keep_on_grid(self, grid_map, h: int, w: int, points: np.ndarray) -> np.ndarray:
+        """``255 (1 − m)`` (uint8) on an ``(h, w)`` texture grid drawn onto the frame by
+        ``points`` (68, 2): ``grid_map`` (sparse ``(h·w, 68)``) gives each grid pixel's frame
+        position as ``grid_map @ points``. Sampled at every ``GRID_STEP``-th grid pixel and
+        brought back to ``(h, w)`` by bilinear interpolation (an exact affine map): a fraction
+        of the work, and the mask is smooth at that scale (the face grid is finer than the
+        frame, and the mask is blurred)."""
         import cv2
 
-        sub, h2, w2 = _half_rows(grid_map, h, w)
-        dst = np.asarray(points, dtype=np.float64)
-        mx = (sub @ dst[:, 0]).astype(np.float32).reshape(h2, w2)
-        my = (sub @ dst[:, 1]).astype(np.float32).reshape(h2, w2)
-        small = self.sample(mx, my)
-        return cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)
+        sub, hs, ws = _grid_rows(grid_map, h, w, GRID_STEP)
+        xy = (sub @ np.asarray(points, dtype=np.float64)).astype(np.float32)  # (hs·ws, 2)
+        occ = self.sample(xy[:, 0].reshape(hs, ws), xy[:, 1].reshape(hs, ws))
+        np.rint(255.0 - 255.0 * np.clip(occ, 0.0, 1.0), out=occ)
+        keep = occ.astype(np.uint8)
+        up = np.float32([[1.0 / GRID_STEP, 0.0, 0.0], [0.0, 1.0 / GRID_STEP, 0.0]])  # grid (x, y) <- sample / step
+        return cv2.warpAffine(keep, up, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                              borderMode=cv2.BORDER_REPLICATE)  # fmt: skip
 
 
-_HALF: dict[int, tuple] = {}
+GRID_STEP = 4  # FrameMask.keep_on_grid samples every 4th pixel of the avatar's face grid (272 px wide)
+_SQUARE3 = np.ones((3, 3), np.uint8)
+_POOL2 = np.ones((2, 2), np.uint8)
+_HALF_UP = np.float32([[0.5, 0.0, 0.0], [0.0, 0.5, 0.0]])  # pixel (x, y) <- cell (x / 2, y / 2)
+_ROWS: dict[tuple, tuple] = {}
 
 
-def _half_rows(grid_map, h: int, w: int):
-    """``(S, h2, w2)``: S (sparse ``(h2·w2, 68)``) the mean of ``grid_map``'s rows over each 2×2
-    block of the ``(h, w)`` grid (the last row/column repeated where ``h``, ``w`` are odd)."""
-    hit = _HALF.get(id(grid_map))
+def _pool(img: np.ndarray) -> np.ndarray:
+    """Pixels to cells: each cell (i, j) the maximum of the 3×3 pixels around pixel (2i, 2j)."""
+    import cv2
+
+    return np.ascontiguousarray(cv2.dilate(img, _SQUARE3)[::2, ::2])
+
+
+def _grid_rows(grid_map, h: int, w: int, step: int):
+    """``(S, hs, ws)``: the rows of ``grid_map`` at every ``step``-th pixel of the ``(h, w)`` grid."""
+    key = (id(grid_map), step)
+    hit = _ROWS.get(key)
     if hit is not None and hit[0] is grid_map and hit[1] == (h, w):
         return hit[2]
     import scipy.sparse as sp
 
-    h2, w2 = (h + 1) // 2, (w + 1) // 2
-    ys = np.minimum(np.arange(2 * h2), h - 1).reshape(h2, 2)
-    xs = np.minimum(np.arange(2 * w2), w - 1).reshape(w2, 2)
-    rows = (ys[:, None, :, None] * w + xs[None, :, None, :]).reshape(h2 * w2, 4)
-    avg = sp.csr_matrix((np.full(rows.size, 0.25), (np.repeat(np.arange(h2 * w2), 4), rows.ravel())),
-                        shape=(h2 * w2, h * w))  # fmt: skip
-    out = ((avg @ sp.csr_matrix(grid_map)).tocsr(), h2, w2)
-    if len(_HALF) > 16:
-        _HALF.clear()
-    _HALF[id(grid_map)] = (grid_map, (h, w), out)
+    hs, ws = (h + step - 1) // step, (w + step - 1) // step
+    rows = (step * np.arange(hs)[:, None] * w + step * np.arange(ws)[None, :]).ravel()
+    out = (sp.csr_matrix(grid_map)[rows], hs, ws)
+    if len(_ROWS) > 16:
+        _ROWS.clear()
+    _ROWS[key] = (grid_map, (h, w), out)
     return out
 
 
 def to_frame(occ: Occlusion, level, shape: np.ndarray, frame_hw: tuple[int, int]) -> FrameMask:
     """``occ`` carried into the frame by the fitted ``shape`` (image coordinates, the fit's own):
-    every reference pixel lands where the fit's piecewise-affine warp puts it, on a grid of
-    about one reference pixel per cell, and the cells between take their neighbours' value
-    (a normalised Gaussian)."""
+    every cell's pixel (every 2nd reference pixel) lands where the fit's piecewise-affine warp
+    puts it, on a grid of about one such pixel per cell, and the cells between take their
+    neighbours' value (a normalised Gaussian)."""
     import cv2
 
     g = _geometry(level)
     pts = np.asarray(shape, dtype=np.float64)
     pos = occ.positions
     if pos is None or occ.points is None or not np.array_equal(occ.points, pts):
-        pos = g.positions(pts)  # (P, 2): the fit's piecewise-affine warp of every reference pixel
+        pos = g.positions(pts)  # (n, 2): the fit's piecewise-affine warp of the cells' pixels
+    vals = occ.mask.ravel()[g.sub_cell] if occ.step == 2 else occ.mask.ravel()[g.pix[g.sub]]
     lo = np.floor(pts.min(axis=0)) - 4  # (the reference pixels lie inside the mesh of the 68 points)
     hi = np.ceil(pts.max(axis=0)) + 4
     area = float(np.prod(np.maximum(hi - lo, 1.0)))
-    scale = min(1.0, float(np.sqrt(1.5 * g.P / area)))  # ~ one reference pixel per cell or more
+    scale = min(1.0, float(np.sqrt(1.5 * len(g.sub) / area)))  # ~ one cell's pixel per frame cell or more
     size = np.ceil((hi - lo) * scale).astype(int) + 2
     both = np.zeros((size[1], size[0], 2), np.float32)  # the value and the hit count, blurred together
     cell = np.rint((pos - lo) * scale).astype(np.intp)
     flat = cell[:, 1] * size[0] + cell[:, 0]
     view = both.reshape(-1, 2)
-    view[flat, 0] = occ.mask.ravel()[g.pix]
+    view[flat, 0] = vals
     view[flat, 1] = 1.0
     # normalised convolution: the cells no reference pixel landed on take their neighbours' value
     both = cv2.GaussianBlur(both, (0, 0), 0.8)

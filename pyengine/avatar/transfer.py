@@ -1185,11 +1185,10 @@ def frame_keep(keep, occlusion, source_points, target_points, inside: bool) -> n
     if occlusion is None:
         return keep
     part = _part("face")
-    occ = occlusion.on_grid(part.grid_map, part.h, part.w, target_points)
     g = _grid()
     out = np.full(g.shape, 255, np.uint8) if keep is None else np.array(keep, dtype=np.uint8, copy=True)
     box = out[part.y0 : part.y0 + part.h, part.x0 : part.x0 + part.w]
-    np.minimum(box, np.rint(255.0 * (1.0 - np.clip(occ, 0.0, 1.0))).astype(np.uint8), out=box)
+    np.minimum(box, occlusion.keep_on_grid(part.grid_map, part.h, part.w, target_points), out=box)
     return out
 
 
