@@ -122,12 +122,17 @@ def test_basin_perturbs_within_its_ranges_and_scores_by_its_definition():
     imgs, truths = held_out()
     out = BT.basin(model, imgs[:4], truths[:4], {}, "numpy", every=1, tries=2, seed=5)
     f = fit.get_fitter(model, "numpy", None)
+    fr = fit.get_fitter(model, "numpy", None, restarts=True)
     rng = np.random.default_rng(5)
-    errs, restarted = [], 0
+    errs, errs_r, restarted = [], [], 0
     for img, t in zip(imgs[:4], truths[:4]):
         for _ in range(2):
-            r = f.fit(img, BT.perturb(t, rng))
-            errs.append(normalised_error(r.shape, t))
+            start = BT.perturb(t, rng)
+            errs.append(normalised_error(f.fit(img, start).shape, t))
+            r = fr.fit(img, start)
+            errs_r.append(normalised_error(r.shape, t))
             restarted += r.restarts > 0
     assert out["fits"] == 8 and out["converged"] == round(float(np.mean(np.array(errs) < 0.05)), 4)
-    assert out["restarted"] == restarted and out["ms_per_fit"] > 0
+    rs = out["restarts"]
+    assert rs["fits"] == 8 and rs["converged"] == round(float(np.mean(np.array(errs_r) < 0.05)), 4)
+    assert rs["restarted"] == restarted and out["ms_per_fit"] > 0 and rs["ms_per_fit"] > 0

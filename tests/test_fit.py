@@ -442,7 +442,7 @@ def test_restarts_only_above_the_threshold_and_never_worse(backend):
     first = plain.fit_batch(imgs, inits)
     qs = np.array([r.quality for r in first])
     thr = float(np.median(qs))  # half of them above
-    fr = fit.Fitter(model, backend=backend, restart_quality=thr)
+    fr = fit.Fitter(model, backend=backend, restarts=True, restart_quality=thr)
     got = fr.fit_batch(imgs, inits)
     for a, b in zip(first, got, strict=True):
         if a.quality <= thr:
@@ -455,6 +455,7 @@ def test_restarts_only_above_the_threshold_and_never_worse(backend):
     err_got = [landmarks.normalised_error(r.shape, t) for r, t in zip(got, truths, strict=True)]
     assert np.mean(np.array(err_got) < 0.05) > np.mean(np.array(err_first) < 0.05)  # the basin widens (7 -> 11 of 12)
     # the model's own threshold by default (calibrated at training), none for a bare level
-    assert fit.Fitter(model, backend="numpy").restart_quality == model.max_quality
-    assert fit.Fitter(model, backend="numpy", robust="tukey").restart_quality == model.max_robust_quality
-    assert fit.Fitter(model.levels[0], backend="numpy").restart_quality is None
+    assert fit.Fitter(model, backend="numpy", restarts=True).restart_quality == model.max_quality
+    assert fit.Fitter(model, backend="numpy", robust="tukey", restarts=True).restart_quality == model.max_robust_quality
+    assert fit.Fitter(model.levels[0], backend="numpy", restarts=True).restart_quality is None
+    assert fit.Fitter(model, backend="numpy").restart_quality is None  # off by default (the tracker's fits)

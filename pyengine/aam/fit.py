@@ -58,11 +58,13 @@ whole image's pyramid up to the blur at the crop border); shapes
 move between levels through image coordinates and are projected on each
 level's basis (``c = Bᵀ(s − s0)``; the basis is orthonormal).
 
-Restarts (:meth:`Fitter.fit_batch`, on by default): a face whose fit scores above the model's
+Restarts (``Fitter(restarts=True)``; off by default): a face whose fit scores above the model's
 calibrated residual threshold (``Model.max_quality``, ``max_robust_quality`` for robust fits:
 the threshold above which the tracker rejects a fit as not this person) is fitted again, in one
 batch, from :data:`RESTARTS` (scale, rotation) variations of its start, and keeps the fit with
-the lowest residual; a fit below the threshold costs nothing more.
+the lowest residual; a fit below the threshold costs nothing more. (Off in the tracker: on the
+real clips it rescued no frame, and the frames the AAM cannot fit — a hand over the face —
+paid up to 9 fits per attempt, 6.3 → 21 ms a frame on the woman's clip.)
 
 At the end: ``λ = Aᵀ(I(W) − A0)`` and the **quality** score, the normalised
 residual ``‖r‖ / ‖I(W) − mean I(W)‖`` where ``r`` is the part of the warped
@@ -1063,7 +1065,7 @@ def _at_least_2x2(img: np.ndarray) -> np.ndarray:
 
 #: The restarts' starts: the first start scaled by ``s`` and turned by ``deg`` degrees about its
 #: centre (the corners and edges of ±8 % scale × ±8°; measured with ``pyengine bench track``'s
-#: basin: the woman 92.0 % → 94.1 %).
+#: basin: the woman 92.0 % → 94.1 %, ``basin.*.restarts``).
 RESTARTS = ((0.92, 0.0), (1.08, 0.0), (1.0, -8.0), (1.0, 8.0), (0.92, -8.0), (0.92, 8.0), (1.08, -8.0), (1.08, 8.0))
 
 
@@ -1106,7 +1108,7 @@ class Fitter:
         similarity_first: bool = True,
         robust: str | None = None,
         robust_levels: int = ROBUST_LEVELS,
-        restarts: bool = True,
+        restarts: bool = False,
         restart_quality: float | None = None,
     ):
         if isinstance(model, FitLevel):

@@ -28,8 +28,9 @@ The trackers fit as the engine does (robust, with occlusion handling on by defau
 ``--least-squares`` for ``pyengine track``'s fit). ``basin``: on every 8th frame of the woman's and
 the man's clips, 4 fits each from dlib's landmarks scaled by up to ±10%, turned by up to ±10° and
 moved by up to ±8% of the eye-corner distance; ``converged`` = the fraction ending within 0.05 of
-dlib's landmarks; ``restarted``: the fits whose first fit scored above the model's threshold and were
-fitted again from :data:`pyengine.aam.fit.RESTARTS` variations of the start (the fitter's default).
+dlib's landmarks, with the fit the tracker runs; ``restarts``: the same starts with
+``Fitter(restarts=True)`` (``restarted``: the fits whose first fit scored above the model's
+threshold and were fitted again from :data:`pyengine.aam.fit.RESTARTS` variations of the start).
 """
 
 from __future__ import annotations
@@ -242,24 +243,33 @@ def basin(model, frames, ref: list, fit: dict, backend: str, every: int = 8, tri
     from ..aam.fit import get_fitter
     from ..aam.landmarks import normalised_error
 
-    fitter = get_fitter(model, backend, None, **fit)
+    fitters = {"plain": get_fitter(model, backend, None, **fit),
+               "restarts": get_fitter(model, backend, None, **fit, restarts=True)}  # fmt: skip
     rng = np.random.default_rng(seed)
-    errs, restarted, ms = [], 0, []
+    errs: dict = {k: [] for k in fitters}
+    ms: dict = {k: [] for k in fitters}
+    restarted = 0
     for i in range(0, len(frames), every):
         if ref[i] is None:
             continue
         for _ in range(tries):
             start = perturb(ref[i], rng)
-            t0 = time.perf_counter()
-            r = fitter.fit(frames[i], start)
-            ms.append(1000 * (time.perf_counter() - t0))
-            restarted += r.restarts > 0
-            errs.append(normalised_error(r.shape, ref[i]) if np.all(np.isfinite(r.shape)) else np.inf)
-    e = np.asarray(errs)
-    return {"fits": int(e.size), "converged": round(float(np.mean(e < 0.05)), 4) if e.size else None,
-            "median_error": round(float(np.median(e)), 5) if e.size else None,
-            "restarted": restarted,  # fits whose first fit scored above the model's threshold (aam.fit.RESTARTS)
-            "ms_per_fit": round(float(np.median(ms)), 3) if ms else None}  # fmt: skip
+            for k, fitter in fitters.items():
+                t0 = time.perf_counter()
+                r = fitter.fit(frames[i], start)
+                ms[k].append(1000 * (time.perf_counter() - t0))
+                restarted += k == "restarts" and r.restarts > 0
+                errs[k].append(normalised_error(r.shape, ref[i]) if np.all(np.isfinite(r.shape)) else np.inf)
+
+    def summary(k: str) -> dict:
+        e = np.asarray(errs[k])
+        return {"fits": int(e.size), "converged": round(float(np.mean(e < 0.05)), 4) if e.size else None,
+                "median_error": round(float(np.median(e)), 5) if e.size else None,
+                "ms_per_fit": round(float(np.median(ms[k])), 3) if e.size else None}  # fmt: skip
+
+    # the fit as the tracker runs it; then with restarts (Fitter(restarts=True)) from the same starts:
+    # `restarted` fits scored above the model's threshold and were refitted from aam.fit.RESTARTS
+    return {**summary("plain"), "restarts": {**summary("restarts"), "restarted": restarted}}
 
 
 def _cache_dir(args) -> Path:
