@@ -58,6 +58,10 @@ class Engine:
     scaling=False, ...``), which override ``options``'; the same options the
     command line and the batch manifest take, checked in one place.
 
+    ``fit_batcher``: a :class:`~pyengine.aam.track.FitBatcher` shared by several engines of the
+    same source :class:`~pyengine.aam.model.Model` object, each streaming in its own thread: their
+    fits run as one batch (one OpenCL launch per pyramid level for all of them).
+
     Use :meth:`process` on single frames (RGB or RGBA arrays, returned in
     the same layout), :meth:`process_frames` on a stream of
     ``av.VideoFrame`` (timestamps kept), :meth:`stream` for a threaded
@@ -78,6 +82,7 @@ class Engine:
         backend: str = "auto",
         device: str | None = None,
         compositor_threads: int = 0,
+        fit_batcher=None,
         **option_fields,
     ):
         unknown = sorted(set(option_fields) - set(option_names()))
@@ -97,6 +102,7 @@ class Engine:
                 raise TypeError("people must be a non-empty list of (source, avatar) pairs")
         if compositor not in compose.backends():
             raise ValueError(f"unknown compositor {compositor!r} (choose from {', '.join(compose.backends())})")
+        self.fit_batcher = fit_batcher
         self.people: list[Person] = [
             self._person(src, av, subject_dir, backend, device) for src, av in pairs
         ]
@@ -128,7 +134,7 @@ class Engine:
             )  # fmt: skip
         occ = self.options.occlusion  # robust fit + occlusion mask (pyengine.aam.occlusion)
         tracker = Tracker(source, backend=backend, device=device, smoothing=self.options.smoothing,
-                          **({"robust": OCCLUSION_ROBUST} if occ else {}))  # fmt: skip
+                          batcher=self.fit_batcher, **({"robust": OCCLUSION_ROBUST} if occ else {}))  # fmt: skip
         return Person(source, avatar, tracker, label or source.name, OcclusionTracker(source) if occ else None)
 
     # ---- the pipeline steps (one thread each in `run`)

@@ -67,6 +67,11 @@ def test_bench_stream_reports_its_figures(work, checkout_cwd, capsys):
     assert st["n"] == 2 and st["one_process"]["frames_tracked"] == 20
     assert len(st["one_process"]["fps_per_stream"]) == 2 and st["separate_processes"]["frames_out"] == 20
     assert st["ratio_one_process_to_separate"] == round(st["one_process"]["fps"] / st["separate_processes"]["fps"], 4)
+    # in one process the two streams' fits ran batched: every fit of both in the batches, most in pairs
+    one = st["one_process"]
+    assert st["fits_batched"] is True and one["fits_batched"] >= 20 and 1.0 <= one["mean_batch"] <= 2.0
+    assert st["one_process_unbatched"]["frames_tracked"] == 20
+    assert st["ratio_batched_to_unbatched"] == round(one["fps"] / st["one_process_unbatched"]["fps"], 4)
 
 
 def test_bench_stream_child_errors_keep_their_exit_code(work, monkeypatch, capsys):

@@ -166,6 +166,43 @@ def test_a_large_face_is_fitted_on_a_shrunk_crop(tracking_model):
         track.Tracker(m, backend="numpy", max_face_scale=0)
 
 
+def test_fit_batcher_runs_concurrent_fits_as_one_batch(tracking_model):
+    """Two trackers' fits, each from its own thread, become one fit_batch with each caller's own
+    result, equal to the fits one by one; a stream that leaves is not waited for; an error reaches
+    every caller of its batch; one batcher serves one fitter."""
+    import threading
+
+    m = tracking_model
+    frames = clip()
+    alone = track.Tracker(m, backend="numpy")
+    want = [alone.fitter.fit(img, gt) for img, gt in frames[:2]]
+    b = track.FitBatcher(2, wait_s=60.0)  # no timeout within the test: the batch forms on the second face
+    trackers = [track.Tracker(m, backend="numpy", batcher=b) for _ in range(2)]
+    assert b.fitter is alone.fitter  # the cached fitter of the model and options
+    got: list = [None, None]
+
+    def one(k):
+        got[k] = trackers[k].fit(frames[k][0], frames[k][1])
+
+    threads = [threading.Thread(target=one, args=(k,)) for k in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=120)
+    assert b.batches == 1 and b.fits == 2
+    for g, w in zip(got, want):
+        np.testing.assert_allclose(g.shape, w.shape, atol=1e-6)
+        assert g.quality == pytest.approx(w.quality, abs=1e-9) and g.iterations == w.iterations
+    b.leave()  # one stream ended: the other's fit runs on its own at once
+    r = trackers[0].fit(frames[2][0], frames[2][1])
+    np.testing.assert_allclose(r.shape, alone.fitter.fit(frames[2][0], frames[2][1]).shape, atol=1e-6)
+    assert b.batches == 2 and b.stats()["mean_batch"] == 1.5
+    with pytest.raises(ValueError, match="one model"):
+        track.Tracker(m, backend="numpy", batcher=b, robust="tukey")  # another fitter
+    with pytest.raises(ValueError, match="expected"):
+        b.fit(np.zeros((4, 4, 3, 1), np.uint8), frames[0][1])  # the fitter's own error, raised in the caller
+
+
 def test_cut_signature_is_the_grey_histogram():
     """The integer grey of uint8 frames bins as the Rec. 601 float grey (16 bins of 16 levels)."""
     rng = np.random.default_rng(3)

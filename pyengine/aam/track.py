@@ -35,6 +35,11 @@ moving average of the fine-level shape parameters in image coordinates; the
 tracker itself continues from the unsmoothed fit, so the smoothing adds no
 drift.
 
+A face larger than ``max_face_scale`` × the model's fine reference (a 1080p frame's face) is
+fitted on its crop shrunk by an integer factor (:meth:`Tracker.fit`), so the cost of a fit does
+not grow with the frame. Several streams' trackers of one model can share a :class:`FitBatcher`:
+their fits run as one batch (one OpenCL launch per pyramid level for all of them).
+
 :func:`track_video` is the ``pyengine track`` command's loop: PyAV decodes
 the video, one JSON line per frame is written::
 
@@ -46,6 +51,8 @@ where no face was tracked).
 
 from __future__ import annotations
 
+import threading
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -109,6 +116,7 @@ class Tracker:
         finder: str = "auto",
         cut_threshold: float = CUT_THRESHOLD,
         max_face_scale: float | None = MAX_FACE_SCALE,
+        batcher: FitBatcher | None = None,
         **fit_options,
     ):
         if not 0.0 <= smoothing < 1.0:
@@ -148,6 +156,9 @@ class Tracker:
         # resized crop; None: never
         ref = float(np.ptp(self.fitter.levels[0].s0, axis=0).max()) / self.fitter.levels[0].image_scale
         self.max_face_px = None if max_face_scale is None else float(max_face_scale) * ref
+        self.batcher = batcher
+        if batcher is not None:
+            batcher.bind(self.fitter)
         self.reset()
 
     @property
@@ -298,12 +309,13 @@ class Tracker:
         conversion and the pyramid of its crop -- does not grow with the frame: the reference
         frame samples the same number of pixels of a larger face either way."""
         s = np.asarray(start, dtype=np.float64)
+        fit = self.fitter.fit if self.batcher is None else self.batcher.fit
         if self.max_face_px is None or not np.all(np.isfinite(s)):
-            return self.fitter.fit(image, s)
+            return fit(image, s)
         lo, hi = s.min(axis=0), s.max(axis=0)
         size = float(max(hi - lo))
         if size <= self.max_face_px:
-            return self.fitter.fit(image, s)
+            return fit(image, s)
         import cv2
 
         a = np.asarray(image)
@@ -313,11 +325,11 @@ class Tracker:
         x0, y0 = max(0, int(np.floor(lo[0] - m))), max(0, int(np.floor(lo[1] - m)))
         cw, ch = (min(w, int(np.ceil(hi[0] + m)) + 1) - x0) // k, (min(h, int(np.ceil(hi[1] + m)) + 1) - y0) // k
         if cw < 2 or ch < 2:  # the shape is (almost) outside the image: nothing to resize
-            return self.fitter.fit(image, s)
+            return fit(image, s)
         small = cv2.resize(a[y0 : y0 + k * ch, x0 : x0 + k * cw], (cw, ch), interpolation=cv2.INTER_AREA)
         scale = 1.0 / k
         origin = np.array([x0, y0], dtype=np.float64)
-        r = self.fitter.fit(small, (s - origin + 0.5) * scale - 0.5)
+        r = fit(small, (s - origin + 0.5) * scale - 0.5)
         self.prescaled += 1
         r.shape = (r.shape + 0.5) / scale - 0.5 + origin
         from .model import to_level
@@ -375,6 +387,81 @@ class Tracker:
         # |Δc| over the orthonormal basis is sqrt(68) × the RMS landmark move
         return from_level(self.fitter.shape_of(0, f(c, np.sqrt(68.0) * max(eye, 1.0))), scale)
 
+
+
+class FitBatcher:
+    """The fits of several trackers of one model, each in a thread of its own (one per stream:
+    ``pyengine bench stream --streams N``), run together: one :meth:`~pyengine.aam.fit.Fitter.fit_batch`
+    -- one OpenCL launch per pyramid level, a work-group per face -- instead of one launch per
+    face and level.
+
+    :meth:`fit` queues a face and waits; the caller that brings the queue to ``streams`` faces
+    (or whose wait of ``wait_s`` runs out first) fits the whole queue and hands every caller its
+    own result. A stream that ends :meth:`leave` s, so the others stop waiting for it. The
+    results are those of one fit each (the same kernels, a work-group per face)."""
+
+    def __init__(self, streams: int, wait_s: float = 0.01):
+        if streams < 1:
+            raise ValueError(f"streams must be >= 1, got {streams!r}")
+        self.streams = int(streams)
+        self.wait_s = float(wait_s)
+        self.fitter = None
+        self._cond = threading.Condition()
+        self._queue: list = []
+        self.batches = 0  # fit_batch calls
+        self.fits = 0  # faces fitted
+
+    def bind(self, fitter) -> None:
+        """The fitter every tracker using this batcher shares (the same model and fit options)."""
+        with self._cond:
+            if self.fitter is None:
+                self.fitter = fitter
+            elif fitter is not self.fitter:
+                raise ValueError("a FitBatcher batches the fits of one model with one set of fit options")
+
+    def leave(self) -> None:
+        """One stream has ended: batches no longer wait for its faces."""
+        with self._cond:
+            self.streams = max(1, self.streams - 1)
+            self._cond.notify_all()
+
+    def fit(self, image, start) -> FitResult:
+        slot: dict = {}
+        with self._cond:
+            self._queue.append((image, start, slot))
+            self._cond.notify_all()
+            deadline = time.monotonic() + self.wait_s
+            while "batch" not in slot and len(self._queue) < self.streams:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    break
+                self._cond.wait(left)
+            batch = None
+            if "batch" not in slot:  # this caller runs the queue (itself included)
+                batch, self._queue = self._queue, []
+                for _, _, sl in batch:
+                    sl["batch"] = True
+        if batch is not None:
+            try:
+                results, error = self.fitter.fit_batch([b[0] for b in batch], [b[1] for b in batch]), None
+            except BaseException as e:  # noqa: BLE001 - every caller of the batch gets it
+                results, error = None, e
+            with self._cond:
+                self.batches += 1
+                self.fits += len(batch)
+                for k, (_, _, sl) in enumerate(batch):
+                    sl["result"], sl["error"] = (None if results is None else results[k]), error
+                self._cond.notify_all()
+        with self._cond:
+            while "result" not in slot:
+                self._cond.wait()
+        if slot["error"] is not None:
+            raise slot["error"]
+        return slot["result"]
+
+    def stats(self) -> dict:
+        return {"fit_batches": self.batches, "fits_batched": self.fits,
+                "mean_batch": round(self.fits / self.batches, 3) if self.batches else None}  # fmt: skip
 
 
 def cut_signature(image) -> np.ndarray:

@@ -544,15 +544,15 @@ def _stream_args(p):
     p.add_argument("--quiet", action="store_true")
 
 
-def _stream_processor(spec: dict):
+def _stream_processor(spec: dict, source=None, fit_batcher=None):
     from ..engine import Engine
     from ..video.pipeline import IdentityProcessor
 
     if spec["kind"] == "codec":
         return IdentityProcessor()
     return Engine(
-        spec["source"], spec["avatar"], subject_dir=spec["models"], compositor=spec["compositor"],
-        backend=spec["backend"],
+        spec["source"] if source is None else source, spec["avatar"], subject_dir=spec["models"],
+        compositor=spec["compositor"], backend=spec["backend"], fit_batcher=fit_batcher,
     )  # fmt: skip
 
 
@@ -573,7 +573,9 @@ def _stream_run(spec: dict, proc, output: str) -> dict:
 def _stream_child(spec: dict) -> dict:
     """One measured run, in its own process so its peak RSS is its own.
     ``spec["streams"]`` > 1: that many streams of ``spec["input"]`` at once in
-    this process (an engine each, one thread per stream), the aggregate fps."""
+    this process (an engine each, one thread per stream), the aggregate fps;
+    with ``spec["batch"]`` the engines share one source model and a
+    :class:`~pyengine.aam.track.FitBatcher`: their fits run as one batch."""
     n = int(spec.get("streams", 1))
     if n <= 1:
         d = _stream_run(spec, _stream_processor(spec), spec["output"])
@@ -581,7 +583,15 @@ def _stream_child(spec: dict) -> dict:
         return d
     import threading
 
-    procs = [_stream_processor(spec) for _ in range(n)]
+    batcher = None
+    if spec.get("batch"):
+        from ..aam.model import load_model
+        from ..aam.track import FitBatcher
+
+        source, batcher = load_model(spec["source"]), FitBatcher(n)
+        procs = [_stream_processor(spec, source, batcher) for _ in range(n)]
+    else:
+        procs = [_stream_processor(spec) for _ in range(n)]
     results: list = [None] * n
     errors: list = []
 
@@ -590,6 +600,9 @@ def _stream_child(spec: dict) -> dict:
             results[k] = _stream_run(spec, procs[k], f"{spec['output']}.{k}.mp4")
         except BaseException as e:  # re-raised below, in this thread
             errors.append(e)
+        finally:
+            if batcher is not None:
+                batcher.leave()  # the other streams stop waiting for this one's fits
 
     t0 = time.perf_counter()
     threads = [threading.Thread(target=one, args=(k,)) for k in range(n)]
@@ -601,11 +614,14 @@ def _stream_child(spec: dict) -> dict:
     if errors:
         raise errors[0]
     frames = sum(r["frames_out"] for r in results)
-    return {
+    out = {
         "streams": n, "frames_out": frames, "wall_s": round(wall, 4), "fps": round(frames / wall, 3),
         "fps_per_stream": [r["fps"] for r in results], "peak_rss_mb": _peak_rss_mb(),
         "frames_tracked": sum(r.get("frames_tracked") or 0 for r in results),
     }  # fmt: skip
+    if batcher is not None:
+        out.update(batcher.stats())
+    return out
 
 
 def _peak_rss_mb() -> float:
@@ -835,13 +851,17 @@ def bench_stream(args) -> dict:
         n = args.streams
         _log(args, f"{n} streams at once: in one process, then in {n} processes")
         spec = {**base, "kind": "engine", "input": short, "output": os.path.join(work, "e2e_streams")}
-        one = _run_child({**spec, "streams": n})
+        keys = ("fps", "fps_per_stream", "peak_rss_mb", "frames_tracked")
+        one = _run_child({**spec, "streams": n, "batch": True})
+        unbatched = _run_child({**spec, "streams": n})
         sep = _separate_processes(spec, n)
         out["streams"] = {
-            "n": n, "frames_per_stream": args.frames, "fits_batched": False,
-            "one_process": {k: one[k] for k in ("fps", "fps_per_stream", "peak_rss_mb", "frames_tracked")},
+            "n": n, "frames_per_stream": args.frames, "fits_batched": True,
+            "one_process": {k: one[k] for k in (*keys, "fit_batches", "fits_batched", "mean_batch")},
+            "one_process_unbatched": {k: unbatched[k] for k in keys},
             "separate_processes": sep,
             "ratio_one_process_to_separate": round(one["fps"] / sep["fps"], 4) if sep["fps"] else None,
+            "ratio_batched_to_unbatched": round(one["fps"] / unbatched["fps"], 4) if unbatched["fps"] else None,
         }  # fmt: skip
     out["workdir"] = work
     if not args.json:
