@@ -8,6 +8,11 @@ a real occluder: a patch of real skin cut from ``tests/data/man_clip.mp4``
 (an ellipse of the man's cheek and nose), sliding across the lower half of
 her face (the mask is exact). Figures:
 
+* ``clean`` (synthetic) / ``clean_*`` (real): on the frames without an occluder,
+  the mean masked fraction of the face, the fraction of frames with a mask, and
+  of the pixels the transfer changes, the fraction that occlusion handling
+  changes (against ``--no-occlusion``: false masks, and the robust fit's own
+  difference from least squares);
 * ``occluder_kept``: of the occluder pixels inside the avatar's footprint
   (the pixels the transfer changes on the same frame without the occluder),
   the fraction left unchanged (every channel within 8 levels) with occlusion
@@ -16,6 +21,9 @@ her face (the mask is exact). Figures:
 * ``fit_error_ratio``: the mean normalised landmark error (by the outer-eye-
   corner distance) of the tracker on frames with a 30 % occluder over the
   lower face, over the same frames unoccluded (robust fit, and least squares);
+  ``ratio_hidden`` / ``ratio_visible``: the same over the landmarks under the
+  bar (their place is not in the image: only the shape model and the previous
+  frame tell it) and over the others;
 * ``jitter``: the RMS of the second temporal difference of (tracked − truth),
   over the eye-corner distance, on a still face (one frame repeated under
   camera noise, σ = 6 grey levels: what trembles) and on the performance
@@ -192,7 +200,9 @@ def _changed(a_outs, b_outs, frames) -> float:
     return d / n if n else float("nan")
 
 
-def _track_errors(tracker, frames, truths):
+def _track_errors(tracker, frames, truths, per_point: bool = False):
+    """The tracker's normalised error per frame (NaN: not tracked); ``per_point``: per
+    landmark, (frames, 68), each over the outer-eye-corner distance."""
     import numpy as np
 
     from ..aam.landmarks import normalised_error
@@ -200,7 +210,11 @@ def _track_errors(tracker, frames, truths):
     errs = []
     for f, s in zip(frames, truths):
         r = tracker.step(f)
-        errs.append(normalised_error(r.shape, s) if r.tracked else np.nan)
+        if per_point:
+            eye = float(np.linalg.norm(s[45] - s[36]))
+            errs.append(np.linalg.norm(r.shape - s, axis=1) / eye if r.tracked else np.full(len(s), np.nan))
+        else:
+            errs.append(normalised_error(r.shape, s) if r.tracked else np.nan)
     return np.array(errs)
 
 
@@ -280,14 +294,18 @@ def bench_look(args) -> dict:
 
     # fit error under a 30 % occluder, relative to the same frames unoccluded
     bar = [_bar30(f, p, rng)[0] for f, p in perf]
+    lo_y, hi_y = truths[..., 1].min(axis=1, keepdims=True), truths[..., 1].max(axis=1, keepdims=True)
+    hidden = truths[..., 1] >= hi_y - 0.3 * (hi_y - lo_y)  # (frames, 68): the landmarks under the bar
     fe = {}
     for label, kw in (("robust", {"robust": OCCLUSION_ROBUST}), ("least_squares", {}),
                       ("robust_all_levels", {"robust": OCCLUSION_ROBUST, "robust_levels": 2})):  # fmt: skip
-        clean = _track_errors(Tracker(model, **kw), frames, truths)
-        occl = _track_errors(Tracker(model, **kw), bar, truths)
+        clean = _track_errors(Tracker(model, **kw), frames, truths, per_point=True)
+        occl = _track_errors(Tracker(model, **kw), bar, truths, per_point=True)
         fe[label] = {"clean": round(float(np.nanmean(clean)), 5), "occluded": round(float(np.nanmean(occl)), 5),
                      "ratio": round(float(np.nanmean(occl) / np.nanmean(clean)), 3),
-                     "tracked_occluded": round(float(np.mean(np.isfinite(occl))), 4)}  # fmt: skip
+                     "tracked_occluded": round(float(np.mean(np.isfinite(occl[:, 0]))), 4)}  # fmt: skip
+        for part, sel in (("hidden", hidden), ("visible", ~hidden)):  # the landmarks under the bar, the others
+            fe[label][f"ratio_{part}"] = round(float(np.nanmean(occl[sel]) / np.nanmean(clean[sel])), 3)
     out["fit_error_30pct"] = fe
     _log(args, f"fit error ratio under 30 % occlusion: {fe}")
 
