@@ -373,13 +373,13 @@ class _Geometry:
         tri = canonical_template().triangles[np.asarray(level.pixel_tri)]
         self.warp = sp.csr_matrix((np.asarray(level.pixel_bary, dtype=np.float64).ravel(),
                                    (np.repeat(np.arange(self.P), 3), tri.ravel())), shape=(self.P, 68))  # fmt: skip
-        self.warp_sub = self.warp[self.sub]
+        self.warp_sub = self.warp[self.sub].astype(np.float32)  # (float32: half the memory a frame reads)
         self._den: dict = {}
         self._level = level
 
     def positions(self, pts: np.ndarray) -> np.ndarray:
         """(n, 2): where the piecewise-affine warp onto ``pts`` (68, 2) puts each cell's pixel."""
-        return self.warp_sub @ pts
+        return self.warp_sub @ np.asarray(pts, dtype=np.float32)
 
     def grey_weight(self, power: float) -> np.ndarray:
         """(P,) float32: ``1 / max(v_p / median v, 0.25)^power``, ``v_p = ‖(A diag(sd))_p‖`` the
@@ -450,7 +450,7 @@ class FrameMask:
         import cv2
 
         sub, hs, ws = _grid_rows(grid_map, h, w, GRID_STEP)
-        xy = (sub @ np.asarray(points, dtype=np.float64)).astype(np.float32)  # (hs·ws, 2)
+        xy = sub @ np.asarray(points, dtype=np.float32)  # (hs·ws, 2)
         occ = self.sample(xy[:, 0].reshape(hs, ws), xy[:, 1].reshape(hs, ws))
         np.rint(255.0 - 255.0 * np.clip(occ, 0.0, 1.0), out=occ)
         keep = occ.astype(np.uint8)
@@ -483,7 +483,7 @@ def _grid_rows(grid_map, h: int, w: int, step: int):
 
     hs, ws = (h + step - 1) // step, (w + step - 1) // step
     rows = (step * np.arange(hs)[:, None] * w + step * np.arange(ws)[None, :]).ravel()
-    out = (sp.csr_matrix(grid_map)[rows], hs, ws)
+    out = (sp.csr_matrix(grid_map)[rows].astype(np.float32), hs, ws)
     if len(_ROWS) > 16:
         _ROWS.clear()
     _ROWS[key] = (grid_map, (h, w), out)
