@@ -416,27 +416,14 @@ def _real(args, rng) -> dict:
 
     from ..aam.model import load_model
     from ..avatar.transfer import Avatar
-    from ..video.io import Reader, frame_to_rgb
 
     path = args.real_model
     if path is None:
         raise SystemExit("bench look: --real-model MODEL.npz (the person of tests/data/face_clip.mp4) or --no-real")
     model = load_model(path)
 
-    def read(p, n):
-        out = []
-        rd = Reader(p)
-        try:
-            for fr in rd.frames():
-                out.append(np.ascontiguousarray(frame_to_rgb(fr)))
-                if len(out) >= n:
-                    break
-        finally:
-            rd.close()
-        return out
-
     frames, occ_frames, masks, ok = real_patch_frames(
-        model, read(DATA / "man_clip.mp4", 10)[5], read(DATA / "face_clip.mp4", args.real_frames)
+        model, _read_all(DATA / "man_clip.mp4", 10)[5], _read_all(DATA / "face_clip.mp4", args.real_frames)
     )
     from ..aam.model import TrainingConfig, train
     from . import synth
