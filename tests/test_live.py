@@ -62,6 +62,21 @@ def finish(proc, timeout=30):
     return proc.returncode, out, err.decode()
 
 
+def bound_receiver(timeout=4.0):
+    """A Receiver listening on a free port (another port is tried when the
+    one picked was taken in between: the test does not depend on that race)."""
+    error = None
+    for _ in range(3):
+        port = live.free_udp_port()
+        rx = live.Receiver(f"udp://127.0.0.1:{port}", timeout=timeout, open_timeout=60)
+        if rx.wait_bound(60):
+            return rx, port
+        rx.stop()
+        rx.join(10)
+        error = rx.error
+    raise AssertionError(f"no receiver could listen on a free UDP port: {error}")
+
+
 def decoded_pts(path):
     with av.open(str(path)) as c:
         return [f.pts * f.time_base for f in c.decode(video=0)]
@@ -69,10 +84,9 @@ def decoded_pts(path):
 
 def test_udp_in_udp_out_arrives_whole(assets, tmp_path):
     d, video = assets
-    pin, pout = live.free_udp_port(), live.free_udp_port()
-    rx = live.Receiver(f"udp://127.0.0.1:{pout}", timeout=4, open_timeout=60)
+    rx, pout = bound_receiver()
+    pin = live.free_udp_port()  # not pout: the receiver holds it
     try:
-        assert live.wait_udp_bound(pout, 10)
         stats = tmp_path / "stats.json"
         # --behind wait: no frame is given up even on a loaded machine (the default, drop, is tested below)
         proc = transfer(d, f"udp://127.0.0.1:{pin}", f"udp://127.0.0.1:{pout}", "--timeout", "1.5",
@@ -147,7 +161,7 @@ def test_live_mpegts_with_audio_keeps_audio(tmp_path):
 
     th = threading.Thread(target=go, daemon=True)
     th.start()
-    assert live.wait_udp_bound(pin, 10)
+    assert live.wait_udp_bound(pin, 60, alive=th.is_alive), res.get("error")
     with av.open(str(src)) as inp:  # video + audio, in real time
         o = av.open(f"udp://127.0.0.1:{pin}?pkt_size=1316", "w", format="mpegts", options=live.muxer_options("mpegts"))
         m = {s.index: o.add_stream_from_template(s) for s in inp.streams}

@@ -1542,11 +1542,11 @@ def bench_live(args) -> dict:
             for p in vs.encode():
                 o.mux(p)
         os.replace(clip + ".partial.mp4", clip)
-    pin, pout = live.free_udp_port(), live.free_udp_port()
+    pin, pout = live.free_udp_ports(2)
     stats_path = os.path.join(work, "live_stats.json")
     rx = live.Receiver(f"udp://127.0.0.1:{pout}", timeout=5, open_timeout=120)
-    if not live.wait_udp_bound(pout, 10):
-        raise PyengineError("bench live: the receiver did not bind its port")
+    if not rx.wait_bound(60):
+        raise PyengineError(f"bench live: the receiver could not listen on UDP port {pout}: {rx.error}")
     cmd = [sys.executable, "-m", "pyengine", "transfer", f"udp://127.0.0.1:{pin}", "-o", f"udp://127.0.0.1:{pout}",
            "--source", os.path.join(models, f"{args.source}.npz"), "--avatar", args.avatar, "--subjects", models,
            "--behind", args.behind, "--timeout", "2", "--stats", stats_path, "--quiet",

@@ -285,11 +285,20 @@ class LatencyClock:
 
 def free_udp_port(host: str = "127.0.0.1") -> int:
     """A UDP port nobody is bound to now (bind port 0, read it, let go)."""
+    return free_udp_ports(1, host)[0]
+
+
+def free_udp_ports(n: int, host: str = "127.0.0.1") -> list[int]:
+    """``n`` distinct UDP ports nobody is bound to now (all held at once while
+    they are picked, so two calls in a row cannot return the same port)."""
+    import contextlib
     import socket
 
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind((host, 0))
-        return s.getsockname()[1]
+    with contextlib.ExitStack() as stack:
+        socks = [stack.enter_context(socket.socket(socket.AF_INET, socket.SOCK_DGRAM)) for _ in range(n)]
+        for s in socks:
+            s.bind((host, 0))
+        return [s.getsockname()[1] for s in socks]
 
 
 def udp_port_bound(port: int, host: str = "127.0.0.1") -> bool:
@@ -387,6 +396,14 @@ class Receiver:
             pass  # the stream's end (the read timed out)
         finally:
             c.close()
+
+    def wait_bound(self, timeout: float) -> bool:
+        """Wait until the receiver listens on its port; False when it gave up
+        (``error`` says why) or ``timeout`` s passed."""
+        from urllib.parse import urlsplit
+
+        u = urlsplit(self.url)
+        return wait_udp_bound(u.port, timeout, u.hostname or "127.0.0.1", alive=self.is_alive)
 
     def stop(self):
         self._stop.set()
