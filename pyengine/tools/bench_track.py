@@ -31,6 +31,9 @@ moved by up to ±8% of the eye-corner distance; ``converged`` = the fraction end
 dlib's landmarks, with the fit the tracker runs; ``restarts``: the same starts with
 ``Fitter(restarts=True)`` (``restarted``: the fits whose first fit scored above the model's
 threshold and were fitted again from :data:`pyengine.aam.fit.RESTARTS` variations of the start).
+Beside the basin, what the reference allows (:func:`basin`): ``reference_off_model`` (how far
+dlib's landmarks lie from the model's shape space: no fit, a model instance, gets much closer),
+``from_reference`` (fits started at the reference itself) and ``failing_frames``.
 """
 
 from __future__ import annotations
@@ -237,9 +240,29 @@ def perturb(shape: np.ndarray, rng, scale=0.10, angle=10.0, shift=0.08) -> np.nd
     return (shape - c) @ r.T * s + c + t
 
 
+def off_model(fitter, shape: np.ndarray) -> float:
+    """How far ``shape`` (image pixels) lies from the fitter's shape space: the normalised error
+    (:func:`~pyengine.aam.landmarks.normalised_error`) of its least-squares projection on the fine
+    level's similarity + shape modes (``c = Bᵀ(s − s0)``, unclipped). Every fit is such a model
+    instance, so no fit comes much closer to ``shape`` than this."""
+    from ..aam.landmarks import normalised_error
+    from ..aam.model import from_level, to_level
+
+    scale = fitter.levels[0].image_scale
+    p = from_level(fitter.shape_of(0, fitter.project(0, to_level(shape, scale))), scale)
+    return normalised_error(p, shape)
+
+
 def basin(model, frames, ref: list, fit: dict, backend: str, every: int = 8, tries: int = 4, seed: int = 0) -> dict:
     """Fits from perturbed starts (:func:`perturb` of the reference landmarks) on every ``every``-th
-    frame with a reference face: the fraction that converge (error against the reference < 0.05)."""
+    frame with a reference face: the fraction that converge (error against the reference < 0.05).
+
+    Beside it, what the reference allows on each frame (the measure itself is unchanged):
+    ``reference_off_model`` -- the reference's distance from the model's shape space
+    (:func:`off_model`; median and max over the frames), ``from_reference`` -- the fraction of
+    fits started at the reference itself (unperturbed) that stay within 0.05 of it, and
+    ``failing_frames`` -- per frame with a failing fit: failures of ``tries``, the reference's
+    distance from the shape space and the error of the fit started at the reference."""
     from ..aam.fit import get_fitter
     from ..aam.landmarks import normalised_error
 
@@ -249,9 +272,18 @@ def basin(model, frames, ref: list, fit: dict, backend: str, every: int = 8, tri
     errs: dict = {k: [] for k in fitters}
     ms: dict = {k: [] for k in fitters}
     restarted = 0
+    off: dict[int, float] = {}
+    from_ref: dict[int, float] = {}
+    fails: dict[int, int] = {}
+
+    def err(r, i) -> float:
+        return normalised_error(r.shape, ref[i]) if np.all(np.isfinite(r.shape)) else np.inf
+
     for i in range(0, len(frames), every):
         if ref[i] is None:
             continue
+        off[i] = off_model(fitters["plain"], ref[i])
+        from_ref[i] = err(fitters["plain"].fit(frames[i], ref[i]), i)
         for _ in range(tries):
             start = perturb(ref[i], rng)
             for k, fitter in fitters.items():
@@ -259,7 +291,9 @@ def basin(model, frames, ref: list, fit: dict, backend: str, every: int = 8, tri
                 r = fitter.fit(frames[i], start)
                 ms[k].append(1000 * (time.perf_counter() - t0))
                 restarted += k == "restarts" and r.restarts > 0
-                errs[k].append(normalised_error(r.shape, ref[i]) if np.all(np.isfinite(r.shape)) else np.inf)
+                errs[k].append(err(r, i))
+                if k == "plain" and not errs[k][-1] < 0.05:
+                    fails[i] = fails.get(i, 0) + 1
 
     def summary(k: str) -> dict:
         e = np.asarray(errs[k])
@@ -269,7 +303,20 @@ def basin(model, frames, ref: list, fit: dict, backend: str, every: int = 8, tri
 
     # the fit as the tracker runs it; then with restarts (Fitter(restarts=True)) from the same starts:
     # `restarted` fits scored above the model's threshold and were refitted from aam.fit.RESTARTS
-    return {**summary("plain"), "restarts": {**summary("restarts"), "restarted": restarted}}
+    o = np.asarray(list(off.values()))
+    failing = {}
+    for i, n in sorted(fails.items()):
+        failing[str(i)] = {"failed": n, "of": tries, "reference_off_model": round(off[i], 5),
+                           "from_reference_error": round(from_ref[i], 5)}  # fmt: skip
+    return {
+        **summary("plain"),
+        "restarts": {**summary("restarts"), "restarted": restarted},
+        "reference_off_model": {"median": round(float(np.median(o)), 5), "max": round(float(o.max()), 5)}
+        if o.size
+        else None,
+        "from_reference": round(float(np.mean(np.asarray(list(from_ref.values())) < 0.05)), 4) if off else None,
+        "failing_frames": failing,
+    }
 
 
 def _cache_dir(args) -> Path:
