@@ -14,6 +14,7 @@ from pyengine.tools.bench import seam_measure
 from pyengine.tools.sheet import read_video_frames
 
 N = 4  # frames per measure
+INNER = ("right_eye", "left_eye", "nose", "mouth")
 
 
 @pytest.fixture(scope="module")
@@ -80,3 +81,21 @@ def test_person_to_person_takes_the_persons_light(real_models, subjects, clips, 
     # (since the silhouette's wide feather both are well below the input's own step, where they may
     # swap by noise: measured 5.6 and 5.1 against the input's 10.0 for the woman, 11.1 / 10.9 before)
     assert own["face"]["de_out"] <= max(kept["face"]["de_out"] + 0.5, own["face"]["de_in"])
+
+
+@pytest.mark.parametrize("who, other", [("man", "woman"), ("woman", "man")])
+def test_avatars_own_borders_are_its_own_face_in_the_persons_light(real_models, subjects, clips, who, other):
+    """Person-to-person, the avatar's own borders (its mouth in its face, both sides its
+    texture) are measured beside the same rings on the avatar's own frames: the transfer adds
+    no step there beyond what the avatar's face has itself in the person's light (the mouth's
+    excess over the person's input rings, 3.5–4.4, is the avatar's stubble and lips)."""
+    frames, pts = clips[who]
+    r = seam_measure(real_models[who], other, subjects, frames, pts, avatar_frames=clips[other])["components"]
+    print(who, other, {c: (v["de_out"], v["de_in"], v.get("de_avatar"), v.get("de_avatar_lit")) for c, v in r.items()})
+    assert "de_avatar" not in r["face"]  # the silhouette joins two subjects: no such yardstick
+    for c in INNER:
+        v = r[c]
+        assert v["border"] == "own" and np.isfinite(v["de_avatar"]) and np.isfinite(v["de_avatar_lit"]), (c, v)
+        assert v["de_out"] <= v["de_avatar_lit"] + 3.0, (c, v)  # the issue's margin, against the avatar's own face
+    # the light is applied to the reference: a brighter scene raises the avatar's own contrast with it
+    assert any(abs(r[c]["de_avatar_lit"] - r[c]["de_avatar"]) > 0.1 for c in INNER)

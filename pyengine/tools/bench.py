@@ -959,41 +959,70 @@ def seams_section(args, work: str, models: str, frames, points, source) -> dict:
     if real:
         from .sheet import read_video_frames
 
+        clips = {}
         for who, model in real.items():
-            other = next(o for o in real if o != who)
             marks = real_people.track_person(model, who)
             idx = real_people.spread(marks, n)
             got = read_video_frames(real_people.clip(who), idx)
+            clips[who] = ([got[i] for i in idx], [marks[i] for i in idx])
+        for who, model in real.items():
+            other = next(o for o in real if o != who)
             for spec in REAL_SPECS:
                 spec = spec.replace("REAL", other)
-                out["real"][f"{who}:{spec}"] = seam_measure(model, spec, models, [got[i] for i in idx],
-                                                            [marks[i] for i in idx])  # fmt: skip
+                out["real"][f"{who}:{spec}"] = seam_measure(model, spec, models, *clips[who],
+                                                            avatar_frames=clips[other])  # fmt: skip
             out["real"][f"{who}:flicker"] = colour_flicker(model, other, models, who)
     return out
 
 
-def seam_measure(source, spec: str, subject_dir, frames, points, **avatar_kw) -> dict:
+def seam_measure(source, spec: str, subject_dir, frames, points, avatar_frames=None, **avatar_kw) -> dict:
     """:func:`pyengine.avatar.seams.summarise` of ``spec`` on ``frames`` (each
     frame on its own: the colour filter is reset), composited by the native
     compositor; each component marked ``seam`` (its border joins two
     subjects' textures: the silhouette, and the components not from the bare
-    face's subject) or ``own`` (the bare face's own subject on both sides)."""
+    face's subject) or ``own`` (the bare face's own subject on both sides).
+
+    ``avatar_frames``: ``(frames, points)`` of the bare face's subject's own
+    clip (a real person as the avatar). The ``own`` components then get two
+    more yardsticks, the same rings on those frames (the avatar's face as it
+    is): ``de_avatar``/``grad_avatar`` unmodified, and ``de_avatar_lit``/
+    ``grad_avatar_lit`` after the bare face's colour matrix (the mean of the
+    measured frames'), i.e. the avatar's own face in the person's light — what
+    its own borders look like with nothing of the transfer but the light.
+    Reference columns only: the targets stay against the input's rings."""
     import numpy as np
 
-    from ..avatar import seams
+    from ..avatar import colour, seams
     from ..avatar.transfer import Avatar
     from .sheet import render_avatar
 
     av = Avatar.from_spec(spec, source, subject_dir=subject_dir, **avatar_kw)
-    per = []
+    per, face_m = [], []
     for rgb, pts in zip(frames, points):
         rgb = np.asarray(rgb)[..., :3]
         drawn = render_avatar(av, rgb, pts)
         per.append(seams.frame_seams(rgb, drawn, av.transfer_shape(pts)["target_points"]))
+        if avatar_frames is not None:
+            av.colour_filter.reset()
+            m = av.analyse(rgb, pts).colour_matrices.get("face")
+            face_m.append(colour.identity_matrix() if m is None else m)
     res = seams.summarise(per)
     face = av.models["face"]
     for c, r in res.items():
         r["border"] = "seam" if c == "face" or av.models[c] is not face else "own"
+    if avatar_frames is not None and any(r["border"] == "own" for r in res.values()):
+        lit_m = np.mean(face_m, axis=0)
+        for key, m in (("avatar", None), ("avatar_lit", lit_m)):
+            ref = []
+            for rgb, pts in zip(*avatar_frames):
+                rgb = np.asarray(rgb)[..., :3]
+                if m is not None:
+                    rgb = np.clip(np.rint(colour.apply(m, rgb)), 0, 255).astype(np.uint8)
+                ref.append(seams.frame_seams(rgb, rgb, pts))
+            ref = seams.summarise(ref)
+            for c, r in res.items():
+                if r["border"] == "own" and c in ref:
+                    r[f"de_{key}"], r[f"grad_{key}"] = ref[c]["de_in"], ref[c]["grad_in"]
     return {"frames": len(per), "components": res}
 
 
