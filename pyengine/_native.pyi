@@ -96,3 +96,28 @@ class CloneSynth:
     @property
     def nbytes(self) -> int:
         """Bytes of the registered matrices."""
+
+class InsideOutline:
+    """The keep mask that holds a wider avatar inside the person's outline, for one box of
+    the canonical grid (``engine_rs::outline``; ``pyengine.avatar.native_transfer``)."""
+
+    def __init__(
+        self,
+        h: int,
+        w: int,
+        vertices: NDArray[np.int32],
+        weights: NDArray[np.float32],
+        has: NDArray[np.bool_],
+        n_points: int,
+    ) -> None:
+        """``vertices (h * w, 3) int32`` and ``weights (h * w, 3) float32``: each box pixel's
+        frame position as a combination of three landmarks; ``has (h * w,) bool``: the pixels
+        on the mesh; ``n_points``: landmarks per shape (68)."""
+
+    def run(
+        self, source: NDArray[np.float64], target: NDArray[np.float64], soft: float
+    ) -> NDArray[np.uint8] | None:
+        """The box's keep values ``(h, w) uint8`` (the person's outline, blurred by a Gaussian of
+        ``soft`` (> 0) × the eye-corner distance, at each pixel's frame position), or None when
+        the avatar's jaw (``target``) lies inside the outline of ``source`` (``(n_points, 2)``
+        float64 landmarks); the GIL is released while computing."""

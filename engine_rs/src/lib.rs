@@ -9,10 +9,13 @@
 //! `raster` (fused, the default), `skia` (tiny-skia) and `gpu` (wgpu, cargo
 //! feature `wgpu`) are private and depend on [`layer`] only; [`compose`]
 //! dispatches to them ([`composite`], [`Backend`]). [`synth`] is the
-//! clone-mode texture synthesis of the streaming transfer (Eq. 14–15).
+//! clone-mode texture synthesis of the streaming transfer (Eq. 14–15);
+//! [`outline`] the keep mask that holds a wider avatar inside the person's
+//! outline.
 
 pub mod compose;
 pub mod layer;
+pub mod outline;
 pub mod pixels;
 pub mod synth;
 

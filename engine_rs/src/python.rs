@@ -8,6 +8,7 @@ use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 use pyo3::types::{PySequence, PyTuple};
 
+use crate::outline::BoxMap;
 use crate::synth::{CloneComponent, Image};
 use crate::{Backend, Frame, Layer};
 
@@ -494,6 +495,104 @@ impl CloneSynth {
     }
 }
 
+/// The keep mask that holds a wider avatar inside the person's outline, for
+/// one box of the canonical grid (`engine_rs::outline`); `run` releases the
+/// GIL.
+#[pyclass(frozen, module = "pyengine._native")]
+struct InsideOutline {
+    map: BoxMap,
+    n_points: usize,
+}
+
+#[pymethods]
+impl InsideOutline {
+    /// `h, w`: the box; `vertices (h * w, 3) int32`, `weights (h * w, 3)
+    /// float32`: each box pixel's frame position as a combination of three
+    /// landmarks; `has (h * w,) bool`: the pixels on the mesh;
+    /// `n_points`: landmarks per shape (68).
+    #[new]
+    fn new(
+        h: usize,
+        w: usize,
+        vertices: &Bound<'_, PyAny>,
+        weights: &Bound<'_, PyAny>,
+        has: &Bound<'_, PyAny>,
+        n_points: usize,
+    ) -> PyResult<Self> {
+        let n = h * w;
+        let (verts, _) = owned::<i32, numpy::Ix2>(
+            vertices,
+            "vertices",
+            &[Some(n), Some(3)],
+            &format!("({n}, 3) int32"),
+        )?;
+        let (wts, _) = owned::<f32, numpy::Ix2>(
+            weights,
+            "weights",
+            &[Some(n), Some(3)],
+            &format!("({n}, 3) float32"),
+        )?;
+        let (has, _) = owned::<bool, numpy::Ix1>(has, "has", &[Some(n)], &format!("({n},) bool"))?;
+        if verts.iter().any(|&v| v < 0) {
+            return Err(value_error("vertices: a negative index".into()));
+        }
+        if n_points < 46 {
+            return Err(value_error(format!(
+                "n_points: the outline needs the 68-point layout, got {n_points}"
+            )));
+        }
+        let map = BoxMap {
+            h,
+            w,
+            vertices: verts
+                .chunks_exact(3)
+                .map(|v| [v[0] as u32, v[1] as u32, v[2] as u32])
+                .collect(),
+            weights: wts.chunks_exact(3).map(|v| [v[0], v[1], v[2]]).collect(),
+            has,
+        };
+        map.validate(n_points).map_err(value_error)?;
+        Ok(InsideOutline { map, n_points })
+    }
+
+    /// The box's keep values `(h, w) uint8` for `source` and `target`
+    /// landmarks `(n_points, 2) float64` and a soft edge of `soft` (> 0) ×
+    /// the eye-corner distance, or None when the avatar's jaw lies inside
+    /// the person's outline. The GIL is released while computing.
+    fn run<'py>(
+        &self,
+        py: Python<'py>,
+        source: &Bound<'py, PyAny>,
+        target: &Bound<'py, PyAny>,
+        soft: f64,
+    ) -> PyResult<Option<Bound<'py, PyArray<u8, numpy::Ix2>>>> {
+        if !(soft.is_finite() && soft > 0.0) {
+            return Err(value_error(format!(
+                "soft: expected a finite value > 0, got {soft}"
+            )));
+        }
+        let layout = format!("({}, 2) float64", self.n_points);
+        let want = [Some(self.n_points), Some(2)];
+        let (src, _) = owned::<f64, numpy::Ix2>(source, "source", &want, &layout)?;
+        let (tgt, _) = owned::<f64, numpy::Ix2>(target, "target", &want, &layout)?;
+        for (what, p) in [("source", &src), ("target", &tgt)] {
+            if let Some(k) = p.iter().position(|v| !v.is_finite()) {
+                return Err(value_error(format!(
+                    "{what}: landmark {} is not finite",
+                    k / 2
+                )));
+            }
+        }
+        let out = py.detach(|| crate::outline::inside_outline(&self.map, &src, &tgt, soft));
+        match out {
+            None => Ok(None),
+            Some(v) => Ok(Some(
+                PyArray::from_vec(py, v).reshape([self.map.h, self.map.w])?,
+            )),
+        }
+    }
+}
+
 #[pymodule]
 fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", crate::VERSION)?;
@@ -503,5 +602,6 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(backends, m)?)?;
     m.add_function(wrap_pyfunction!(wgpu_adapter, m)?)?;
     m.add_class::<CloneSynth>()?;
+    m.add_class::<InsideOutline>()?;
     Ok(())
 }

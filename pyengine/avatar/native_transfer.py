@@ -96,3 +96,25 @@ def run(synth, frame_rgb: np.ndarray, image_points: np.ndarray, blend: bool) -> 
         frame = np.ascontiguousarray(np.clip(np.rint(frame[..., :3]), 0, 255).astype(np.uint8))
     pts = np.ascontiguousarray(image_points, dtype=np.float64)
     return dict(zip(COMPONENT_NAMES, synth.run(frame, pts, bool(blend))))
+
+
+_INSIDE: dict = {}
+
+
+def inside_outline_native(part):
+    """The registered native keep mask of ``part``'s box (``pyengine._native.InsideOutline``:
+    the person's outline blurred on cells of a third of the soft edge, at any frame size),
+    or None without the native module."""
+    try:
+        from .. import _native
+    except ImportError:
+        return None
+    if not hasattr(_native, "InsideOutline"):
+        return None
+    key = (part.name, part.h, part.w)
+    if key not in _INSIDE:
+        n = part.h * part.w
+        verts, weights = _probe_rows(part.grid_map, n)
+        has = np.diff(part.grid_map.tocsr().indptr)[:n] > 0
+        _INSIDE[key] = _native.InsideOutline(part.h, part.w, verts, weights, np.ascontiguousarray(has), N_POINTS)
+    return _INSIDE[key]

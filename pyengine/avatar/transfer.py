@@ -1139,20 +1139,45 @@ def _outline(points: np.ndarray) -> np.ndarray:
 
 
 def inside_outline(keep: np.ndarray | None, source_points: np.ndarray, target_points: np.ndarray,
-                   soft: float = 0.02) -> np.ndarray | None:  # fmt: skip
+                   soft: float = 0.02, native: bool = True) -> np.ndarray | None:  # fmt: skip
     """The keep mask (canonical grid, uint8) that keeps an avatar whose face is wider than the
     person's inside the person's own outline: where a point of the avatar's jaw lies outside
     the source's outline polygon, the bare face's texture pixels whose frame position (through
     the avatar's mesh) falls outside it are kept out, with a soft edge of ``soft`` × the
-    outer-eye-corner distance. ``keep`` (the occlusion mask, or ``None``) is combined by the
-    minimum; returns ``keep`` unchanged when the avatar lies inside."""
+    outer-eye-corner distance (the polygon blurred by a Gaussian of that σ). ``keep`` (the
+    occlusion mask, or ``None``) is combined by the minimum; returns ``keep`` unchanged when
+    the avatar lies inside.
+
+    ``native`` (and ``soft`` > 0, and the native module built): the Rust version
+    (``pyengine._native.InsideOutline``, the GIL released, its cost independent of the
+    frame's size); else :func:`inside_box_reference`, the numpy/OpenCV reference it is
+    held to (``tests/test_native_inside.py``)."""
+    part = _part("face")
+    src = np.ascontiguousarray(source_points, dtype=np.float64)
+    dst = np.ascontiguousarray(target_points, dtype=np.float64)
+    fast = native_transfer.inside_outline_native(part) if native and soft > 0 else None
+    box_keep = fast.run(src, dst, float(soft)) if fast is not None else inside_box_reference(src, dst, soft)
+    if box_keep is None:
+        return keep
+    g = _grid()
+    out = np.full(g.shape, 255, np.uint8) if keep is None else np.array(keep, dtype=np.uint8, copy=True)
+    box = out[part.y0 : part.y0 + part.h, part.x0 : part.x0 + part.w]
+    np.minimum(box, box_keep, out=box)
+    return out
+
+
+def inside_box_reference(source_points: np.ndarray, target_points: np.ndarray, soft: float) -> np.ndarray | None:
+    """:func:`inside_outline`'s values on the bare face's box ((h, w) uint8), or ``None``
+    when the avatar's jaw lies inside the person's outline (less than a pixel outside): the
+    outline filled at frame resolution (``cv2.fillPoly``), blurred there
+    (``cv2.GaussianBlur``), sampled at each box pixel's frame position (``cv2.remap``)."""
     import cv2
 
     src = np.asarray(source_points, dtype=np.float64)
     dst = np.asarray(target_points, dtype=np.float64)
     poly = _outline(src).astype(np.float32)
     if min(cv2.pointPolygonTest(poly, (float(x), float(y)), True) for x, y in dst[0:17]) > -1.0:
-        return keep
+        return None
     part = _part("face")
     eye = float(np.linalg.norm(src[45] - src[36]))
     pad = int(np.ceil(3 * soft * eye)) + 2
@@ -1167,11 +1192,7 @@ def inside_outline(keep: np.ndarray | None, source_points: np.ndarray, target_po
     mx = (part.grid_map @ np.ascontiguousarray(rel[:, 0])).reshape(part.h, part.w)
     my = (part.grid_map @ np.ascontiguousarray(rel[:, 1])).reshape(part.h, part.w)
     inside = cv2.remap(m, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
-    g = _grid()
-    out = np.full(g.shape, 255, np.uint8) if keep is None else np.array(keep, dtype=np.uint8, copy=True)
-    box = out[part.y0 : part.y0 + part.h, part.x0 : part.x0 + part.w]
-    np.minimum(box, np.rint(255.0 * np.clip(inside, 0.0, 1.0)).astype(np.uint8), out=box)
-    return out
+    return np.rint(255.0 * np.clip(inside, 0.0, 1.0)).astype(np.uint8)
 
 
 def frame_keep(keep, occlusion, source_points, target_points, inside: bool) -> np.ndarray | None:
