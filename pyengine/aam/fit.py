@@ -1063,6 +1063,15 @@ def _at_least_2x2(img: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(img, dtype=np.float32)
 
 
+#: The crop margin (× the face size, each side) of a fit from a start near the answer
+#: (``Fitter.fit_batch(near=True)``: the tracker's start from the previous frame's fit; the default
+#: ``crop_margin`` 0.3 leaves room for starts far from the face). On the real clips the tracks are the
+#: same (fits within 0.01 px, the same frames re-detected) and the crop of the woman's 224 px face has
+#: ~30 % fewer pixels to grey, resize, blur and upload. (Dropping the similarity-only stage for such
+#: starts too was tried: 5 more re-detections on the woman's clip.)
+NEAR_CROP_MARGIN = 0.15
+
+
 #: The restarts' starts: the first start scaled by ``s`` and turned by ``deg`` degrees about its
 #: centre (the corners and edges of ±8 % scale × ±8°; measured with ``pyengine bench track``'s
 #: basin: the woman 92.0 % → 94.1 %, ``basin.*.restarts``).
@@ -1110,6 +1119,7 @@ class Fitter:
         robust_levels: int = ROBUST_LEVELS,
         restarts: bool = False,
         restart_quality: float | None = None,
+        near_crop_margin: float = NEAR_CROP_MARGIN,
     ):
         if isinstance(model, FitLevel):
             self.levels = [model]
@@ -1146,6 +1156,9 @@ class Fitter:
         self.coarse_tol = float(coarse_tol)
         self.composition = composition
         self.crop_margin = float(crop_margin)
+        # fits from a start near the answer (fit_batch(near=True): the tracker's start from the previous
+        # frame's fit): a smaller crop
+        self.near_crop_margin = float(near_crop_margin)
         self.patience = int(patience)
         self.similarity_first = bool(similarity_first)
         # restarts (the basin, issue 12): a face whose first fit scores above the model's calibrated
@@ -1184,16 +1197,18 @@ class Fitter:
         aligned = align_to(shape_level, lv.s0)
         return (aligned - lv.s0).ravel() @ lv.basis[:, 4:]
 
-    def _level_images(self, images, shapes) -> tuple[list, np.ndarray]:
-        """Per face: crop origin and one float32 level image per level (fine first)."""
+    def _level_images(self, images, shapes, margin: float | None = None) -> tuple[list, np.ndarray]:
+        """Per face: crop origin and one float32 level image per level (fine first); the crop
+        ``margin`` × the face size each side (default ``crop_margin``)."""
         out, origins = [], np.zeros((len(images), 2))
         f = self._factor
+        margin = self.crop_margin if margin is None else float(margin)
         for i, (img, s) in enumerate(zip(images, shapes)):
             img = np.asarray(img)
             if img.ndim not in (2, 3):
                 raise ValueError(f"image {i}: expected (H, W) or (H, W, 3), got shape {img.shape}")
             h, w = img.shape[:2]
-            x0, y0, x1, y1 = _crop_box(s, h, w, self.crop_margin, f)
+            x0, y0, x1, y1 = _crop_box(s, h, w, margin, f)
             grey = _grey(img[y0:y1, x0:x1])
             origins[i] = (x0, y0)
             out.append(
@@ -1202,13 +1217,17 @@ class Fitter:
         return out, origins
 
     # ------------------------------------------------------------------ fitting
-    def fit(self, image: np.ndarray, initial_shape: np.ndarray) -> FitResult:
-        return self.fit_batch([image], [initial_shape])[0]
+    def fit(self, image: np.ndarray, initial_shape: np.ndarray, near: bool = False) -> FitResult:
+        return self.fit_batch([image], [initial_shape], near)[0]
 
-    def fit_batch(self, images, initial_shapes) -> list[FitResult]:
+    def fit_batch(self, images, initial_shapes, near: bool = False) -> list[FitResult]:
         """Fit every ``(image, initial image-space shape)`` pair; with OpenCL every
         level of the whole batch is one launch (one work-group per face). Returns
-        one :class:`FitResult` each."""
+        one :class:`FitResult` each.
+
+        ``near``: the starts are near the answer (the tracker's start from the previous frame's
+        fit): each face is cropped with ``near_crop_margin`` instead of ``crop_margin`` (fewer
+        pixels to grey, resize, blur and upload). Restarts are cropped as usual."""
         F = len(images)
         if F != len(initial_shapes):
             raise ValueError(f"{F} images but {len(initial_shapes)} initial shapes")
@@ -1217,13 +1236,13 @@ class Fitter:
         shapes = np.stack([np.asarray(s, dtype=np.float64).reshape(68, 2) for s in initial_shapes])
         if self.kernels is not None:
             with self.kernels.lock:
-                return self._with_restarts(images, shapes)
-        return self._with_restarts(images, shapes)
+                return self._with_restarts(images, shapes, near)
+        return self._with_restarts(images, shapes, near)
 
-    def _with_restarts(self, images, shapes: np.ndarray) -> list[FitResult]:
+    def _with_restarts(self, images, shapes: np.ndarray, near: bool = False) -> list[FitResult]:
         """:meth:`_fit_batch`, then the restarts of the faces whose fit scored above
         ``restart_quality`` (all of them in one batch), each face keeping its lowest residual."""
-        results = self._fit_batch(images, shapes)
+        results = self._fit_batch(images, shapes, near)
         if self.restart_quality is None:
             return results
         redo = [f for f, r in enumerate(results) if r.diverged or not r.quality <= self.restart_quality]
@@ -1247,9 +1266,9 @@ class Fitter:
         tol = self.tol if li == 0 else self.coarse_tol
         return (sim, self.coarse_tol, self.max_iters[li], tol, self.patience, self.composition, li == 0)
 
-    def _fit_batch(self, images, shapes: np.ndarray) -> list[FitResult]:
+    def _fit_batch(self, images, shapes: np.ndarray, near: bool = False) -> list[FitResult]:
         F = len(images)
-        per_face, origins = self._level_images(images, shapes)
+        per_face, origins = self._level_images(images, shapes, self.near_crop_margin if near else None)
         n_levels = len(self.levels)
         top = n_levels - 1
         c = self.project(top, to_level(shapes - origins[:, None, :], self.levels[top].image_scale))

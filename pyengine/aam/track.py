@@ -254,7 +254,7 @@ class Tracker:
 
         def attempt(source, start) -> TrackResult | None:
             nonlocal reason, last, sigma_only
-            r = self.fit(image, start)
+            r = self.fit(image, start, near=source == "track")
             last = r
             why = self.failure(r, np.shape(image))
             if not why and _inside_any(r.shape.mean(axis=0), exclude):
@@ -297,8 +297,9 @@ class Tracker:
         q = None if last is None or not np.isfinite(last.quality) else float(last.quality)
         return TrackResult(False, None, q, "none", reason, last)
 
-    def fit(self, image: np.ndarray, start: np.ndarray) -> FitResult:
-        """The model fitted to ``image`` from the image-space shape ``start``.
+    def fit(self, image: np.ndarray, start: np.ndarray, near: bool = False) -> FitResult:
+        """The model fitted to ``image`` from the image-space shape ``start`` (``near``: the start is
+        the previous frame's fit, :meth:`pyengine.aam.fit.Fitter.fit_batch`).
 
         A face larger than ``max_face_px`` (``max_face_scale`` × the fine level's reference) is
         fitted on the crop around ``start`` (``PRESCALE_MARGIN`` face sizes on each side) shrunk
@@ -311,11 +312,11 @@ class Tracker:
         s = np.asarray(start, dtype=np.float64)
         fit = self.fitter.fit if self.batcher is None else self.batcher.fit
         if self.max_face_px is None or not np.all(np.isfinite(s)):
-            return fit(image, s)
+            return fit(image, s, near)
         lo, hi = s.min(axis=0), s.max(axis=0)
         size = float(max(hi - lo))
         if size <= self.max_face_px:
-            return fit(image, s)
+            return fit(image, s, near)
         import cv2
 
         a = np.asarray(image)
@@ -325,11 +326,11 @@ class Tracker:
         x0, y0 = max(0, int(np.floor(lo[0] - m))), max(0, int(np.floor(lo[1] - m)))
         cw, ch = (min(w, int(np.ceil(hi[0] + m)) + 1) - x0) // k, (min(h, int(np.ceil(hi[1] + m)) + 1) - y0) // k
         if cw < 2 or ch < 2:  # the shape is (almost) outside the image: nothing to resize
-            return fit(image, s)
+            return fit(image, s, near)
         small = cv2.resize(a[y0 : y0 + k * ch, x0 : x0 + k * cw], (cw, ch), interpolation=cv2.INTER_AREA)
         scale = 1.0 / k
         origin = np.array([x0, y0], dtype=np.float64)
-        r = fit(small, (s - origin + 0.5) * scale - 0.5)
+        r = fit(small, (s - origin + 0.5) * scale - 0.5, near)
         self.prescaled += 1
         r.shape = (r.shape + 0.5) / scale - 0.5 + origin
         from .model import to_level
@@ -388,7 +389,6 @@ class Tracker:
         return from_level(self.fitter.shape_of(0, f(c, np.sqrt(68.0) * max(eye, 1.0))), scale)
 
 
-
 class FitBatcher:
     """The fits of several trackers of one model, each in a thread of its own (one per stream:
     ``pyengine bench stream --streams N``), run together: one :meth:`~pyengine.aam.fit.Fitter.fit_batch`
@@ -425,8 +425,8 @@ class FitBatcher:
             self.streams = max(1, self.streams - 1)
             self._cond.notify_all()
 
-    def fit(self, image, start) -> FitResult:
-        slot: dict = {}
+    def fit(self, image, start, near: bool = False) -> FitResult:
+        slot: dict = {"near": bool(near)}
         with self._cond:
             self._queue.append((image, start, slot))
             self._cond.notify_all()
@@ -443,7 +443,10 @@ class FitBatcher:
                     sl["batch"] = True
         if batch is not None:
             try:
-                results, error = self.fitter.fit_batch([b[0] for b in batch], [b[1] for b in batch]), None
+                # one launch for all: the "near" fit (the smaller crop) only when every face in it
+                # starts near
+                near_all = all(b[2]["near"] for b in batch)
+                results, error = self.fitter.fit_batch([b[0] for b in batch], [b[1] for b in batch], near_all), None
             except BaseException as e:  # noqa: BLE001 - every caller of the batch gets it
                 results, error = None, e
             with self._cond:
