@@ -201,12 +201,12 @@ def test_component_weight_is_the_gaussian_of_the_component_mask(foreign):
     assert g.min() == 0.0 and g.max() == pytest.approx(1.0)  # bare-face pixels far from any component, and deep inside
     g = (g - g.min()) / (g.max() - g.min())
     d = ndimage.distance_transform_edt(np.pad(face, 1))[1:-1, 1:-1]  # to the nearest pixel outside the face
-    u = np.clip((d - 0.5) / 6.0, 0.0, 1.0)
-    fade = u * u * (3 - 2 * u)  # the silhouette: smoothstep over 6 px
+    u = np.clip((d - 0.5) / colour.FACE_FEATHER, 0.0, 1.0)
+    fade = u * u * (3 - 2 * u)  # the silhouette: smoothstep over the face layer's feather (18 px)
     want = np.where(inner & ~holes, g * fade, 0.0)
     # exact away from the silhouette; along it, OpenCV's 5×5-mask distance differs a little from the exact one
     off = fade == 1.0
-    assert off[inner].mean() > 0.8
+    assert off[inner].mean() > 0.6  # (the eyes reach the silhouette at the brows)
     np.testing.assert_allclose(m.w_c[off], want[off], atol=1e-5)
     np.testing.assert_allclose(m.w_c, want, atol=0.05)
     assert np.all(m.w_c <= m.silhouette + 1e-6)  # a component fades out with the face at the silhouette
@@ -214,11 +214,11 @@ def test_component_weight_is_the_gaussian_of_the_component_mask(foreign):
     assert m.w_c.dtype == np.float32 and m.w_c.min() == 0.0 and m.w_c.max() == pytest.approx(1.0)
     assert np.all(m.w_c[~inner | holes] == 0.0)
     inside = ndimage.distance_transform_edt(inner | holes)  # to the nearest pixel of neither
-    assert np.all(m.w_c[inner & (inside > n + 1)] > 0.99)
+    assert np.all(m.w_c[inner & (inside > n + 1) & off] > 0.99)  # (off the silhouette's fade)
     assert m.w_c[inner & ~holes & (inside <= 1.5) & off].max() < 0.15  # ramped down where the bare face begins
     # the bare face's weight W_b is the rest: all of it on the skin, none deep inside a component
     np.testing.assert_allclose(m.w_b[m.skin], 1.0)
-    assert np.all(m.w_b[inner & (inside > n + 1)] < 0.01)
+    assert np.all(m.w_b[inner & (inside > n + 1) & off] < 0.01)
     # skin reference excludes the components and is well inside the silhouette
     assert not np.any(m.skin & inner) and np.all(m.silhouette[m.skin] == 1.0)
 

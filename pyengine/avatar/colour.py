@@ -21,7 +21,8 @@ face size, scaled to the template's) of the binary mask of all inner components,
 normalised to [0, 1] and kept inside the components' own coverage;
 ``W_b = 1 − W_c``; the ramp is where a component meets the bare face (not
 at the openings, nor at the silhouette, where the component fades with the
-face instead). Carried as the component layers' (premultiplied) alpha
+face instead, over the face layer's own feather :data:`FACE_FEATHER`).
+Carried as the component layers' (premultiplied) alpha
 over an opaque bare face, source-over compositing *is* Eq. 17. The bare face
 layer's alpha is a feathered silhouette (:func:`silhouette_alpha`).
 """
@@ -585,7 +586,9 @@ def template_masks(
     # openings (covered by the missing-texture layer) and the outside of the
     # face (the brows lie on the silhouette) count as component for the blur,
     # and there the component fades out with the silhouette, like the face.
-    w_c = blend_weights(inner | holes | ~face, ksize) * sil
+    # ... and fade out with the bare face layer's own feather (FACE_FEATHER, drawn at the face's size), so
+    # a component ends at the silhouette (the eyes at the brows) no sharper than the face around it
+    w_c = blend_weights(inner | holes | ~face, ksize) * silhouette_alpha(face, max(feather, FACE_FEATHER))
     w_c = np.where(holes | ~inner, 0.0, w_c).astype(np.float32)
     inner &= ~holes
     for c in comps:
