@@ -58,24 +58,6 @@ impl BoxMap {
         }
         Ok(())
     }
-
-    /// Frame position of box pixel `k` for landmarks `points` (`x, y` pairs),
-    /// in float32 like the reference's sparse product; `None` off the mesh.
-    #[inline]
-    fn position(&self, k: usize, points: &[f32]) -> Option<(f32, f32)> {
-        if !self.has[k] {
-            return None;
-        }
-        let (v, w) = (&self.vertices[k], &self.weights[k]);
-        let mut x = 0f32;
-        let mut y = 0f32;
-        for j in 0..3 {
-            let i = v[j] as usize;
-            x += w[j] * points[2 * i];
-            y += w[j] * points[2 * i + 1];
-        }
-        Some((x, y))
-    }
 }
 
 /// `rint(clip(v, 0, 255))` (half to even, like numpy's `rint`) without a
@@ -153,10 +135,16 @@ pub struct Cells {
 
 impl Cells {
     /// Bilinear sample at frame position `(x, y)`, 0 outside the grid.
-    #[inline]
     pub fn sample(&self, x: f64, y: f64) -> f32 {
-        let u = ((x - self.x0) / self.c) as f32;
-        let v = ((y - self.y0) / self.c) as f32;
+        self.sample_cells(
+            ((x - self.x0) / self.c) as f32,
+            ((y - self.y0) / self.c) as f32,
+        )
+    }
+
+    /// Bilinear sample at `(u, v)` in cell units (cell `(i, j)` at `(j, i)`), 0 outside the grid.
+    #[inline(always)]
+    pub fn sample_cells(&self, u: f32, v: f32) -> f32 {
         let (nx, ny) = (self.nx, self.ny);
         if !(u > -1.0 && v > -1.0 && u < nx as f32 && v < ny as f32) {
             return 0.0; // (NaN too)
@@ -333,15 +321,35 @@ pub fn inside_outline(map: &BoxMap, source: &[f64], target: &[f64], soft: f64) -
         [hi[0] + pad, hi[1] + pad],
         sigma,
     );
-    let tgt: Vec<f32> = target.iter().map(|&v| v as f32).collect();
+    // the landmarks in cell units (a pixel's barycentric weights sum to 1, so its position
+    // in cells is the same combination of them), the values × 255
+    let tgt: Vec<[f32; 2]> = (0..n)
+        .map(|i| {
+            [
+                ((target[2 * i] - cells.x0) / cells.c) as f32,
+                ((target[2 * i + 1] - cells.y0) / cells.c) as f32,
+            ]
+        })
+        .collect();
+    let scaled = Cells {
+        values: cells.values.iter().map(|v| 255.0 * v).collect(),
+        ..cells
+    };
     // an off-mesh pixel reads the reference's position 0 of its box: the box's first corner
-    let corner = (lo[0] - pad, lo[1] - pad);
-    let out = (0..map.h * map.w)
-        .map(|k| {
-            let (x, y) = map
-                .position(k, &tgt)
-                .map_or(corner, |(x, y)| (x as f64, y as f64));
-            to_u8(255.0 * cells.sample(x, y))
+    let corner = to_u8(scaled.sample_cells(0.0, 0.0));
+    let out = map
+        .vertices
+        .iter()
+        .zip(&map.weights)
+        .zip(&map.has)
+        .map(|((v, w), &on)| {
+            if !on {
+                return corner;
+            }
+            let (a, b, c) = (tgt[v[0] as usize], tgt[v[1] as usize], tgt[v[2] as usize]);
+            let u = w[0] * a[0] + w[1] * b[0] + w[2] * c[0];
+            let v = w[0] * a[1] + w[1] * b[1] + w[2] * c[1];
+            to_u8(scaled.sample_cells(u, v))
         })
         .collect();
     Some(out)
