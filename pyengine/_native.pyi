@@ -73,6 +73,17 @@ def wgpu_adapter() -> str:
     ``RuntimeError`` saying why when there is none (no Vulkan driver, or a
     build without the ``wgpu`` feature)."""
 
+def robust_distributions(
+    boxes: Sequence[NDArray[np.float32]],
+    groups: Sequence[tuple[int, NDArray[np.int64], NDArray[np.float64] | None]],
+    cutoff: float = 6.25,
+    iters: int = 4,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Eq. 16's robust colour distributions (``pyengine.avatar.colour.robust_distributions``)
+    of ``groups`` ``(box index, rows (k,) int64, weights (k,) float64 or None)`` of pixels
+    gathered from ``boxes`` (``(n, 4) float32``, RGB first, clipped below at 0): ``(means
+    (G, 3), covariances (G, 3, 3))`` float64. The GIL is released while computing."""
+
 class CloneSynth:
     """Clone-mode texture synthesis of an avatar's components (Eq. 14–15),
     the matrices registered once (``pyengine.avatar.native_transfer``)."""

@@ -11,8 +11,9 @@
 //! dispatches to them ([`composite`], [`Backend`]). [`synth`] is the
 //! clone-mode texture synthesis of the streaming transfer (Eq. 14–15);
 //! [`outline`] the keep mask that holds a wider avatar inside the person's
-//! outline.
+//! outline; [`colour`] Eq. 16's robust colour statistics.
 
+pub mod colour;
 pub mod compose;
 pub mod layer;
 pub mod outline;

@@ -295,6 +295,106 @@ fn owned<T: Element + Copy, D: numpy::ndarray::Dimension>(
     Ok((slice(&r, what)?.to_vec(), a.shape().to_vec()))
 }
 
+/// Eq. 16's robust colour distributions (`engine_rs::colour`) of several
+/// groups of pixels gathered from `boxes` (`(n, 4) float32`, RGB first):
+/// `groups` is a sequence of `(box index, rows (k,) int64, weights (k,)
+/// float64 or None)`. Returns `(means (G, 3), covariances (G, 3, 3))`
+/// float64; the GIL is released while computing.
+#[pyfunction]
+#[pyo3(signature = (boxes, groups, cutoff=6.25, iters=4))]
+fn robust_distributions<'py>(
+    py: Python<'py>,
+    boxes: &Bound<'py, PyAny>,
+    groups: &Bound<'py, PyAny>,
+    cutoff: f64,
+    iters: usize,
+) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>)> {
+    let bseq = boxes
+        .cast::<PySequence>()
+        .map_err(|_| value_error("boxes: expected a sequence of arrays".into()))?;
+    let mut box_arrays = Vec::with_capacity(bseq.len()?);
+    for bi in 0..bseq.len()? {
+        let what = format!("box {bi}");
+        let a = typed_array::<f32, numpy::Ix2>(
+            &bseq.get_item(bi)?,
+            &what,
+            &[None, Some(4)],
+            "(n, 4) float32",
+        )?;
+        box_arrays.push(readonly(&a, &what)?);
+    }
+    let gseq = groups
+        .cast::<PySequence>()
+        .map_err(|_| value_error("groups: expected a sequence of tuples".into()))?;
+    struct G<'py> {
+        b: usize,
+        rows: PyReadonlyArray<'py, i64, numpy::Ix1>,
+        weights: Option<PyReadonlyArray<'py, f64, numpy::Ix1>>,
+    }
+    let mut gs = Vec::with_capacity(gseq.len()?);
+    for gi in 0..gseq.len()? {
+        let item = gseq.get_item(gi)?;
+        let t = item.cast::<PyTuple>().map_err(|_| {
+            value_error(format!("group {gi}: expected a tuple (box, rows, weights)"))
+        })?;
+        if t.len() != 3 {
+            return Err(value_error(format!(
+                "group {gi}: expected 3 items (box, rows, weights), got {}",
+                t.len()
+            )));
+        }
+        let b: usize = t.get_item(0)?.extract()?;
+        if b >= box_arrays.len() {
+            return Err(value_error(format!(
+                "group {gi}: box {b} out of range 0..{}",
+                box_arrays.len()
+            )));
+        }
+        let what = format!("group {gi} rows");
+        let r = typed_array::<i64, numpy::Ix1>(&t.get_item(1)?, &what, &[None], "(k,) int64")?;
+        let k = r.shape()[0];
+        let rows = readonly(&r, &what)?;
+        let wobj = t.get_item(2)?;
+        let weights = if wobj.is_none() {
+            None
+        } else {
+            let what = format!("group {gi} weights");
+            let w = typed_array::<f64, numpy::Ix1>(
+                &wobj,
+                &what,
+                &[Some(k)],
+                &format!("({k},) float64"),
+            )?;
+            Some(readonly(&w, &what)?)
+        };
+        gs.push(G { b, rows, weights });
+    }
+    let mut views = Vec::with_capacity(gs.len());
+    for (gi, g) in gs.iter().enumerate() {
+        views.push(crate::colour::Group {
+            box_values: slice(&box_arrays[g.b], &format!("box {}", g.b))?,
+            rows: slice(&g.rows, &format!("group {gi} rows"))?,
+            weights: match &g.weights {
+                Some(w) => Some(slice(w, &format!("group {gi} weights"))?),
+                None => None,
+            },
+        });
+    }
+    let out = py
+        .detach(|| crate::colour::robust_distributions(&views, cutoff, iters))
+        .map_err(value_error)?;
+    let n = out.len();
+    let means: Vec<f64> = out.iter().flat_map(|d| d.mean).collect();
+    let covs: Vec<f64> = out
+        .iter()
+        .flat_map(|d| d.cov.into_iter().flatten())
+        .collect();
+    Ok((
+        PyArray::from_vec(py, means).reshape([n, 3])?.into_any(),
+        PyArray::from_vec(py, covs).reshape([n, 3, 3])?.into_any(),
+    ))
+}
+
 /// Clone-mode texture synthesis of an avatar's components (Eq. 14–15), the
 /// matrices registered once; `run` does every component with the GIL
 /// released. See `engine_rs::synth`.
@@ -601,6 +701,7 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(composite, m)?)?;
     m.add_function(wrap_pyfunction!(backends, m)?)?;
     m.add_function(wrap_pyfunction!(wgpu_adapter, m)?)?;
+    m.add_function(wrap_pyfunction!(robust_distributions, m)?)?;
     m.add_class::<CloneSynth>()?;
     m.add_class::<InsideOutline>()?;
     Ok(())

@@ -118,3 +118,29 @@ def inside_outline_native(part):
         has = np.diff(part.grid_map.tocsr().indptr)[:n] > 0
         _INSIDE[key] = _native.InsideOutline(part.h, part.w, verts, weights, np.ascontiguousarray(has), N_POINTS)
     return _INSIDE[key]
+
+
+def robust_distributions(boxes: dict, groups: list) -> list | None:
+    """:func:`pyengine.avatar.colour.robust_distributions` in Rust (``pyengine._native``, the
+    GIL released) of ``groups``, each ``(box name, rows, weights or None)``: the rows of
+    ``boxes[name]`` ((n, 4) float32, RGB clipped below at 0), gathered in Rust. None without
+    the native module or when a box is not float32 (the caller then takes the numpy path)."""
+    try:
+        from .. import _native
+    except ImportError:
+        return None
+    if not hasattr(_native, "robust_distributions"):
+        return None
+    from .colour import ColourDistribution
+
+    names = list(dict.fromkeys(b for b, _, _ in groups))
+    arrays = [boxes[b] for b in names]
+    if any(a.dtype != np.float32 or a.ndim != 2 or not a.flags.c_contiguous for a in arrays):
+        return None
+    index = {b: k for k, b in enumerate(names)}
+    spec = [
+        (index[b], np.asarray(rows, dtype=np.int64), None if w is None else np.asarray(w, dtype=np.float64))
+        for b, rows, w in groups
+    ]
+    means, covs = _native.robust_distributions(arrays, spec)
+    return [ColourDistribution(mean=m, cov=c) for m, c in zip(means, covs)]

@@ -835,6 +835,8 @@ class Avatar:
     # ------------------------------------------------------------ fast path
     #: clone mode's synthesis in Rust when the native module has it (False: the numpy fast path)
     native_synthesis = True
+    #: Eq. 16's robust colour statistics in Rust when the native module has them (False: numpy)
+    native_colour = True
 
     def _native_clone(self):
         """The avatar's registered native synthesis (pyengine.avatar.native_transfer), or None."""
@@ -1007,16 +1009,20 @@ class Avatar:
             return v[:, :3]
 
         face = _part("face")
-        groups = {}
+        groups = {}  # key -> (box, its rows, their weights)
         if foreign or self.reference is not None:
-            groups["skin"] = (pixels("face", face.stat_index if self.reference is None else face.skin_index), None)
+            groups["skin"] = ("face", face.stat_index if self.reference is None else face.skin_index, None)
         for c in foreign:
             part = _part(c)
-            groups[c] = (pixels(c, part.border_index), part.border_weights)
+            groups[c] = (c, part.border_index, part.border_weights)
             ring = face.ring_index[c]
             if self.reference is None and self.skin == "local" and len(ring) >= 50:
-                groups[("ring", c)] = (pixels("face", ring), None)
-        dists = dict(zip(groups, colour.robust_distributions(list(groups.values()))))
+                groups[("ring", c)] = ("face", ring, None)
+        native = native_transfer.robust_distributions if self.native_colour else None
+        found = native(boxes, list(groups.values())) if native is not None else None
+        if found is None:  # the numpy reference (colour.robust_distributions)
+            found = colour.robust_distributions([(pixels(b, idx), w) for b, idx, w in groups.values()])
+        dists = dict(zip(groups, found))
         if to_source:  # the gain needs robust centres only: per-channel medians
             dists["skin_gain"] = colour.median_distribution(pixels("face", face.gain_index))
             dists["source"] = colour.median_distribution(source_skin)
