@@ -17,6 +17,10 @@ hair or the background a step of colour is no seam.
   per pixel, central differences) in the band of half-width ``b/2`` across
   the border,
 
+and, for the inner components, ``light``: the 90th percentile of L* over the
+component minus the median L* over the bare face (:func:`_light`; a pale
+lid inside a component, which the rings do not see),
+
 each computed on the output frame and on the unmodified input frame under
 the same rings: skin meets skin in the input too (brows, lid creases and
 lip lines are part of it), so the input's figures are the yardstick
@@ -43,6 +47,8 @@ BAND = 0.08
 #: The targets (issue 16): ΔE at most this much above the input's, gradient at most this factor of it.
 DE_MARGIN = 3.0
 GRAD_RATIO = 1.3
+#: The quantile of a component's L* that :func:`_light` compares with the skin's median (its lightest tenth).
+LIGHT_QUANTILE = 90.0
 
 
 @lru_cache(maxsize=1)
@@ -115,7 +121,8 @@ def regions(target_points: np.ndarray, shape: tuple[int, int], band: float = BAN
     f_out = ~face & (d_face > 0) & (d_face <= b)
     f_across = (face & (d_out <= 0.5 * b + 1)) | (~face & (d_face <= 0.5 * b + 1))
     rings["face"] = (f_in, f_out, f_across, _normal(d_face, d_out))
-    return {"box": (int(lo[0]), int(lo[1]), int(hi[0]) + 1, int(hi[1]) + 1), "b": b, "rings": rings, "bare": bare}
+    return {"box": (int(lo[0]), int(lo[1]), int(hi[0]) + 1, int(hi[1]) + 1), "b": b, "rings": rings, "bare": bare,
+            "components": comps}  # fmt: skip
 
 
 def lab(rgb: np.ndarray) -> np.ndarray:
@@ -149,7 +156,20 @@ def frame_seams(input_rgb: np.ndarray, output_rgb: np.ndarray, target_points: np
         de_o, g_o = _figures(lo, inside, outside, across, normal)
         de_i, g_i = _figures(li, inside, outside, across, normal)
         out[c] = {"de_out": de_o, "de_in": de_i, "grad_out": g_o, "grad_in": g_i}
+        if c in r["components"]:
+            out[c]["light_out"] = _light(lo, r["components"][c], r["bare"])
+            out[c]["light_in"] = _light(li, r["components"][c], r["bare"])
     return out
+
+
+def _light(lab_img: np.ndarray, component: np.ndarray, bare: np.ndarray, q: float = LIGHT_QUANTILE) -> float:
+    """How far the lightest part of a component stands above the face's skin: the ``q``
+    quantile of L* over the component minus the median L* over the bare face (a pale patch
+    inside a component, e.g. a lid lifted above the skin, shows here and not in the rings)."""
+    if component.sum() < 4 or bare.sum() < 4:
+        return float("nan")
+    lum = lab_img[..., 0]
+    return float(np.percentile(lum[component], q) - np.median(lum[bare]))
 
 
 def _skin_side(crop, bare, inside, outside, across, normal, b: float, cutoff: float = 9.0):
@@ -186,6 +206,8 @@ def summarise(per_frame: list[dict]) -> dict:
         m = {k: float(np.mean(v)) for k, v in vals.items()}
         m["de_excess"] = m["de_out"] - m["de_in"]
         m["grad_ratio"] = m["grad_out"] / m["grad_in"] if m["grad_in"] > 0 else float("inf")
+        if "light_out" in m:  # no target: how much lighter than the skin the component's lightest part is
+            m["light_excess"] = m["light_out"] - m["light_in"]
         m["ok"] = bool(m["de_excess"] <= DE_MARGIN and m["grad_ratio"] <= GRAD_RATIO)
         out[c] = {k: (round(v, 3) if isinstance(v, float) else v) for k, v in m.items()}
     return out
