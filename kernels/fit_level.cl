@@ -322,7 +322,8 @@ __kernel __attribute__((reqd_work_group_size(LS, 1, 1))) void fit_level(
 #if ROBUST
 // ------------------------------------------------------------------ robust fitting
 // Robust project-out IC (Gross, Matthews & Baker 2006), compiled with -DROBUST=1 (Huber) or
-// 2 (Tukey) and -DNT (mesh triangles) -DNTP (NT padded to 8) -DNB (histogram bins).
+// 2 (Tukey) and -DNT (mesh triangles) -DNTP (NT padded to 8) -DNB (histogram bins) -DREJECT
+// (ROBUST_TRIANGLE_MIN).
 // Its numpy reference is fit_level_ref with LevelData.robust set (iterate_ref's robust branch:
 // robust_eval_ref, robust_appearance_ref, robust_scale_ref, robust_weights_ref,
 // robust_step_ref, robust_quality_ref). Per iteration of the full stage (the similarity-first
@@ -330,7 +331,8 @@ __kernel __attribute__((reqd_work_group_size(LS, 1, 1))) void fit_level(
 //   A: e = I(W) - A0 (kept in scratch), Q^T (w_prev e), Q^T e, |e|^2;
 //   work-item 0: lambda_w = (sum_t W_t G_t)^-1 Q^T (w_prev e)   (G_t = Q_t^T Q_t per triangle);
 //   B: r = e - Q lambda_w (in scratch), sum r^2;  C: histogram of |r| -> sigma = 1.4826 median;
-//   D: w = psi(r / sigma) (in scratch), g = SD^T (w r);  E: W_t = mean w per triangle;
+//   D: w = psi(r / sigma) (in scratch), g = SD^T (w r);  E: W_t = mean w per triangle, the
+//   triangles with W_t < REJECT occluded (their pixels out of g, W_t = 0 in H_rho);
 //   H_rho = sum_t W_t H_t; work-item 0: dc = H_rho^-1 g, the robust quality, the update.
 // Extra per-face output after the plain kernel's: sigma (final_pass). scratch: per face
 // 2 PP floats (r, then w); the final pass leaves r there for the host.
@@ -442,6 +444,7 @@ __kernel __attribute__((reqd_work_group_size(LS, 1, 1))) void fit_level_robust(
     __local float c_l[NK];
     __local float best_c[NK];
     __local float Wt_l[NTP];
+    __local float Wh_l[NTP];  // the Hessian's triangle weights (0 on the occluded triangles)
     __local float M_l[(NK > NQ ? NK : NQ) * (NK > NQ ? NK : NQ)];
     __local float lam_l[NQ];
     __local float misc[4];  // bin width | sigma | - | rms(r)
@@ -593,13 +596,26 @@ __kernel __attribute__((reqd_work_group_size(LS, 1, 1))) void fit_level_robust(
                 }
                 for (int k = 0; k < NK; ++k) red[k * LS + lid] = HSUM8(acc[k]);
                 barrier(CLK_LOCAL_MEM_FENCE | CLK_GLOBAL_MEM_FENCE);
-                // E: the mean weight of every triangle
+                // E: the mean weight of every triangle; a triangle below REJECT is occluded as a
+                // whole (robust_reject_ref): its pixels leave g (each work-item takes its own
+                // triangles' share out of its own partial sums) and W_t = 0 in H_rho (Wh_l; the
+                // appearance fit keeps the plain weights, Wt_l)
                 for (int t = lid; t < NTP; t += LS) {
                     float s = 0.0f;
                     if (t < NT)
                         for (int i = tstart[t]; i < tstart[t + 1]; ++i) s += sw[perm[i]];
                     Wt_l[t] = s * invn[t];
+                    Wh_l[t] = Wt_l[t];
+                    if (t < NT && invn[t] > 0.0f && Wt_l[t] < REJECT) {
+                        Wh_l[t] = 0.0f;
+                        for (int i = tstart[t]; i < tstart[t + 1]; ++i) {
+                            const int p = perm[i];
+                            const float wr = sw[p] * sr[p];
+                            for (int k = 0; k < NK; ++k) red[k * LS + lid] -= SD[k * PP + p] * wr;
+                        }
+                    }
                 }
+                barrier(CLK_LOCAL_MEM_FENCE);
                 // g into tot[2 NQ + 1 ..] (tot[NQ .. 2 NQ] keeps the plain statistics)
                 for (int k = lid; k < NK; k += LS) {
                     float s = 0.0f;
@@ -609,7 +625,7 @@ __kernel __attribute__((reqd_work_group_size(LS, 1, 1))) void fit_level_robust(
                 barrier(CLK_LOCAL_MEM_FENCE);
                 for (int idx = lid; idx < NK * NK; idx += LS) {
                     float s = 0.0f;
-                    for (int t = 0; t < NTP; ++t) s += Wt_l[t] * Ht[idx * NTP + t];
+                    for (int t = 0; t < NTP; ++t) s += Wh_l[t] * Ht[idx * NTP + t];
                     M_l[idx] = s;
                 }
                 barrier(CLK_LOCAL_MEM_FENCE);

@@ -100,6 +100,11 @@ HIST_BINS = 64  # the median's histogram: HIST_BINS bins over [0, HIST_RANGE × 
 HIST_RANGE = 4.0
 ROBUST_MIN_ITERS = 3  # a robust stage stops at the tolerance only after this many iterations
 ROBUST_LEVELS = 1  # by default the finest levels fitted robustly (the coarser ones bring the fit into the basin)
+#: A mesh triangle whose mean robust weight falls below this is occluded as a whole: all its pixels get
+#: weight 0 (the outliers of an occluder come in regions, Gross, Matthews & Baker 2006's spatial coherence;
+#: Gaussian residuals give a mean Tukey weight of 0.915). Measured with ``pyengine bench look``'s fit error
+#: under a 30 % bar (0: off).
+ROBUST_TRIANGLE_MIN = 0.8
 PAD = 64  # reference pixels are padded to a multiple of this (the warp kernels' local size)
 LOCAL_DOTS = 16  # work-group size of the row_dots reduction (a power of 2)
 KERNEL_FILE = "fit.cl"
@@ -299,6 +304,20 @@ def robust_weights_ref(r: np.ndarray, sigma: np.ndarray, kind: str) -> np.ndarra
     raise ValueError(f"robust must be one of {ROBUST}, got {kind!r}")
 
 
+def robust_reject_ref(w: np.ndarray, ld: LevelData, threshold: float = ROBUST_TRIANGLE_MIN) -> np.ndarray:
+    """The weights ``w`` (F, P) with every mesh triangle whose mean weight ``W_t`` is below
+    ``threshold`` set to 0 (the whole triangle is taken as occluded: an occluder's outliers
+    come in regions, and the pixels of an occluded triangle whose residual happens to be small
+    — the occluder's own flat texture, its edge — would otherwise still pull the fit)."""
+    w = np.array(w, dtype=np.float64)
+    if threshold <= 0:
+        return w
+    tri = np.asarray(ld.level.pixel_tri, dtype=np.int64)
+    occluded = triangle_means_ref(w, ld) < threshold  # (F, NT)
+    w[:, : ld.P][occluded[:, tri]] = 0.0
+    return w
+
+
 def robust_step_ref(ld: LevelData, r: np.ndarray, w: np.ndarray, k: int) -> np.ndarray:
     """The robust Gauss–Newton step ``Δc = H_ρ⁻¹ SDᵀ(w ∘ r)`` (F, K; rows ``k..`` zero) of Gross,
     Matthews & Baker (2006) with the projected-out steepest-descent images, and their
@@ -440,7 +459,7 @@ def iterate_ref(ld: LevelData, images, c, diverged, iters, sim_only: bool, max_i
             # scale, the weighted step; the safeguard compares robust quality scores
             _, qe, ee, r, sig = robust_eval_ref(ld, images, active, ca, w_prev[active])
             w = robust_weights_ref(r, sig, ld.robust)
-            dc = robust_step_ref(ld, r, w, k)
+            dc = robust_step_ref(ld, r, robust_reject_ref(w, ld, ld.reject), k)
             q = robust_quality_ref(sig, qe, ee, ld)
             w_prev[active] = w
         else:
@@ -656,10 +675,12 @@ class CLKernels:
         )
 
     # -- the whole-level kernel (fit_level.cl, specialised per K, q and work-group size)
-    def level_program(self, K: int, q: int, robust: str | None = None, nt: int = 0):
+    def level_program(self, K: int, q: int, robust: str | None = None, nt: int = 0,
+                      reject: float = ROBUST_TRIANGLE_MIN):  # fmt: skip
         """``fit_level.cl`` built for ``K`` parameters and ``q`` span columns (cached); with
-        ``robust`` also kernel ``fit_level_robust`` for ``nt`` mesh triangles."""
-        key = (K, q, self.level_ls, robust, nt)
+        ``robust`` also kernel ``fit_level_robust`` for ``nt`` mesh triangles, occluding those of a
+        mean weight below ``reject`` (:func:`robust_reject_ref`)."""
+        key = (K, q, self.level_ls, robust, nt, float(reject))
         prg = self._level_programs.get(key)
         if prg is None:
             from .opencl import build_program
@@ -667,7 +688,8 @@ class CLKernels:
             opts = (f"-DNK={K}", f"-DNQ={q}", f"-DLS={self.level_ls}")
             if robust is not None:
                 ntp = -(-nt // 8) * 8
-                opts += (f"-DROBUST={ROBUST.index(robust)}", f"-DNT={nt}", f"-DNTP={ntp}", f"-DNB={HIST_BINS}")
+                opts += (f"-DROBUST={ROBUST.index(robust)}", f"-DNT={nt}", f"-DNTP={ntp}", f"-DNB={HIST_BINS}",
+                         f"-DREJECT={float(reject)!r}f")  # fmt: skip
             prg = self._level_programs[key] = build_program(self.ctx, LEVEL_KERNEL_FILE, options=opts)
         return prg
 
@@ -726,7 +748,7 @@ class CLKernels:
                 if dev.robust is None:
                     kernel = self.cl.Kernel(self.level_program(dev.K, dev.q), "fit_level")
                 else:
-                    prg = self.level_program(dev.K, dev.q, dev.robust, dev.NT)
+                    prg = self.level_program(dev.K, dev.q, dev.robust, dev.NT, dev.reject)
                     kernel = self.cl.Kernel(prg, "fit_level_robust")
                 dev.k_level[self.level_ls] = kernel
             extra = ()
@@ -791,6 +813,7 @@ class LevelData:
     R4: np.ndarray | None = None  # (4, P) update matrix of the similarity alone (the similarity-first stage)
     device: object = None  # _CLLevel when the OpenCL backend is used
     robust: str | None = None  # the robust error function (ROBUST), None: least squares
+    reject: float = ROBUST_TRIANGLE_MIN  # robust: triangles of a lower mean weight are occluded (robust_reject_ref)
 
     def __post_init__(self):
         a0 = np.asarray(self.level.A0, dtype=np.float64)
@@ -875,10 +898,12 @@ def _inv_hessian(H: np.ndarray) -> np.ndarray:
     return np.linalg.inv(H)
 
 
-def precompute(level: FitLevel, kernels: CLKernels | None = None, robust: str | None = None) -> LevelData:
+def precompute(level: FitLevel, kernels: CLKernels | None = None, robust: str | None = None,
+               reject: float = ROBUST_TRIANGLE_MIN) -> LevelData:  # fmt: skip
     """The per-level precompute: numpy references, or the OpenCL kernels when
     ``kernels`` is given (device buffers in ``.device``, host copies in float64).
-    ``robust``: also the per-triangle Hessians of the robust fit (:func:`robust_step_ref`)."""
+    ``robust``: also the per-triangle Hessians of the robust fit (:func:`robust_step_ref`);
+    ``reject``: its occluded triangles' threshold (:func:`robust_reject_ref`)."""
     a0img, mask, pix, tri_v = _frame_inputs(level)
     basis = np.asarray(level.basis, dtype=np.float64)
     P, K = level.n_pixels, basis.shape[1]
@@ -894,10 +919,10 @@ def precompute(level: FitLevel, kernels: CLKernels | None = None, robust: str | 
         H = row_dots_ref(SD, SD)
         R = combine_rows_ref(None, SD, _inv_hessian(H), 0.0)
         R4 = combine_rows_ref(None, SD[:4], _inv_hessian(H[:4, :4]), 0.0)
-        return LevelData(level, P, PP, K, x0, J, SD, H, R, Q, G, R4, robust=robust)
+        return LevelData(level, P, PP, K, x0, J, SD, H, R, Q, G, R4, robust=robust, reject=reject)
     dev = _CLLevel(kernels, level, a0img, mask, pix, tri_v, basis, x0, Q)
     ld = LevelData(level, P, PP, K, x0, dev.J_host, dev.SD_host, dev.H, dev.R_host, Q, G, dev.R4_host, device=dev,
-                   robust=robust)  # fmt: skip
+                   robust=robust, reject=reject)  # fmt: skip
     with kernels.lock:
         dev.consts = kernels.upload(level_consts(ld))
         if robust is not None:
@@ -993,6 +1018,7 @@ class _CLLevel:
         self.perm = kern.upload(_i32(ld.tri_order))
         self.tstart = kern.upload(_i32(ld.tri_start))
         self.robust = ld.robust
+        self.reject = ld.reject
 
 
 # ============================================================================
@@ -1100,7 +1126,9 @@ class Fitter:
     the OpenCL device (see :func:`pyengine.aam.opencl.get_context`).
     :attr:`backend` is the backend that runs. ``restarts``: refit from :data:`RESTARTS`
     variations of the start when the first fit scores above ``restart_quality`` (default: the
-    model's calibrated threshold; none for a bare :class:`FitLevel`).
+    model's calibrated threshold; none for a bare :class:`FitLevel`). ``robust``: the robust error
+    function of the finest ``robust_levels`` levels (:data:`ROBUST`), the mesh triangles of a mean
+    weight below ``robust_reject`` occluded as a whole (:func:`robust_reject_ref`; 0: off).
     """
 
     def __init__(
@@ -1117,6 +1145,7 @@ class Fitter:
         similarity_first: bool = True,
         robust: str | None = None,
         robust_levels: int = ROBUST_LEVELS,
+        robust_reject: float = ROBUST_TRIANGLE_MIN,
         restarts: bool = False,
         restart_quality: float | None = None,
         near_crop_margin: float = NEAR_CROP_MARGIN,
@@ -1145,7 +1174,8 @@ class Fitter:
         self.robust = robust
         self.backend = "opencl" if self.kernels is not None else "numpy"
         self.data = [
-            precompute(lv, self.kernels, robust if li < robust_levels else None) for li, lv in enumerate(self.levels)
+            precompute(lv, self.kernels, robust if li < robust_levels else None, robust_reject)
+            for li, lv in enumerate(self.levels)
         ]
         n = len(self.levels)
         mi = (max_iters,) * n if isinstance(max_iters, int) else tuple(max_iters)
