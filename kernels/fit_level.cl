@@ -331,11 +331,11 @@ __kernel __attribute__((reqd_work_group_size(LS, 1, 1))) void fit_level(
 //   A: e = I(W) - A0 (kept in scratch), Q^T (w_prev e), Q^T e, |e|^2;
 //   work-item 0: lambda_w = (sum_t W_t G_t)^-1 Q^T (w_prev e)   (G_t = Q_t^T Q_t per triangle);
 //   B: r = e - Q lambda_w (in scratch), sum r^2;  C: histogram of |r| -> sigma = 1.4826 median;
-//   D: w = psi(r / sigma) (in scratch), g = SD^T (w r);  E: W_t = mean w per triangle, the
-//   triangles with W_t < REJECT occluded (their pixels out of g, W_t = 0 in H_rho);
+//   D: w = psi(r / sigma) (in scratch);  E: W_t = mean w per triangle, the triangles with
+//   W_t < REJECT occluded (keep 0 on their pixels, W_t = 0 in H_rho);  D2: g = SD^T (w keep r);
 //   H_rho = sum_t W_t H_t; work-item 0: dc = H_rho^-1 g, the robust quality, the update.
 // Extra per-face output after the plain kernel's: sigma (final_pass). scratch: per face
-// 2 PP floats (r, then w); the final pass leaves r there for the host.
+// 3 PP floats (r, w, keep); the final pass leaves r there for the host.
 #define RW (2 * NQ + 1)
 #define RED_W (RW > NB + 1 ? (RW > NK ? RW : NK) : (NB + 1 > NK ? NB + 1 : NK))
 #define ROUTW (OUTW + 1)
@@ -435,7 +435,7 @@ __kernel __attribute__((reqd_work_group_size(LS, 1, 1))) void fit_level_robust(
     __global const float *invn,   // (NTP) 1 / pixels per triangle (0: none)
     __global const int *perm,     // (P) reference pixels grouped by triangle
     __global const int *tstart,   // (NT + 1) each triangle's first entry in perm
-    __global float *scratch,      // (F, 2 PP)
+    __global float *scratch,      // (F, 3 PP)
     const int min_iters) {
     const int f = get_group_id(0);
     const int lid = get_local_id(0);
@@ -458,8 +458,9 @@ __kernel __attribute__((reqd_work_group_size(LS, 1, 1))) void fit_level_robust(
     __global const float *im = buf + img_off + as_int(hd[0]);
     const int w = as_int(hd[1]), h = as_int(hd[2]);
     __global float *state = buf + st_off + f * st_w;
-    __global float *sr = scratch + (size_t)f * 2 * PP;  // e, then r
+    __global float *sr = scratch + (size_t)f * 3 * PP;  // e, then r
     __global float *sw = sr + PP;                       // w
+    __global float *sk = sw + PP;                       // keep: 0 on the occluded triangles' pixels
     const int n8 = PP / 8;
     const float wm1 = (float)(w - 1), hm1 = (float)(h - 1);
     const int8 lane = (int8)(0, 1, 2, 3, 4, 5, 6, 7);
@@ -575,10 +576,8 @@ __kernel __attribute__((reqd_work_group_size(LS, 1, 1))) void fit_level_robust(
             }
             barrier(CLK_LOCAL_MEM_FENCE);
             if (phase != PH_FINAL) {
-                // D: w = psi(r / sigma), g = SD^T (w r)
+                // D: w = psi(r / sigma)
                 const float sig = misc[1];
-                float8 acc[NK];
-                for (int k = 0; k < NK; ++k) acc[k] = (float8)(0.0f);
                 for (int j = lid; j < n8; j += LS) {
                     const float8 r = LOAD8(sr, j);
 #if ROBUST == 1
@@ -591,29 +590,32 @@ __kernel __attribute__((reqd_work_group_size(LS, 1, 1))) void fit_level_robust(
 #endif
                     wv = (lane + 8 * j) < P ? wv : (float8)(0.0f);
                     ((__global float8 *)sw)[j] = wv;
-                    const float8 wr = wv * r;
-                    for (int k = 0; k < NK; ++k) acc[k] += LOAD8(SD + k * PP, j) * wr;
                 }
-                for (int k = 0; k < NK; ++k) red[k * LS + lid] = HSUM8(acc[k]);
                 barrier(CLK_LOCAL_MEM_FENCE | CLK_GLOBAL_MEM_FENCE);
                 // E: the mean weight of every triangle; a triangle below REJECT is occluded as a
-                // whole (robust_reject_ref): its pixels leave g (each work-item takes its own
-                // triangles' share out of its own partial sums) and W_t = 0 in H_rho (Wh_l; the
-                // appearance fit keeps the plain weights, Wt_l)
+                // whole (robust_reject_ref): its pixels' keep (sk) is 0, and W_t = 0 in H_rho (Wh_l;
+                // the appearance fit keeps the plain weights, Wt_l)
                 for (int t = lid; t < NTP; t += LS) {
                     float s = 0.0f;
                     if (t < NT)
                         for (int i = tstart[t]; i < tstart[t + 1]; ++i) s += sw[perm[i]];
                     Wt_l[t] = s * invn[t];
-                    Wh_l[t] = Wt_l[t];
-                    if (t < NT && invn[t] > 0.0f && Wt_l[t] < REJECT) {
-                        Wh_l[t] = 0.0f;
-                        for (int i = tstart[t]; i < tstart[t + 1]; ++i) {
-                            const int p = perm[i];
-                            const float wr = sw[p] * sr[p];
-                            for (int k = 0; k < NK; ++k) red[k * LS + lid] -= SD[k * PP + p] * wr;
-                        }
+                    const float kv = Wt_l[t] < REJECT ? 0.0f : 1.0f;
+                    Wh_l[t] = kv * Wt_l[t];
+                    if (t < NT)
+                        for (int i = tstart[t]; i < tstart[t + 1]; ++i) sk[perm[i]] = kv;
+                }
+                barrier(CLK_LOCAL_MEM_FENCE | CLK_GLOBAL_MEM_FENCE);
+                // D2: g = SD^T (w keep r)
+                {
+                    float8 acc[NK];
+                    for (int k = 0; k < NK; ++k) acc[k] = (float8)(0.0f);
+                    for (int j = lid; j < n8; j += LS) {
+                        const float8 wr = LOAD8(sw, j) * LOAD8(sk, j) * LOAD8(sr, j);
+                        const float8 wz = (lane + 8 * j) < P ? wr : (float8)(0.0f);
+                        for (int k = 0; k < NK; ++k) acc[k] += LOAD8(SD + k * PP, j) * wz;
                     }
+                    for (int k = 0; k < NK; ++k) red[k * LS + lid] = HSUM8(acc[k]);
                 }
                 barrier(CLK_LOCAL_MEM_FENCE);
                 // g into tot[2 NQ + 1 ..] (tot[NQ .. 2 NQ] keeps the plain statistics)

@@ -737,7 +737,7 @@ class CLKernels:
         widths = [dev.K + dev.q + 5 + (dev.robust is not None) for dev, _, _ in levels]
         rob = [li for li, (dev, _, _) in enumerate(levels) if dev.robust is not None]
         if rob:
-            scratch = self.buffer("robust", 4 * F * 2 * max(levels[li][0].PP for li in rob))
+            scratch = self.buffer("robust", 4 * F * 3 * max(levels[li][0].PP for li in rob))
         out_offs = np.concatenate([[0], np.cumsum([F * w for w in widths])])
         obuf = self.buffer("out", 4 * int(out_offs[-1]))
         i32, f32 = np.int32, np.float32
@@ -785,7 +785,7 @@ class CLKernels:
                 res.qe, res.ee = o[:, K : K + q].copy(), o[:, K + q].copy()
                 if dev.robust is not None:  # σ, and the residual r left in the scratch buffer
                     res.sigma = o[:, K + q + 5].copy()
-                    r = self.read(scratch, (F, 2, dev.PP))
+                    r = self.read(scratch, (F, 3, dev.PP))
                     res.residual = r[:, 0, : dev.P].astype(np.float64)
             results.append(res)
         return results
