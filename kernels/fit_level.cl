@@ -45,6 +45,7 @@
 #define C_A0SUM (C_A0VAR + 1)
 #define C_P (C_A0SUM + 1)
 #define C_SIM2 (C_P + 1)
+#define C_ISD2 (C_SIM2 + 8)  // 1 / sd_k^2 of the NK - 4 shape modes (the robust step's prior)
 
 // Plain loads and vector ternaries in the per-pixel loop, no builtins: PoCL's CPU build
 // calls vload8, select, clamp, min, isfinite out of line (~2x slower). Rows start at multiples
@@ -323,7 +324,7 @@ __kernel __attribute__((reqd_work_group_size(LS, 1, 1))) void fit_level(
 // ------------------------------------------------------------------ robust fitting
 // Robust project-out IC (Gross, Matthews & Baker 2006), compiled with -DROBUST=1 (Huber) or
 // 2 (Tukey) and -DNT (mesh triangles) -DNTP (NT padded to 8) -DNB (histogram bins) -DREJECT
-// (ROBUST_TRIANGLE_MIN).
+// (ROBUST_TRIANGLE_MIN) -DPRIOR (ROBUST_SHAPE_PRIOR).
 // Its numpy reference is fit_level_ref with LevelData.robust set (iterate_ref's robust branch:
 // robust_eval_ref, robust_appearance_ref, robust_scale_ref, robust_weights_ref,
 // robust_step_ref, robust_quality_ref). Per iteration of the full stage (the similarity-first
@@ -333,7 +334,7 @@ __kernel __attribute__((reqd_work_group_size(LS, 1, 1))) void fit_level(
 //   B: r = e - Q lambda_w (in scratch), sum r^2;  C: histogram of |r| -> sigma = 1.4826 median;
 //   D: w = psi(r / sigma) (in scratch);  E: W_t = mean w per triangle, the triangles with
 //   W_t < REJECT occluded (keep 0 on their pixels, W_t = 0 in H_rho);  D2: g = SD^T (w keep r);
-//   H_rho = sum_t W_t H_t; work-item 0: dc = H_rho^-1 g, the robust quality, the update.
+//   H_rho = sum_t W_t H_t (+ the shape prior, -DPRIOR); work-item 0: dc = H_rho^-1 g, the robust quality, the update.
 // Extra per-face output after the plain kernel's: sigma (final_pass). scratch: per face
 // 3 PP floats (r, w, keep); the final pass leaves r there for the host.
 #define RW (2 * NQ + 1)
@@ -654,6 +655,21 @@ __kernel __attribute__((reqd_work_group_size(LS, 1, 1))) void fit_level_robust(
                     const float den2 = ee + 2.0f * ea + cs[C_A0VAR] - es * (es + 2.0f * cs[C_A0SUM]) / cs[C_P];
                     const float sd = sqrt(fmax(den2, 0.0f) / cs[C_P]);
                     q = den2 > 1e-9f ? fmin(misc[1] / fmax(sd, 1e-30f), 1.0f) : 1.0f;
+#if NK > 4
+                    if (PRIOR > 0.0f) {  // the shape modes' Gaussian prior (robust_step_ref)
+                        float pa = 1.0f, pb = 0.0f;
+                        for (int k = 0; k < 4; ++k) {
+                            pa += cs[C_SIM + k] * c_l[k];
+                            pb += cs[C_SIM + 4 + k] * c_l[k];
+                        }
+                        const float lam0 = PRIOR * misc[1] * misc[1] / fmax(pa * pa + pb * pb, 1e-30f);
+                        for (int k = 4; k < NK; ++k) {
+                            const float l = lam0 * cs[C_ISD2 + k - 4];
+                            M_l[k * NK + k] += l;
+                            tot[RW + k] += l * c_l[k];
+                        }
+                    }
+#endif
                     CHOL_SOLVE(M_l, NK, NK, (tot + RW), dcv);
                 }
                 // from here as fit_level: the safeguard, the composition, the tests

@@ -91,3 +91,29 @@ def test_landmarks_under_a_bar_drift_less_and_clean_tracking_is_unchanged(tracki
     assert np.nanmean(on[~hidden]) < np.nanmean(off[~hidden])
     c_on, c_off = np.nanmean(errors(fit.ROBUST_TRIANGLE_MIN, clean)), np.nanmean(errors(0.0, clean))
     assert c_on == pytest.approx(c_off, rel=0.05)
+
+
+def test_the_shape_prior_step_is_the_least_squares_solution_of_the_stacked_system():
+    """With unit weights the robust Hessian is SDᵀSD exactly, and the step with the prior is the
+    least-squares solution of [SDᵀ; √Λ] Δc ≈ [r; √Λ c] (the residual and the prior's rows stacked),
+    Λ = μ σ² / (s sd_k)² on the shape modes, s the pose's scale."""
+    model = trained()
+    ld = fit.precompute(model.levels[0], robust="tukey")
+    assert ld.prior == fit.ROBUST_SHAPE_PRIOR > 0 and ld.K > 4
+    rng = np.random.default_rng(7)
+    r = rng.normal(0, 5, (2, ld.P))
+    c = rng.normal(0, 3, (2, ld.K))
+    c[:, :4] = 0.0
+    c[1, 0] = 0.4  # face 1 at another scale
+    sigma = np.array([4.0, 6.0])
+    got = fit.robust_step_ref(ld, r, np.ones_like(r), ld.K, c, sigma)
+    sd = np.asarray(model.levels[0].shape_sd)
+    for f in range(2):
+        a1, b = (ld.sim @ c[f, :4])[:2]
+        lam = ld.prior * sigma[f] ** 2 / ((1 + a1) ** 2 + b**2) / sd**2
+        A = np.concatenate([ld.SD.T, np.concatenate([np.zeros((ld.K - 4, 4)), np.diag(np.sqrt(lam))], axis=1)])
+        y = np.concatenate([r[f], np.sqrt(lam) * c[f, 4:]])
+        want = np.linalg.lstsq(A, y, rcond=None)[0]
+        np.testing.assert_allclose(got[f], want, rtol=2e-5, atol=1e-7)  # (the step's ridge of 1e-6)
+    # without c and σ (or μ = 0) it is the plain robust step
+    np.testing.assert_allclose(fit.robust_step_ref(ld, r, np.ones_like(r), ld.K), r @ ld.R.T, rtol=2e-5, atol=1e-6)

@@ -105,6 +105,11 @@ ROBUST_LEVELS = 1  # by default the finest levels fitted robustly (the coarser o
 #: Gaussian residuals give a mean Tukey weight of 0.915). Measured with ``pyengine bench look``'s fit error
 #: under a 30 % bar (0: off).
 ROBUST_TRIANGLE_MIN = 0.8
+#: The robust step's Gaussian prior on the shape modes (robust_step_ref): ``μ σ² Σ_k (c_k / (s sd_k))²``
+#: added to the weighted residual ``Σ w r²``, ``σ`` the robust scale, ``s`` the pose's scale, ``sd_k`` the
+#: training set's spread of mode ``k``; ``μ`` stands for the pixels per independent residual (the
+#: residuals of neighbouring pixels are correlated). Measured with ``pyengine bench look`` (0: off).
+ROBUST_SHAPE_PRIOR = 30.0
 PAD = 64  # reference pixels are padded to a multiple of this (the warp kernels' local size)
 LOCAL_DOTS = 16  # work-group size of the row_dots reduction (a power of 2)
 KERNEL_FILE = "fit.cl"
@@ -318,16 +323,31 @@ def robust_reject_ref(w: np.ndarray, ld: LevelData, threshold: float = ROBUST_TR
     return w
 
 
-def robust_step_ref(ld: LevelData, r: np.ndarray, w: np.ndarray, k: int) -> np.ndarray:
+def robust_step_ref(ld: LevelData, r: np.ndarray, w: np.ndarray, k: int, c: np.ndarray | None = None,
+                    sigma: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
     """The robust Gauss–Newton step ``Δc = H_ρ⁻¹ SDᵀ(w ∘ r)`` (F, K; rows ``k..`` zero) of Gross,
     Matthews & Baker (2006) with the projected-out steepest-descent images, and their
     efficient Hessian: the weight taken constant on each mesh triangle ``t`` (its mean
     ``W_t``), ``H_ρ = Σ_t W_t H_t``, ``H_t = Σ_{x∈t} SD(x) SD(x)ᵀ`` (precomputed,
-    ``LevelData.Ht``). ``k = 4``: the similarity alone."""
+    ``LevelData.Ht``). ``k = 4``: the similarity alone.
+
+    With the parameters ``c`` (F, K) and the robust scale ``sigma`` (F,) and ``ld.prior`` μ > 0,
+    the step of the robust error plus a Gaussian prior on the shape modes (the MAP estimate:
+    what the visible face does not tell, the training set's spread does),
+    ``Σ w r² + μ σ² Σ_{k≥4} ((c − Δc)_k / (s sd_k))²`` with ``s² = (1 + a)² + b²`` the pose's
+    scale (``c``'s modes are in level pixels, ``sd`` in the reference frame's):
+    ``(H_ρ + Λ) Δc = SDᵀ(w ∘ r) + Λ c``, ``Λ = diag(μ σ² / (s sd_k)²)`` on the modes."""
     F = len(r)
     g = row_dots_ref(ld.SD[:k], w * r)  # (F, k)
     Wt = triangle_means_ref(w, ld)  # (F, NT)
     H = (Wt @ ld.Ht.reshape(len(ld.Ht), -1)).reshape(F, ld.K, ld.K)[:, :k, :k]
+    if c is not None and sigma is not None and ld.prior > 0 and k > 4:
+        raw = np.asarray(c, dtype=np.float64)[:, :4] @ ld.sim.T  # a − 1, b, tx, ty
+        lam = ld.prior * np.asarray(sigma, dtype=np.float64) ** 2 / ((1.0 + raw[:, 0]) ** 2 + raw[:, 1] ** 2)
+        lam = lam[:, None] * ld.inv_sd2[None, : k - 4]  # (F, k − 4)
+        H = H.copy()
+        H[:, 4:, 4:] += lam[:, :, None] * np.eye(k - 4)
+        g = g + np.concatenate([np.zeros((F, 4)), lam * np.asarray(c, dtype=np.float64)[:, 4:k]], axis=1)
     dc = np.zeros((F, ld.K))
     for f in range(F):
         dc[f, :k] = _solve_spd(H[f], g[f])
@@ -459,7 +479,7 @@ def iterate_ref(ld: LevelData, images, c, diverged, iters, sim_only: bool, max_i
             # scale, the weighted step; the safeguard compares robust quality scores
             _, qe, ee, r, sig = robust_eval_ref(ld, images, active, ca, w_prev[active])
             w = robust_weights_ref(r, sig, ld.robust)
-            dc = robust_step_ref(ld, r, robust_reject_ref(w, ld, ld.reject), k)
+            dc = robust_step_ref(ld, r, robust_reject_ref(w, ld, ld.reject), k, ca, sig)
             q = robust_quality_ref(sig, qe, ee, ld)
             w_prev[active] = w
         else:
@@ -676,11 +696,12 @@ class CLKernels:
 
     # -- the whole-level kernel (fit_level.cl, specialised per K, q and work-group size)
     def level_program(self, K: int, q: int, robust: str | None = None, nt: int = 0,
-                      reject: float = ROBUST_TRIANGLE_MIN):  # fmt: skip
+                      reject: float = ROBUST_TRIANGLE_MIN, prior: float = ROBUST_SHAPE_PRIOR):  # fmt: skip
         """``fit_level.cl`` built for ``K`` parameters and ``q`` span columns (cached); with
         ``robust`` also kernel ``fit_level_robust`` for ``nt`` mesh triangles, occluding those of a
-        mean weight below ``reject`` (:func:`robust_reject_ref`)."""
-        key = (K, q, self.level_ls, robust, nt, float(reject))
+        mean weight below ``reject`` (:func:`robust_reject_ref`), with the shape prior ``prior``
+        (:func:`robust_step_ref`)."""
+        key = (K, q, self.level_ls, robust, nt, float(reject), float(prior))
         prg = self._level_programs.get(key)
         if prg is None:
             from .opencl import build_program
@@ -689,7 +710,7 @@ class CLKernels:
             if robust is not None:
                 ntp = -(-nt // 8) * 8
                 opts += (f"-DROBUST={ROBUST.index(robust)}", f"-DNT={nt}", f"-DNTP={ntp}", f"-DNB={HIST_BINS}",
-                         f"-DREJECT={float(reject)!r}f")  # fmt: skip
+                         f"-DREJECT={float(reject)!r}f", f"-DPRIOR={float(prior)!r}f")  # fmt: skip
             prg = self._level_programs[key] = build_program(self.ctx, LEVEL_KERNEL_FILE, options=opts)
         return prg
 
@@ -748,7 +769,7 @@ class CLKernels:
                 if dev.robust is None:
                     kernel = self.cl.Kernel(self.level_program(dev.K, dev.q), "fit_level")
                 else:
-                    prg = self.level_program(dev.K, dev.q, dev.robust, dev.NT, dev.reject)
+                    prg = self.level_program(dev.K, dev.q, dev.robust, dev.NT, dev.reject, dev.prior)
                     kernel = self.cl.Kernel(prg, "fit_level_robust")
                 dev.k_level[self.level_ls] = kernel
             extra = ()
@@ -814,6 +835,7 @@ class LevelData:
     device: object = None  # _CLLevel when the OpenCL backend is used
     robust: str | None = None  # the robust error function (ROBUST), None: least squares
     reject: float = ROBUST_TRIANGLE_MIN  # robust: triangles of a lower mean weight are occluded (robust_reject_ref)
+    prior: float = ROBUST_SHAPE_PRIOR  # robust: the shape modes' prior μ (robust_step_ref)
 
     def __post_init__(self):
         a0 = np.asarray(self.level.A0, dtype=np.float64)
@@ -830,6 +852,8 @@ class LevelData:
         omega_b[0::2] = -B[1::2]
         omega_b[1::2] = B[0::2]
         self.rot = B.T @ omega_b  # (K, K)
+        sd = np.asarray(self.level.shape_sd, dtype=np.float64)
+        self.inv_sd2 = np.where(sd > 0, 1.0 / np.maximum(sd, 1e-300) ** 2, 0.0)  # 1 / sd_k² (0: no prior)
         if self.robust is not None:
             if self.robust not in ROBUST:
                 raise ValueError(f"robust must be one of {ROBUST}, got {self.robust!r}")
@@ -899,11 +923,12 @@ def _inv_hessian(H: np.ndarray) -> np.ndarray:
 
 
 def precompute(level: FitLevel, kernels: CLKernels | None = None, robust: str | None = None,
-               reject: float = ROBUST_TRIANGLE_MIN) -> LevelData:  # fmt: skip
+               reject: float = ROBUST_TRIANGLE_MIN, prior: float = ROBUST_SHAPE_PRIOR) -> LevelData:  # fmt: skip
     """The per-level precompute: numpy references, or the OpenCL kernels when
     ``kernels`` is given (device buffers in ``.device``, host copies in float64).
     ``robust``: also the per-triangle Hessians of the robust fit (:func:`robust_step_ref`);
-    ``reject``: its occluded triangles' threshold (:func:`robust_reject_ref`)."""
+    ``reject``: its occluded triangles' threshold (:func:`robust_reject_ref`), ``prior`` its shape
+    prior (:func:`robust_step_ref`)."""
     a0img, mask, pix, tri_v = _frame_inputs(level)
     basis = np.asarray(level.basis, dtype=np.float64)
     P, K = level.n_pixels, basis.shape[1]
@@ -919,10 +944,10 @@ def precompute(level: FitLevel, kernels: CLKernels | None = None, robust: str | 
         H = row_dots_ref(SD, SD)
         R = combine_rows_ref(None, SD, _inv_hessian(H), 0.0)
         R4 = combine_rows_ref(None, SD[:4], _inv_hessian(H[:4, :4]), 0.0)
-        return LevelData(level, P, PP, K, x0, J, SD, H, R, Q, G, R4, robust=robust, reject=reject)
+        return LevelData(level, P, PP, K, x0, J, SD, H, R, Q, G, R4, robust=robust, reject=reject, prior=prior)
     dev = _CLLevel(kernels, level, a0img, mask, pix, tri_v, basis, x0, Q)
     ld = LevelData(level, P, PP, K, x0, dev.J_host, dev.SD_host, dev.H, dev.R_host, Q, G, dev.R4_host, device=dev,
-                   robust=robust, reject=reject)  # fmt: skip
+                   robust=robust, reject=reject, prior=prior)  # fmt: skip
     with kernels.lock:
         dev.consts = kernels.upload(level_consts(ld))
         if robust is not None:
@@ -933,7 +958,8 @@ def precompute(level: FitLevel, kernels: CLKernels | None = None, robust: str | 
 def level_consts(ld: LevelData) -> np.ndarray:
     """The ``consts`` buffer of kernel ``fit_level`` (float32): basis (136, K), ``BᵀΩB`` (K, K),
     similarity rows 0 and 1 (2, 4), ``Qᵀ1``, ``QᵀA0``, ``‖A0 − mean A0‖²``, ``1ᵀA0``, ``P``, similarity
-    rows 2 and 3 (2, 4; the kernel's closed-form similarity displacement)."""
+    rows 2 and 3 (2, 4; the kernel's closed-form similarity displacement), ``1 / sd_k²`` of the
+    shape modes (K − 4; the robust step's prior)."""
     parts = [
         np.asarray(ld.level.basis, dtype=np.float64).ravel(),
         ld.rot.ravel(),
@@ -942,6 +968,7 @@ def level_consts(ld: LevelData) -> np.ndarray:
         ld.q_a0,
         [ld.a0_var, ld.a0_sum, float(ld.P)],
         ld.sim[2:].ravel(),
+        ld.inv_sd2,
     ]
     return _f32(np.concatenate([np.ravel(p) for p in parts]))
 
@@ -1018,7 +1045,7 @@ class _CLLevel:
         self.perm = kern.upload(_i32(ld.tri_order))
         self.tstart = kern.upload(_i32(ld.tri_start))
         self.robust = ld.robust
-        self.reject = ld.reject
+        self.reject, self.prior = ld.reject, ld.prior
 
 
 # ============================================================================
@@ -1128,7 +1155,8 @@ class Fitter:
     variations of the start when the first fit scores above ``restart_quality`` (default: the
     model's calibrated threshold; none for a bare :class:`FitLevel`). ``robust``: the robust error
     function of the finest ``robust_levels`` levels (:data:`ROBUST`), the mesh triangles of a mean
-    weight below ``robust_reject`` occluded as a whole (:func:`robust_reject_ref`; 0: off).
+    weight below ``robust_reject`` occluded as a whole (:func:`robust_reject_ref`; 0: off), the
+    shape modes held by a Gaussian prior of weight ``robust_prior`` (:func:`robust_step_ref`; 0: off).
     """
 
     def __init__(
@@ -1146,6 +1174,7 @@ class Fitter:
         robust: str | None = None,
         robust_levels: int = ROBUST_LEVELS,
         robust_reject: float = ROBUST_TRIANGLE_MIN,
+        robust_prior: float = ROBUST_SHAPE_PRIOR,
         restarts: bool = False,
         restart_quality: float | None = None,
         near_crop_margin: float = NEAR_CROP_MARGIN,
@@ -1174,7 +1203,7 @@ class Fitter:
         self.robust = robust
         self.backend = "opencl" if self.kernels is not None else "numpy"
         self.data = [
-            precompute(lv, self.kernels, robust if li < robust_levels else None, robust_reject)
+            precompute(lv, self.kernels, robust if li < robust_levels else None, robust_reject, robust_prior)
             for li, lv in enumerate(self.levels)
         ]
         n = len(self.levels)
