@@ -460,7 +460,9 @@ def test_similarity_part_of_the_warp_is_the_similarity_of_the_pixel_centres():
     got = np.stack([a1 * x - b * y + tx, b * x + a1 * y + ty])
     np.testing.assert_allclose(got, want, atol=1e-9 * np.abs(want).max())
     consts = fit.level_consts(ld)
-    np.testing.assert_allclose(consts[-8:], ld.sim[2:].ravel(), rtol=1e-6)  # rows 2, 3 at the end
+    n = ld.K - 4  # then the shape modes' 1 / sd² (the robust step's prior) at the end
+    np.testing.assert_allclose(consts[-8 - n : len(consts) - n], ld.sim[2:].ravel(), rtol=1e-6)  # rows 2, 3
+    np.testing.assert_allclose(consts[len(consts) - n :], 1.0 / np.asarray(lv.shape_sd) ** 2, rtol=1e-6)
 
 
 @needs_cl
