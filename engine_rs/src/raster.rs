@@ -173,11 +173,15 @@ fn shade_row_sse2<const COLOR: bool>(
         for (k, px) in row.chunks_exact_mut(4).enumerate() {
             let kf = k as f32;
             let (i, fx, fy) = tex.footprint(u0 + du * kf, v0 + dv * kf);
-            let t = _mm_unpacklo_epi8(_mm_loadl_epi64(base.add(i) as *const __m128i), zero);
-            let b = _mm_unpacklo_epi8(
-                _mm_loadl_epi64(base.add(i + tex.dy) as *const __m128i),
-                zero,
-            );
+            let t = _mm_loadl_epi64(base.add(i) as *const __m128i);
+            let b = _mm_loadl_epi64(base.add(i + tex.dy) as *const __m128i);
+            if _mm_cvtsi128_si64(_mm_or_si128(t, b)) == 0 {
+                // four transparent black texels: the sample is 0 whatever the colour matrix
+                // and keep mask do, and source-over of 0 leaves the pixel as it is
+                continue;
+            }
+            let t = _mm_unpacklo_epi8(t, zero);
+            let b = _mm_unpacklo_epi8(b, zero);
             let p00 = _mm_cvtepi32_ps(_mm_unpacklo_epi16(t, zero));
             let p01 = _mm_cvtepi32_ps(_mm_unpackhi_epi16(t, zero));
             let p10 = _mm_cvtepi32_ps(_mm_unpacklo_epi16(b, zero));
