@@ -84,6 +84,13 @@ def robust_distributions(
     gathered from ``boxes`` (``(n, 4) float32``, RGB first, clipped below at 0): ``(means
     (G, 3), covariances (G, 3, 3))`` float64. The GIL is released while computing."""
 
+def channel_middles(
+    groups: Sequence[tuple[NDArray[np.float32], NDArray[np.int64] | None]],
+) -> NDArray[np.float32]:
+    """Per channel (RGB) the two middle order statistics (their mean is the median) of each
+    group ``(values (n, C) float32, RGB first, rows (k,) int64 or None for all)``, clipped
+    below at 0: ``(G, 3, 2)`` float32 ``(lower, upper)``. The GIL is released while computing."""
+
 class CloneSynth:
     """Clone-mode texture synthesis of an avatar's components (Eq. 14–15),
     the matrices registered once (``pyengine.avatar.native_transfer``)."""

@@ -117,8 +117,43 @@ def test_native_colour_in_the_transfer(subject_models, alice_performance, kw):
         assert len(a) == len(b)
         n = 0
         for la, lb in zip(a, b):
+            assert np.array_equal(la.texture, lb.texture)  # (the forehead blend's skin: the same median)
             assert (la.color is None) == (lb.color is None)
             if la.color is not None:
                 np.testing.assert_allclose(la.color, lb.color, atol=1e-5)
                 n += 1
         assert n >= 3  # (the foreign mouth and eyes at least)
+
+
+@pytest.mark.parametrize("n", [1, 2, 7, 1000, 1001])
+def test_native_channel_medians_are_numpys(n):
+    """The gain's centres and the forehead blend's skin: np.median of the same pixels, exactly
+    (float32 pixels: the middle pair averaged in float32; wide: in float64)."""
+    from pyengine.avatar.transfer import Avatar
+
+    rng = np.random.default_rng(n)
+    box = np.empty((3 * n + 5, 4), np.float32)
+    box[:, :3] = rng.normal(120.0, 60.0, size=(len(box), 3))  # some below 0: clipped
+    box[:, 3] = 255.0
+    box[::7, 1] = 77.0  # ties
+    rows = rng.permutation(len(box))[:n].astype(np.int64)
+    skin = np.ascontiguousarray(np.abs(box[rows[::-1], :3]))
+    got = native_transfer.channel_medians([(box, rows), (skin, None)])
+    assert np.array_equal(got[0], colour.median_distribution(np.maximum(box[rows], 0.0)[:, :3]).mean)
+    assert np.array_equal(got[1], colour.median_distribution(skin).mean)
+    wide = native_transfer.channel_medians([(box, rows)], wide=True)[0]
+    assert np.array_equal(np.clip(wide, 0, 255), Avatar._forehead_skin(box[rows, :3]))
+    assert np.array_equal(got[0], np.median(np.maximum(box[rows, :3], 0.0), axis=0))  # and by definition
+
+
+def test_native_channel_medians_argument_checks():
+    from pyengine import _native
+
+    v = np.zeros((4, 4), np.float32)
+    with pytest.raises(ValueError, match="at least one pixel"):
+        _native.channel_middles([(v, np.zeros(0, np.int64))])
+    with pytest.raises(ValueError, match="row 4 out of range"):
+        _native.channel_middles([(v, np.array([4], np.int64))])
+    with pytest.raises(ValueError, match="RGB"):
+        _native.channel_middles([(np.zeros((4, 2), np.float32), None)])
+    assert native_transfer.channel_medians([(v.astype(np.float64), None)]) is None

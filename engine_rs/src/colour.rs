@@ -202,6 +202,62 @@ pub fn robust_distributions(
     Ok(out)
 }
 
+/// The two middle order statistics of `v` (equal for an odd length): the
+/// median is their mean. Reorders `v`; `None` when it is empty.
+pub fn middle_pair(v: &mut [f32]) -> Option<(f32, f32)> {
+    let n = v.len();
+    if n == 0 {
+        return None;
+    }
+    let k = n / 2;
+    let (left, hi, _) = v.select_nth_unstable_by(k, f32::total_cmp);
+    let hi = *hi;
+    if n % 2 == 1 {
+        return Some((hi, hi));
+    }
+    let lo = left.iter().copied().max_by(f32::total_cmp).unwrap_or(hi);
+    Some((lo, hi))
+}
+
+/// Per channel (RGB) the middle pair ([`middle_pair`]) of the rows `rows`
+/// (all for `None`) of `values` (`channels` per row, RGB first), clipped
+/// below at 0.
+pub fn channel_middles(
+    values: &[f32],
+    channels: usize,
+    rows: Option<&[i64]>,
+) -> Result<[(f32, f32); 3], String> {
+    if channels < 3 {
+        return Err(format!("{channels} channels: expected RGB first"));
+    }
+    let n_rows = values.len() / channels;
+    let idx: Vec<usize> = match rows {
+        None => (0..n_rows).collect(),
+        Some(r) => r
+            .iter()
+            .map(|&k| {
+                if k < 0 || k as usize >= n_rows {
+                    Err(format!("row {k} out of range 0..{n_rows}"))
+                } else {
+                    Ok(k as usize)
+                }
+            })
+            .collect::<Result<_, _>>()?,
+    };
+    if idx.is_empty() {
+        return Err("a colour median needs at least one pixel".into());
+    }
+    let mut out = [(0f32, 0f32); 3];
+    let mut v = vec![0f32; idx.len()];
+    for (c, o) in out.iter_mut().enumerate() {
+        for (d, &k) in v.iter_mut().zip(&idx) {
+            *d = values[k * channels + c].max(0.0);
+        }
+        *o = middle_pair(&mut v).expect("not empty");
+    }
+    Ok(out)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -280,6 +336,19 @@ mod tests {
                 .sum()
         };
         assert!((200..206).all(|k| dist(&boxv[4 * k..4 * k + 3]) > 100.0));
+    }
+
+    #[test]
+    fn middle_pairs_give_the_median() {
+        assert_eq!(middle_pair(&mut [3.0, 1.0, 2.0]), Some((2.0, 2.0)));
+        assert_eq!(middle_pair(&mut [4.0, 1.0, 3.0, 2.0]), Some((2.0, 3.0)));
+        assert_eq!(middle_pair(&mut [5.0]), Some((5.0, 5.0)));
+        assert_eq!(middle_pair(&mut []), None);
+        // rows 0 and 2 of three RGBA rows; the negative red clipped to 0
+        let v = [1.0, 2.0, 3.0, 9.0, 7.0, 7.0, 7.0, 9.0, -4.0, 6.0, 5.0, 9.0];
+        let m = channel_middles(&v, 4, Some(&[0, 2])).unwrap();
+        assert_eq!(m, [(0.0, 1.0), (2.0, 6.0), (3.0, 5.0)]);
+        assert!(channel_middles(&v, 4, Some(&[3])).is_err());
     }
 
     #[test]

@@ -395,6 +395,91 @@ fn robust_distributions<'py>(
     ))
 }
 
+/// Per channel the two middle order statistics (their mean is the median)
+/// of each of `groups`: `(values (n, C) float32 with C >= 3, RGB first, rows
+/// (k,) int64 or None for all)`, clipped below at 0. Returns `(G, 3, 2)`
+/// float32 `(lower, upper)`; the GIL is released while computing.
+#[pyfunction]
+fn channel_middles<'py>(
+    py: Python<'py>,
+    groups: &Bound<'py, PyAny>,
+) -> PyResult<Bound<'py, PyAny>> {
+    let gseq = groups
+        .cast::<PySequence>()
+        .map_err(|_| value_error("groups: expected a sequence of (values, rows) tuples".into()))?;
+    struct G<'py> {
+        values: PyReadonlyArray<'py, f32, numpy::Ix2>,
+        channels: usize,
+        rows: Option<PyReadonlyArray<'py, i64, numpy::Ix1>>,
+    }
+    let mut gs = Vec::with_capacity(gseq.len()?);
+    for gi in 0..gseq.len()? {
+        let item = gseq.get_item(gi)?;
+        let t = item
+            .cast::<PyTuple>()
+            .map_err(|_| value_error(format!("group {gi}: expected a tuple (values, rows)")))?;
+        if t.len() != 2 {
+            return Err(value_error(format!(
+                "group {gi}: expected 2 items (values, rows), got {}",
+                t.len()
+            )));
+        }
+        let what = format!("group {gi} values");
+        let v = typed_array::<f32, numpy::Ix2>(
+            &t.get_item(0)?,
+            &what,
+            &[None, None],
+            "(n, C) float32",
+        )?;
+        let channels = v.shape()[1];
+        let values = readonly(&v, &what)?;
+        let robj = t.get_item(1)?;
+        let rows = if robj.is_none() {
+            None
+        } else {
+            let what = format!("group {gi} rows");
+            let r = typed_array::<i64, numpy::Ix1>(&robj, &what, &[None], "(k,) int64")?;
+            Some(readonly(&r, &what)?)
+        };
+        gs.push(G {
+            values,
+            channels,
+            rows,
+        });
+    }
+    let mut views = Vec::with_capacity(gs.len());
+    for (gi, g) in gs.iter().enumerate() {
+        let values: &[f32] = if g.values.shape()[0] == 0 {
+            &[]
+        } else {
+            slice(&g.values, &format!("group {gi} values"))?
+        };
+        let rows = match &g.rows {
+            Some(r) if r.shape()[0] > 0 => Some(slice(r, &format!("group {gi} rows"))?),
+            Some(_) => Some(&[][..]),
+            None => None,
+        };
+        views.push((values, g.channels, rows));
+    }
+    let out = py
+        .detach(|| {
+            views
+                .iter()
+                .enumerate()
+                .map(|(gi, &(v, c, r))| {
+                    crate::colour::channel_middles(v, c, r).map_err(|e| format!("group {gi}: {e}"))
+                })
+                .collect::<Result<Vec<_>, _>>()
+        })
+        .map_err(value_error)?;
+    let n = out.len();
+    let flat: Vec<f32> = out
+        .iter()
+        .flat_map(|m| m.iter().flat_map(|&(a, b)| [a, b]))
+        .collect();
+    Ok(PyArray::from_vec(py, flat).reshape([n, 3, 2])?.into_any())
+}
+
 /// Clone-mode texture synthesis of an avatar's components (Eq. 14–15), the
 /// matrices registered once; `run` does every component with the GIL
 /// released. See `engine_rs::synth`.
@@ -702,6 +787,7 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(backends, m)?)?;
     m.add_function(wrap_pyfunction!(wgpu_adapter, m)?)?;
     m.add_function(wrap_pyfunction!(robust_distributions, m)?)?;
+    m.add_function(wrap_pyfunction!(channel_middles, m)?)?;
     m.add_class::<CloneSynth>()?;
     m.add_class::<InsideOutline>()?;
     Ok(())

@@ -144,3 +144,30 @@ def robust_distributions(boxes: dict, groups: list) -> list | None:
     ]
     means, covs = _native.robust_distributions(arrays, spec)
     return [ColourDistribution(mean=m, cov=c) for m, c in zip(means, covs)]
+
+
+def channel_medians(groups: list, wide: bool = False) -> list | None:
+    """Per-channel medians (RGB, clipped below at 0) of each ``(values, rows or None)`` in
+    ``groups`` (``values`` (n, C) float32, RGB first) in Rust (``pyengine._native``, the GIL
+    released): numpy's ``np.median`` of those pixels, the two middle values averaged in float32
+    (``wide``: in float64, as ``np.median`` does on a float64 copy). None without the native
+    module or when a ``values`` is not float32 (the caller then takes the numpy path)."""
+    try:
+        from .. import _native
+    except ImportError:
+        return None
+    if not hasattr(_native, "channel_middles"):
+        return None
+    spec = []
+    for values, rows in groups:
+        v = np.asarray(values)
+        if v.dtype != np.float32 or v.ndim != 2 or not v.flags.c_contiguous:
+            return None
+        spec.append((v, None if rows is None else np.asarray(rows, dtype=np.int64)))
+    mid = _native.channel_middles(spec)
+    lo, hi = mid[..., 0], mid[..., 1]
+    if wide:
+        med = (lo.astype(np.float64) + hi.astype(np.float64)) / 2.0
+    else:
+        med = ((lo + hi) / np.float32(2.0)).astype(np.float64)
+    return list(med)

@@ -835,7 +835,8 @@ class Avatar:
     # ------------------------------------------------------------ fast path
     #: clone mode's synthesis in Rust when the native module has it (False: the numpy fast path)
     native_synthesis = True
-    #: Eq. 16's robust colour statistics in Rust when the native module has them (False: numpy)
+    #: Eq. 16's robust colour statistics and the per-channel medians (the gain's centres, the
+    #: forehead blend's skin) in Rust when the native module has them (False: numpy)
     native_colour = True
 
     def _native_clone(self):
@@ -922,7 +923,12 @@ class Avatar:
             layers[-1].keep = crop_keep(occlusion, layers[-1], pts)
         if self.forehead_blend:
             part = _part("face")
-            skin = self._forehead_skin(np.take(boxes["face"], part.upper_index, axis=0)[:, :3])
+            med = native_transfer.channel_medians([(boxes["face"], part.upper_index)], wide=True) \
+                if self.native_colour else None  # fmt: skip
+            if med is not None:  # _forehead_skin in Rust
+                skin = np.clip(med[0], 0.0, 255.0)
+            else:
+                skin = self._forehead_skin(np.take(boxes["face"], part.upper_index, axis=0)[:, :3])
             fl = forehead_blend_layer(pts, sh["target_points"], skin, matrices.get("face"),
                                       silhouette_feather_px(sh["target_points"]), occlusion)  # fmt: skip
             if fl is not None:
@@ -1024,8 +1030,14 @@ class Avatar:
             found = colour.robust_distributions([(pixels(b, idx), w) for b, idx, w in groups.values()])
         dists = dict(zip(groups, found))
         if to_source:  # the gain needs robust centres only: per-channel medians
-            dists["skin_gain"] = colour.median_distribution(pixels("face", face.gain_index))
-            dists["source"] = colour.median_distribution(source_skin)
+            med = None
+            if self.native_colour:  # in Rust, the GIL released (numpy's np.median, exactly)
+                med = native_transfer.channel_medians([(boxes["face"], face.gain_index), (source_skin, None)])
+            if med is not None:
+                dists["skin_gain"], dists["source"] = (colour.ColourDistribution(m, np.zeros((3, 3))) for m in med)
+            else:
+                dists["skin_gain"] = colour.median_distribution(pixels("face", face.gain_index))
+                dists["source"] = colour.median_distribution(source_skin)
         if temporal:
             dists = {k: self.colour_filter((mode, method, k), d) for k, d in dists.items()}
         return self._matrices(dists, foreign, to_source, method)
