@@ -3,7 +3,9 @@ model's person only, in every frame that shows them.
 
 Each frame starts from the previous frame's fit, unless it starts a new shot
 (:func:`cut_signature`: the grey histogram of a strided thumbnail jumps by
-more than ``cut_threshold``), where the old shape says nothing. A fit
+more than ``cut_threshold``, or :func:`cut_layout`: the mean greys of a 4×4
+grid over it move by more than ``layout_threshold`` on average), where the old
+shape says nothing. A fit
 **fails** when
 
 * the parameters diverged, or the shape left the image,
@@ -73,6 +75,13 @@ ONE_EURO_BETA = (32.0, 512.0)
 ONE_EURO_D_CUTOFF = 1.0  # Hz, the velocity's smoothing
 #: A shot cut: the grey histograms of consecutive frames differ by more than this (L1, of 2).
 CUT_THRESHOLD = 0.5
+#: ... or the mean greys (0..1) of the cells of a ``CUT_GRID`` × ``CUT_GRID`` grid over the thumbnail
+#: move by more than this on average (a cut between two shots of one grey histogram: ``bench track``'s
+#: synthetic cut from bob's room back to alice, 0.043, whose histograms differ by 0.40). Measured
+#: between consecutive frames: the cuts 0.043-0.57; within shots at most 0.009 (the woman's clip), 0.006
+#: (the man's), 0.010 (synthetic motion blur), 0.016 (cut_clip's animated title).
+CUT_LAYOUT_THRESHOLD = 0.03
+CUT_GRID = 4
 #: At most this many detected faces are fitted per re-detection.
 MAX_CANDIDATES = 3
 #: Re-detection: "auto" (dlib's HOG + landmarks where the annotate extra is installed, else the
@@ -115,6 +124,7 @@ class Tracker:
         identity: bool | None = None,
         finder: str = "auto",
         cut_threshold: float = CUT_THRESHOLD,
+        layout_threshold: float = CUT_LAYOUT_THRESHOLD,
         max_face_scale: float | None = MAX_FACE_SCALE,
         batcher: FitBatcher | None = None,
         **fit_options,
@@ -150,6 +160,7 @@ class Tracker:
         self.descriptor = np.asarray(info["descriptor"], dtype=np.float64) if want_id and info and have_dlib else None
         self.id_threshold = float(info.get("threshold", idn.SAME_PERSON)) if info else idn.SAME_PERSON
         self.cut_threshold = float(cut_threshold)
+        self.layout_threshold = float(layout_threshold)
         if max_face_scale is not None and not max_face_scale > 0:
             raise ValueError(f"max_face_scale must be > 0 or None, got {max_face_scale!r}")
         # the face size (larger side of the landmarks' box, image pixels) above which fits run on a
@@ -168,7 +179,7 @@ class Tracker:
     def reset(self) -> None:
         self.previous: np.ndarray | None = None
         self._smooth_c: np.ndarray | None = None
-        self._thumb: np.ndarray | None = None
+        self._thumb: tuple[np.ndarray, np.ndarray] | None = None  # the last frame's (histogram, layout)
         self._known: list[tuple[np.ndarray, float]] = []  # last detection's boxes and descriptor distances
         self.frames = 0
         self.prescaled = 0  # fits run on a resized crop (a face larger than max_face_px)
@@ -198,10 +209,15 @@ class Tracker:
     # ---- shot cuts
     def is_cut(self, image) -> bool:
         """Whether ``image`` starts a new shot: the L1 distance of the grey histograms (16 bins) of
-        a strided thumbnail of this frame and the last is above ``cut_threshold`` (of 2)."""
-        t = cut_signature(image)
+        a strided thumbnail of this frame and the last is above ``cut_threshold`` (of 2), or the
+        mean absolute difference of their :func:`cut_layout` s is above ``layout_threshold``."""
+        g = _grey_thumb(image)  # one thumbnail for both signatures
+        t = (_histogram(*g), _layout(*g))
         prev, self._thumb = self._thumb, t
-        return prev is not None and float(np.abs(t - prev).sum()) > self.cut_threshold
+        if prev is None:
+            return False
+        return (float(np.abs(t[0] - prev[0]).sum()) > self.cut_threshold
+                or float(np.abs(t[1] - prev[1]).mean()) > self.layout_threshold)  # fmt: skip
 
     # ---- (re-)detection
     def _candidates(self, image, exclude) -> tuple[list[tuple[str, np.ndarray, float | None]], str]:
@@ -467,18 +483,48 @@ class FitBatcher:
                 "mean_batch": round(self.fits / self.batches, 3) if self.batches else None}  # fmt: skip
 
 
+def _grey_thumb(image) -> tuple[np.ndarray, float]:
+    """The grey (Rec. 601) of every 8th pixel and its scale: for uint8 RGB(A) taken in integers,
+    ``1000 g = 299 R + 587 G + 114 B`` (scale 1000), else in floats (scale 1)."""
+    a = np.asarray(image)[::8, ::8]
+    if a.ndim == 3 and a.shape[2] >= 3 and a.dtype == np.uint8:
+        return a[..., 0] * np.int32(299) + a[..., 1] * np.int32(587) + a[..., 2] * np.int32(114), 1000.0
+    if a.ndim == 3 and a.shape[2] >= 3:
+        return a[..., 0] * 0.299 + a[..., 1] * 0.587 + a[..., 2] * 0.114, 1.0
+    return (a if a.ndim == 2 else a[..., 0]), 1.0
+
+
+def _histogram(g: np.ndarray, scale: float) -> np.ndarray:
+    if scale == 1000.0:
+        h = np.bincount((g // 16000).ravel(), minlength=16)[:16]
+    else:
+        h, _ = np.histogram(g, bins=16, range=(0, 256))
+    return h / max(1, h.sum())
+
+
+def _layout(g: np.ndarray, scale: float) -> np.ndarray:
+    h, w = g.shape
+    n = CUT_GRID
+    if h < n or w < n:  # a tiny frame: every cell gets the mean of all
+        return np.full((n, n), float(np.mean(g)) / (255.0 * scale))
+    rows, cols = [i * h // n for i in range(n)], [j * w // n for j in range(n)]
+    sums = np.add.reduceat(np.add.reduceat(g, rows, axis=0, dtype=np.float64), cols, axis=1)
+    counts = np.outer(np.diff(rows + [h]), np.diff(cols + [w]))
+    return sums / counts / (255.0 * scale)
+
+
 def cut_signature(image) -> np.ndarray:
     """A frame's shot signature: the normalised 16-bin histogram of the grey (Rec. 601) of every 8th
     pixel. For uint8 RGB(A) the grey is taken in integers, ``1000 g = 299 R + 587 G + 114 B`` (bin
     ``⌊1000 g / 16000⌋``), counted by ``bincount``: the thumbnail of a 1080p frame costs tens of µs."""
-    a = np.asarray(image)[::8, ::8]
-    if a.ndim == 3 and a.shape[2] >= 3 and a.dtype == np.uint8:
-        g = a[..., 0] * np.int32(299) + a[..., 1] * np.int32(587) + a[..., 2] * np.int32(114)
-        h = np.bincount((g // 16000).ravel(), minlength=16)[:16]
-    else:
-        g = a[..., 0] * 0.299 + a[..., 1] * 0.587 + a[..., 2] * 0.114 if a.ndim == 3 and a.shape[2] >= 3 else a
-        h, _ = np.histogram(g, bins=16, range=(0, 256))
-    return h / max(1, h.sum())
+    return _histogram(*_grey_thumb(image))
+
+
+def cut_layout(image) -> np.ndarray:
+    """A frame's layout signature: the mean grey (0..1) of each cell of a ``CUT_GRID`` × ``CUT_GRID``
+    grid over the thumbnail of :func:`cut_signature` (every 8th pixel; cell ``(i, j)`` holds the
+    thumbnail's rows ``⌊i h / n⌋ .. ⌊(i + 1) h / n⌋ − 1`` and the same for the columns)."""
+    return _layout(*_grey_thumb(image))
 
 
 def _inside_any(point, shapes) -> bool:
