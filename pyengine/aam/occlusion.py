@@ -194,7 +194,7 @@ class OcclusionTracker:
             d *= np.float32(255.0 / (self.colour_hi - self.colour_lo))
             np.clip(d, 0.0, 255.0, out=d)
             c = g.scratch2
-            c.ravel()[g.pix[g.sub]] = d
+            c.ravel()[g.pix_sub] = d
             np.maximum(u, cv2.dilate(c, _POOL2, anchor=(0, 0)), out=u)
             u *= g.inside_u8  # (the blocks of the face's last row and column)
         op, mv = int(round(self.open_frac * w)), int(round(self.motion_frac * w2))
@@ -213,11 +213,21 @@ class OcclusionTracker:
             else:
                 self._raw = _pool(img)
         if self.min_area > 0:  # blobs of less than min_area of the face are specks, not occluders
-            _, lab, st, _ = cv2.connectedComponentsWithStats((img > 0).view(np.uint8), connectivity=8)
-            small = st[:, cv2.CC_STAT_AREA] < self.min_area * g.P
-            small[0] = False
-            if small.any():
-                img = np.where(small[lab], np.uint8(0), img)
+            on = (img > 0).view(np.uint8)
+            least = self.min_area * g.P
+            if cv2.countNonZero(on) < least:  # all of them together are less: every blob is a speck
+                img = np.zeros_like(img)
+            else:  # (16-bit labels, their histogram and a lookup table: half the time of the statistics)
+                n, lab = cv2.connectedComponents(on, connectivity=8, ltype=cv2.CV_16U)
+                if n > 2:  # (one blob has all the pixels counted: not a speck)
+                    small = cv2.calcHist([lab], [0], None, [n], [0, n]).ravel() < least
+                    small[0] = False
+                    if small.any() and n <= 256:
+                        lut = np.zeros(256, np.uint8)
+                        lut[:n] = np.where(small, 0, 255)
+                        img = np.minimum(img, cv2.LUT(lab.astype(np.uint8), lut))
+                    elif small.any():
+                        img = np.where(small[lab], np.uint8(0), img)
         img = _pool(img)
         gr = int(round(self.grow_frac * w2))
         cl = int(round(self.close_frac * w2 / 2))
@@ -239,7 +249,7 @@ class OcclusionTracker:
         self._prev, self._key = img, key
         if self.confirm:
             self._prev_u8 = np.rint(np.minimum(img, 1.0) * 255.0).astype(np.uint8)
-        frac = float(img.ravel()[g.face_cells].mean())
+        frac = float(np.dot(img.ravel(), g.face_weight))  # the mean over the face's cells
         self.last = None if frac < self.min_fraction else Occlusion(img, frac, key, pts, pos, 2)
         return self.last
 
@@ -365,11 +375,13 @@ class _Geometry:
         inside = (cv2.dilate(full.reshape(h, w), _SQUARE3)[::2, ::2] > 0).astype(np.float32)  # a face pixel near
         self.face_cells = np.flatnonzero(inside)
         self.n_cells = len(self.face_cells)
+        self.face_weight = (inside.ravel() / np.float32(max(self.n_cells, 1))).astype(np.float32)
         self.inside = np.ascontiguousarray(inside)
         cell = (ys // 2) * w2 + xs // 2
         self.inside_255 = self.inside / np.float32(255.0)
         self.sub = np.flatnonzero((ys % 2 == 0) & (xs % 2 == 0))  # the cells' own pixels (indices into P)
         self.sub_cell = cell[self.sub]
+        self.pix_sub = self.pix[self.sub]  # the cells' own pixels in the frame
         tri = canonical_template().triangles[np.asarray(level.pixel_tri)]
         self.warp = sp.csr_matrix((np.asarray(level.pixel_bary, dtype=np.float64).ravel(),
                                    (np.repeat(np.arange(self.P), 3), tri.ravel())), shape=(self.P, 68))  # fmt: skip
