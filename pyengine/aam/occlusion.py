@@ -237,8 +237,7 @@ class OcclusionTracker:
             img = np.maximum(img, cv2.resize(small, (w2, h2), interpolation=cv2.INTER_LINEAR))
         if gr > 1:
             img = cv2.dilate(img, _ellipse(gr))
-        img = img.astype(np.float32)
-        img *= g.inside_255  # the closing and growth do not take the mask past the face
+        img = cv2.multiply(img, g.inside_255, dtype=cv2.CV_32F)  # the closing and growth stay inside the face
         if self.blur > 0:  # normalised: the face's border does not darken the mask
             img = cv2.GaussianBlur(img, (0, 0), self.blur / 2)
             img *= g.inv_den(self.blur / 2)
@@ -248,7 +247,7 @@ class OcclusionTracker:
             np.maximum(img, fall, out=img)
         self._prev, self._key = img, key
         if self.confirm:
-            self._prev_u8 = np.rint(np.minimum(img, 1.0) * 255.0).astype(np.uint8)
+            self._prev_u8 = cv2.convertScaleAbs(img, alpha=255.0)  # rint(255 m), saturated (m >= 0)
         frac = float(np.dot(img.ravel(), g.face_weight))  # the mean over the face's cells
         self.last = None if frac < self.min_fraction else Occlusion(img, frac, key, pts, pos, 2)
         return self.last
