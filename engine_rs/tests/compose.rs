@@ -763,13 +763,15 @@ fn bad_arguments_are_errors_not_panics() {
 fn simd_kernel_matches_portable_bit_for_bit() {
     let mut rng = Rng(17);
     let (tw, th) = (53, 41);
-    let tex: Vec<u8> = (0..tw * th)
+    let mut tex: Vec<u8> = (0..tw * th)
         .flat_map(|_| {
             let a = (rng.next() % 256) as u8;
             let c = |r: &mut Rng| ((r.next() % 256) as u32 * a as u32 / 255) as u8;
             [c(&mut rng), c(&mut rng), c(&mut rng), a]
         })
         .collect();
+    // a transparent band (the SIMD kernel skips footprints of four zero texels)
+    tex[10 * tw * 4..24 * tw * 4].fill(0);
     // extends past the texture and the frame: exercises the clamps
     let mut m = grid_mesh(6, 6, [-8.0, -6.0, 130.0, 120.0], 4.0, (tw, th), &mut rng);
     for s in &mut m.src {
