@@ -91,6 +91,17 @@ def channel_middles(
     group ``(values (n, C) float32, RGB first, rows (k,) int64 or None for all)``, clipped
     below at 0: ``(G, 3, 2)`` float32 ``(lower, upper)``. The GIL is released while computing."""
 
+def pca_matrix(
+    params: NDArray[np.float64],
+    floor: float = 0.25,
+    rel: float = 1e-4,
+    degenerate_tol: float = 0.15,
+    max_gain: float | None = 3.0,
+) -> NDArray[np.float32]:
+    """Eq. 16's (3, 4) PCA colour matrix (``pyengine.avatar.colour.pca_matrix``'s rules):
+    ``params`` = source mean (3), source covariance (9, row-major), reference mean (3),
+    reference covariance (9). A few microseconds; the GIL is kept."""
+
 class CloneSynth:
     """Clone-mode texture synthesis of an avatar's components (Eq. 14–15),
     the matrices registered once (``pyengine.avatar.native_transfer``)."""

@@ -11,9 +11,11 @@
 //! dispatches to them ([`composite`], [`Backend`]). [`synth`] is the
 //! clone-mode texture synthesis of the streaming transfer (Eq. 14–15);
 //! [`outline`] the keep mask that holds a wider avatar inside the person's
-//! outline; [`colour`] Eq. 16's robust colour statistics.
+//! outline; [`colour`] Eq. 16's robust colour statistics; [`colour_matrix`]
+//! Eq. 16's PCA colour matrix.
 
 pub mod colour;
+pub mod colour_matrix;
 pub mod compose;
 pub mod layer;
 pub mod outline;

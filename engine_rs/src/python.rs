@@ -778,6 +778,42 @@ impl InsideOutline {
     }
 }
 
+/// Eq. 16's PCA colour matrix (`crate::colour_matrix::pca_matrix`): `params`
+/// = source mean (3), source covariance (9, row-major), reference mean (3),
+/// reference covariance (9), float64; returns the (3, 4) float32 matrix.
+#[pyfunction]
+#[pyo3(signature = (params, floor=0.25, rel=1e-4, degenerate_tol=0.15, max_gain=Some(3.0)))]
+fn pca_matrix<'py>(
+    py: Python<'py>,
+    params: PyReadonlyArray<'py, f64, numpy::Ix1>,
+    floor: f64,
+    rel: f64,
+    degenerate_tol: f64,
+    max_gain: Option<f64>,
+) -> PyResult<Bound<'py, PyAny>> {
+    let p = params
+        .as_slice()
+        .map_err(|_| value_error("params must be C-contiguous".into()))?;
+    if p.len() != 24 {
+        return Err(value_error(format!(
+            "params: expected 24 float64 values (mean, cov, mean, cov), got {}",
+            p.len()
+        )));
+    }
+    let m3 = |o: usize| {
+        [
+            [p[o], p[o + 1], p[o + 2]],
+            [p[o + 3], p[o + 4], p[o + 5]],
+            [p[o + 6], p[o + 7], p[o + 8]],
+        ]
+    };
+    let (sm, sc, rm, rc) = ([p[0], p[1], p[2]], m3(3), [p[12], p[13], p[14]], m3(15));
+    let m =
+        crate::colour_matrix::pca_matrix(&sm, &sc, &rm, &rc, floor, rel, degenerate_tol, max_gain);
+    let flat: Vec<f32> = m.iter().flatten().copied().collect();
+    Ok(PyArray::from_vec(py, flat).reshape([3, 4])?.into_any())
+}
+
 #[pymodule]
 fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", crate::VERSION)?;
@@ -788,6 +824,7 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(wgpu_adapter, m)?)?;
     m.add_function(wrap_pyfunction!(robust_distributions, m)?)?;
     m.add_function(wrap_pyfunction!(channel_middles, m)?)?;
+    m.add_function(wrap_pyfunction!(pca_matrix, m)?)?;
     m.add_class::<CloneSynth>()?;
     m.add_class::<InsideOutline>()?;
     Ok(())

@@ -420,14 +420,45 @@ def identity_matrix() -> np.ndarray:
     return m
 
 
+def _native_pca_matrix():
+    """``pyengine._native.pca_matrix`` (Eq. 16 in Rust), or None without the native module."""
+    try:
+        from .. import _native
+    except ImportError:
+        return None
+    return getattr(_native, "pca_matrix", None)
+
+
+_NATIVE_PCA = _native_pca_matrix()
+
+
+def pca_matrix_native(src: ColourDistribution, ref: ColourDistribution, max_gain: float | None = 3.0):
+    """:func:`pca_matrix` (its default guards and block tolerance) in Rust
+    (``engine_rs/src/colour_matrix.rs``: a 3×3 Jacobi eigen-decomposition, the same
+    sorting, sign, block-alignment and guard rules), one call instead of ~60 small
+    numpy ones; None without the native module. Held to :func:`pca_matrix` by
+    ``tests/test_native_colour_matrix.py``."""
+    if _NATIVE_PCA is None:
+        return None
+    p = np.empty(24)
+    p[0:3], p[3:12], p[12:15], p[15:24] = src.mean, np.ravel(src.cov), ref.mean, np.ravel(ref.cov)
+    return _NATIVE_PCA(p, max_gain=max_gain)
+
+
 def correction_matrix(
-    src: ColourDistribution, ref: ColourDistribution, method: str = "pca", max_gain: float | None = 3.0
+    src: ColourDistribution,
+    ref: ColourDistribution,
+    method: str = "pca",
+    max_gain: float | None = 3.0,
+    native: bool = False,
 ) -> np.ndarray | None:
-    """The (3, 4) matrix for ``method`` (``none`` → None, ``pca`` = Eq. 16, ``mk``)."""
+    """The (3, 4) matrix for ``method`` (``none`` → None, ``pca`` = Eq. 16, ``mk``).
+    ``native``: ``pca`` in Rust where the native module has it (:func:`pca_matrix_native`)."""
     if method == "none":
         return None
     if method == "pca":
-        return pca_matrix(src, ref, max_gain=max_gain)
+        m = pca_matrix_native(src, ref, max_gain=max_gain) if native else None
+        return pca_matrix(src, ref, max_gain=max_gain) if m is None else m
     if method == "mk":
         return mk_matrix(src, ref, max_gain=max_gain)
     raise ValueError(f"unknown colour method {method!r}; choose one of {', '.join(METHODS)}")

@@ -835,7 +835,7 @@ class Avatar:
     # ------------------------------------------------------------ fast path
     #: clone mode's synthesis in Rust when the native module has it (False: the numpy fast path)
     native_synthesis = True
-    #: Eq. 16's robust colour statistics and the per-channel medians (the gain's centres, the
+    #: Eq. 16's robust colour statistics, its pca matrices and the per-channel medians (the gain's centres, the
     #: forehead blend's skin) in Rust when the native module has them (False: numpy)
     native_colour = True
 
@@ -981,17 +981,18 @@ class Avatar:
         component are mapped to it directly."""
         out: dict[str, np.ndarray | None] = dict.fromkeys(COMPONENT_NAMES)
         skin = dists.get("skin")
+        nat = self.native_colour  # Eq. 16's pca matrices in Rust (colour.pca_matrix_native)
         if self.reference is not None:
-            out["face"] = colour.correction_matrix(skin, self.reference, method)
+            out["face"] = colour.correction_matrix(skin, self.reference, method, native=nat)
         elif to_source:
             out["face"] = colour.gain_matrix(dists["skin_gain"], dists["source"])
         for c in INNER_COMPONENTS:
             if c not in foreign:
                 out[c] = out["face"]
             elif self.reference is not None:
-                out[c] = colour.correction_matrix(dists[c], self.reference, method)
+                out[c] = colour.correction_matrix(dists[c], self.reference, method, native=nat)
             else:
-                inner = colour.correction_matrix(dists[c], dists.get(("ring", c), skin), method)
+                inner = colour.correction_matrix(dists[c], dists.get(("ring", c), skin), method, native=nat)
                 out[c] = colour.compose(out["face"], inner)
         return out
 
