@@ -55,6 +55,9 @@ class OneEuroFilter:
                  rate: float = 30.0):  # fmt: skip
         self.groups = [np.arange(g.start, g.stop) if isinstance(g, slice) else np.asarray(g, dtype=np.intp)
                        for g in groups]  # fmt: skip
+        # a group of consecutive indices is read and written as a slice (a view: no fancy-index copies)
+        self._index = [slice(int(g[0]), int(g[-1]) + 1) if len(g) and np.array_equal(g, np.arange(g[0], g[-1] + 1))
+                       else g for g in self.groups]  # fmt: skip
         betas = np.broadcast_to(np.asarray(beta, dtype=np.float64), (len(self.groups),))
         if min_cutoff <= 0 or d_cutoff <= 0 or rate <= 0 or np.any(betas < 0):
             raise ValueError("min_cutoff, d_cutoff and rate must be > 0 and beta >= 0")
@@ -81,8 +84,9 @@ class OneEuroFilter:
         self.dx = self._a_d * raw_dx + (1.0 - self._a_d) * self.dx
         out = self.x.copy()
         s = max(float(scale), 1e-12)
-        for gi, g in enumerate(self.groups):
-            speed = float(np.linalg.norm(self.dx[g])) / s
+        for gi, g in enumerate(self._index):
+            v = self.dx[g]
+            speed = math.sqrt(float(np.dot(v, v))) / s  # (np.linalg.norm's own formula for a vector)
             a = alpha(self.min_cutoff + self.beta[gi] * speed, self.period)
             out[g] = a * x[g] + (1.0 - a) * self.x[g]
             self.last_alpha[gi] = a

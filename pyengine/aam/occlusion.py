@@ -183,7 +183,7 @@ class OcclusionTracker:
         a *= np.float32(255.0 / ((self.hi - self.lo) * sig))
         np.clip(a, 0.0, 255.0, out=a)
         u = g.scratch  # full resolution (zero outside the face)
-        u.ravel()[g.pix] = a  # (float32 → uint8 truncates)
+        u.ravel()[g.pix_at] = a  # (float32 → uint8 truncates)
         pts = np.asarray(fit.shape, dtype=np.float64)
         pos = None
         cm = None if self.model is None or frame is None else colour_model(self.model, level)
@@ -194,7 +194,7 @@ class OcclusionTracker:
             d *= np.float32(255.0 / (self.colour_hi - self.colour_lo))
             np.clip(d, 0.0, 255.0, out=d)
             c = g.scratch2
-            c.ravel()[g.pix_sub] = d
+            c.ravel()[g.pix_sub_at] = d
             np.maximum(u, cv2.dilate(c, _POOL2, anchor=(0, 0)), out=u)
             u *= g.inside_u8  # (the blocks of the face's last row and column)
         op, mv = int(round(self.open_frac * w)), int(round(self.motion_frac * w2))
@@ -381,6 +381,7 @@ class _Geometry:
         self.sub = np.flatnonzero((ys % 2 == 0) & (xs % 2 == 0))  # the cells' own pixels (indices into P)
         self.sub_cell = cell[self.sub]
         self.pix_sub = self.pix[self.sub]  # the cells' own pixels in the frame
+        self.pix_at, self.pix_sub_at = _scatter_index(self.pix, h * w), _scatter_index(self.pix_sub, h * w)
         tri = canonical_template().triangles[np.asarray(level.pixel_tri)]
         self.warp = sp.csr_matrix((np.asarray(level.pixel_bary, dtype=np.float64).ravel(),
                                    (np.repeat(np.arange(self.P), 3), tri.ravel())), shape=(self.P, 68))  # fmt: skip
@@ -418,6 +419,16 @@ class _Geometry:
             den = cv2.GaussianBlur(self.inside, (0, 0), sigma)
             d = self._den[sigma] = np.where(self.inside > 0, 1.0 / np.maximum(den, 1e-6), 0.0).astype(np.float32)
         return d
+
+
+def _scatter_index(idx: np.ndarray, n: int) -> np.ndarray:
+    """``idx`` (flat indices into ``n``) as a boolean mask when they are increasing (the same
+    assignment ``x[m] = v``, in a fraction of the time of a fancy index), else ``idx``."""
+    if len(idx) and not np.all(np.diff(idx) > 0):
+        return idx
+    m = np.zeros(n, bool)
+    m[idx] = True
+    return m
 
 
 _GEOM: dict[int, tuple] = {}
@@ -463,8 +474,8 @@ class FrameMask:
         sub, hs, ws = _grid_rows(grid_map, h, w, GRID_STEP)
         xy = sub @ np.asarray(points, dtype=np.float32)  # (hs·ws, 2)
         occ = self.sample(xy[:, 0].reshape(hs, ws), xy[:, 1].reshape(hs, ws))
-        np.rint(255.0 - 255.0 * np.clip(occ, 0.0, 1.0), out=occ)
-        keep = occ.astype(np.uint8)
+        np.clip(occ, 0.0, 1.0, out=occ)
+        keep = cv2.convertScaleAbs(occ, alpha=-255.0, beta=255.0)  # rint(255 (1 − m)) in one pass
         up = np.float32([[1.0 / GRID_STEP, 0.0, 0.0], [0.0, 1.0 / GRID_STEP, 0.0]])  # grid (x, y) <- sample / step
         return cv2.warpAffine(keep, up, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                               borderMode=cv2.BORDER_REPLICATE)  # fmt: skip
