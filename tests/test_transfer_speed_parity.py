@@ -147,3 +147,23 @@ def test_bench_transfer_costs_time_the_variants_in_turn(models, frames, tmp_path
     assert set(timed) == variants
     firsts = [timed[i] for i in range(0, len(timed), len(variants))]
     assert len(set(firsts[: len(variants)])) == len(variants)  # the order rotates from frame to frame
+
+
+@pytest.mark.parametrize("kw", [{}, {"scaling": False}])
+def test_target_points_match_the_shape_transfer(models, alice_performance, kw):
+    """The streaming path's shape (one composed affine map of the aligned landmarks) against
+    :meth:`Avatar.transfer_shape`'s per-component Eq. 12 projections, frame by frame, and after
+    the pairs change (the map is rebuilt)."""
+    from dataclasses import replace
+
+    av = _hybrid(models, **kw)
+    for _, pts in alice_performance[0:60:3]:
+        np.testing.assert_allclose(av.target_points(pts), av.transfer_shape(pts)["target_points"], atol=1e-9)
+    pts = alice_performance[5][1]
+    before = av.target_points(pts)
+    av.pairs = {c: replace(p, alpha=1.3 * p.alpha) for c, p in av.pairs.items()}
+    after = av.target_points(pts)
+    np.testing.assert_allclose(after, av.transfer_shape(pts)["target_points"], atol=1e-9)
+    assert np.abs(after - before).max() > 0.1  # (a larger alpha moves the points)
+    with pytest.raises(ValueError, match="68, 2"):
+        av.target_points(np.zeros((67, 2)))

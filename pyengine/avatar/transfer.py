@@ -726,6 +726,44 @@ class Avatar:
             "target_points": to_image(composed, m, t),
         }
 
+    def _motion_map(self) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`transfer_shape`'s motion as one affine map of the aligned landmarks,
+        ``motion = L · aligned + b`` ((136, 136), (136,)): per component Eq. 12's projection
+        ``p_I = S_Iᵀ (s − s̄_I)``, ``p_O = α S_Oᵀ S_I p_I`` and the target's deformation
+        ``S_O p_O`` are linear, composed once per avatar (the bare face moves every point, the
+        inner components' rows are then replaced by their own, as in :meth:`transfer_shape`).
+        Rebuilt when :attr:`pairs` change."""
+        key = tuple(id(p) for p in self.pairs.values())
+        hit = self.__dict__.get("_motion")
+        if hit is not None and hit[0] == key:
+            return hit[1], hit[2]
+        n = 2 * len(self.layout.neutral)
+        lin, off = np.zeros((n, n)), np.zeros(n)
+        for c in ("face",) + INNER_COMPONENTS:  # the face first: its rows are overwritten by the inner ones
+            pair, cm = self.pairs[c], self.source.components[c]
+            k = pair.alpha * (pair.target.shape_basis @ (pair.shape_map @ cm.shape_basis.T))
+            idx = np.asarray(cm.indices)
+            sel = np.zeros((2 * len(idx), n))  # aligned[idx].ravel() = sel @ aligned.ravel()
+            sel[np.arange(2 * len(idx)), (2 * idx[:, None] + np.arange(2)).ravel()] = 1.0
+            rows = slice(None) if c == "face" else (2 * self._indices[c][:, None] + np.arange(2)).ravel()
+            lin[rows] = k @ sel
+            off[rows] = -k @ np.asarray(cm.mean_shape, dtype=np.float64).ravel()
+        self._motion = (key, lin, off)
+        return lin, off
+
+    def target_points(self, image_points: np.ndarray) -> np.ndarray:
+        """:meth:`transfer_shape`'s ``target_points`` alone (the streaming path): the motion by
+        :meth:`_motion_map` (one product instead of a dozen small ones per frame), then the same
+        unfolding and pose. Held to :meth:`transfer_shape` by ``tests/test_transfer_speed_parity.py``."""
+        pts = np.asarray(image_points, dtype=np.float64)
+        if pts.shape != (68, 2) or not np.all(np.isfinite(pts)):
+            raise ValueError(f"expected finite (68, 2) image landmarks, got {pts.shape}")
+        m, t = aligning_similarity(pts, self.source)
+        lin, off = self._motion_map()
+        motion = (lin @ (pts @ m.T + t).ravel() + off).reshape(-1, 2)
+        neutral = self.layout.neutral
+        return to_image(unfold(neutral, neutral + motion, self._triangles), m, t)
+
     # -------------------------------------------------------------- texture
     def source_textures(self, frame_rgb: np.ndarray, image_points: np.ndarray) -> dict[str, np.ndarray]:
         """The source's texture of every component, sampled on the canonical grid."""
@@ -854,15 +892,17 @@ class Avatar:
         return cache[c]
 
     def _fast(self, frame_rgb, image_points, mode: str, method: str, blend: bool, temporal: bool = False,
-              keep=None, inside: bool = False, occlusion=None) -> dict:  # fmt: skip
+              keep=None, inside: bool = False, occlusion=None, full_shape: bool = True) -> dict:  # fmt: skip
         """One frame by the fast path: shape transfer, per component the
         sampled source (clone: the raster pixels, for λ_I only; reshape: the
         box, which is the texture), the premultiplied box texture, then
-        Eq. 16's matrices from the same pixels the reference uses."""
+        Eq. 16's matrices from the same pixels the reference uses.
+        ``full_shape`` False: the shape is :meth:`target_points` alone (``work["shape"]``
+        has only ``target_points``)."""
         import cv2
 
         pts = np.asarray(image_points, dtype=np.float64)
-        sh = self.transfer_shape(pts)
+        sh = self.transfer_shape(pts) if full_shape else {"target_points": self.target_points(pts)}
         native = self._native_clone() if mode == "clone" else None  # Eq. 14-15 in Rust, the GIL released
         if native is not None:
             synth = native_transfer.run(native, frame_rgb, pts, blend)
@@ -1133,7 +1173,7 @@ class Avatar:
         (through the avatar's own mesh, so exactly those pixels stay)."""
         mode, method, blend = self._settings(mode, colour_method, blend)
         work = self._fast(frame_rgb, image_points, mode, method, blend, temporal=True, keep=keep, inside=inside,
-                          occlusion=occlusion)  # fmt: skip
+                          occlusion=occlusion, full_shape=False)  # fmt: skip
         return work["layers"]
 
     def render(self, frame_rgb: np.ndarray, image_points: np.ndarray, **kw) -> np.ndarray:
