@@ -733,9 +733,9 @@ class Avatar:
         ``S_O p_O`` are linear, composed once per avatar (the bare face moves every point, the
         inner components' rows are then replaced by their own, as in :meth:`transfer_shape`).
         Rebuilt when :attr:`pairs` change."""
-        key = tuple(id(p) for p in self.pairs.values())
+        key = tuple(self.pairs.values())  # the pairs themselves (held: an id could be reused once freed)
         hit = self.__dict__.get("_motion")
-        if hit is not None and hit[0] == key:
+        if hit is not None and len(hit[0]) == len(key) and all(a is b for a, b in zip(hit[0], key)):
             return hit[1], hit[2]
         n = 2 * len(self.layout.neutral)
         lin, off = np.zeros((n, n)), np.zeros(n)
