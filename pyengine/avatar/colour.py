@@ -414,6 +414,37 @@ def gain_matrix(
     return m
 
 
+#: The most a change of light may stretch the avatar's own contrast (:func:`light_matrix`): 1 —
+#: never. A brighter scene moves the avatar's level up without amplifying its features.
+MAX_LIGHT_SLOPE = 1.0
+
+
+def light_matrix(
+    src: ColourDistribution,
+    ref: ColourDistribution,
+    max_gain: float = 3.0,
+    band: float | None = WHITE_BAND,
+    max_slope: float | None = MAX_LIGHT_SLOPE,
+) -> np.ndarray:
+    """A change of light that never stretches the avatar's own contrast: per channel
+    ``x'_k = g_k μ_i,k + s_k (x_k − μ_i,k)`` with the gains ``g`` of :func:`light_gains`
+    (``src``'s centre ``μ_i`` goes where :func:`gain_matrix` takes it) and the slope
+    ``s_k = min(g_k, max_slope)``. Where the person's light is darker than the avatar's
+    (``g_k <= max_slope``) this is :func:`gain_matrix` exactly; where it is brighter the
+    level rises by the same amount but the differences around the centre (lips, brows,
+    stubble against the skin) keep their own size instead of growing with the gain: a
+    plain gain of 1.2 on a darker avatar's skin raised its lip-to-skin ΔE by ~1/5 above its
+    own, more than the person's own face shows (DESIGN §6). ``max_slope=None``: the plain
+    gains (:func:`gain_matrix`)."""
+    g = light_gains(src, ref, band=band, max_gain=max_gain)
+    s = g if max_slope is None else np.minimum(g, float(max_slope))
+    mu = np.asarray(src.mean, dtype=np.float64)
+    m = np.zeros((3, 4), dtype=np.float64)
+    m[:, :3] = np.diag(s)
+    m[:, 3] = (g - s) * mu / 255.0
+    return m.astype(np.float32)
+
+
 def identity_matrix() -> np.ndarray:
     m = np.zeros((3, 4), dtype=np.float32)
     m[:, :3] = np.eye(3)

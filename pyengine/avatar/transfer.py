@@ -646,6 +646,7 @@ class Avatar:
         color_face: str = "source",
         colour_smoothing: float = 0.6,
         forehead_blend: bool = True,
+        light_slope: float | None = colour.MAX_LIGHT_SLOPE,
     ):
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
@@ -671,6 +672,11 @@ class Avatar:
         if color_face not in COLOR_FACES:
             raise ValueError(f"color_face must be one of {COLOR_FACES}, got {color_face!r}")
         self.color_face = color_face
+        # how much the bare face's change of light may stretch the avatar's own contrast
+        # (colour.light_matrix; None: the plain gains)
+        if light_slope is not None and not light_slope > 0:
+            raise ValueError(f"light_slope must be > 0 or None, got {light_slope!r}")
+        self.light_slope = None if light_slope is None else float(light_slope)
         # Eq. 16's statistics filtered in time on the streaming path (layers());
         # analyse() and analyse_reference() look at one frame alone
         self.colour_filter = colour.ColourFilter(colour_smoothing)
@@ -1025,7 +1031,7 @@ class Avatar:
         if self.reference is not None:
             out["face"] = colour.correction_matrix(skin, self.reference, method, native=nat)
         elif to_source:
-            out["face"] = colour.gain_matrix(dists["skin_gain"], dists["source"])
+            out["face"] = colour.light_matrix(dists["skin_gain"], dists["source"], max_slope=self.light_slope)
         for c in INNER_COMPONENTS:
             if c not in foreign:
                 out[c] = out["face"]
