@@ -6,7 +6,8 @@
 // tests/test_opencl.py holds them together.
 //
 // Compile-time constants (build options): NK shape parameters, NQ columns of
-// the appearance span Q, LS the work-group size.
+// the appearance span Q, LS the work-group size, VW the pixels partial_sums takes
+// at a time (8 or 16).
 // Layouts as in fit.cl: x0 (2, PP), J (NK, 2, PP), A0 (PP), all zero-padded
 // to PP (a multiple of 64); RQ (NK + NQ, PP) = [R; Q^T] and RQ4 = [R4; 0; Q^T]
 // (the similarity-alone update, zero rows for the shape modes).
@@ -14,8 +15,8 @@
 // consts: basis (136, NK) | rot (NK, NK) | sim rows 0, 1 (2 x 4) | Q^T 1 (NQ) |
 //         Q^T A0 (NQ) | a0var = |A0|^2 - (sum A0)^2 / P | sum A0 | P | sim rows 2, 3 (2 x 4)
 //
-// Per iteration, every work-item warps its share of the reference pixels (8
-// at a time) at x = x0 + J c, samples the face's level image (bilinear, edge
+// Per iteration, every work-item warps its share of the reference pixels (VW
+// at a time: -DVW=16 on CPUs with 16-float vectors, else 8) at x = x0 + J c, samples the face's level image (bilinear, edge
 // clamped), forms e = I(W) - A0 and accumulates [R; Q^T] e and |e|^2; the
 // partial sums are reduced in local memory; work-item 0 then evaluates the
 // residual (quality), keeps the best iterate, composes the update, tests
@@ -57,13 +58,40 @@
     (float8)(im[i.s0], im[i.s1], im[i.s2], im[i.s3], im[i.s4], im[i.s5], im[i.s6], im[i.s7])
 
 // This work-item's partial sums of [R; Q^T] e and |e|^2 (NS values, into red[r * LS + lid])
-// for the face at parameters c_l, 8 reference pixels at a time. (No barriers in helper
+// for the face at parameters c_l, VW reference pixels at a time. (No barriers in helper
 // functions: PoCL miscompiles them inside the iteration loop.)
 // The displacement J c: its similarity part (columns 0..3 of the basis) in closed form,
 // (a - 1) x0 + b rot90(x0) + t with [a - 1, b, tx, ty] = sim c[0..3] (the similarity of s0
 // interpolated by the pixel's barycentrics is the similarity of the pixel centre x0, so
 // J_k x c_k summed over k < 4 is exactly this), which saves 8 of the 2 NK rows of J a pixel
 // streams per iteration; the shape modes by their rows of J.
+// The vector width of partial_sums (-DVW=8 or 16; 16: AVX-512 registers, half the loop
+// overhead and accumulator instructions per pixel). PP is a multiple of 64.
+#ifndef VW
+#define VW 8
+#endif
+#if VW == 16
+typedef float16 floatv;
+typedef int16 intv;
+#define LANES ((int16)(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15))
+#define GATHERV(im, i)                                                                           \
+    (float16)(im[i.s0], im[i.s1], im[i.s2], im[i.s3], im[i.s4], im[i.s5], im[i.s6], im[i.s7], \
+              im[i.s8], im[i.s9], im[i.sa], im[i.sb], im[i.sc], im[i.sd], im[i.se], im[i.sf])
+#define CONVERT_INTV convert_int16
+#define CONVERT_FLOATV convert_float16
+#define HSUM4(v) ((v).lo.lo + (v).lo.hi + (v).hi.lo + (v).hi.hi)
+#else
+typedef float8 floatv;
+typedef int8 intv;
+#define LANES ((int8)(0, 1, 2, 3, 4, 5, 6, 7))
+#define GATHERV GATHER8
+#define CONVERT_INTV convert_int8
+#define CONVERT_FLOATV convert_float8
+#define HSUM4(v) ((v).lo + (v).hi)
+#endif
+#define LOADV(ptr, j) (((__global const floatv *)(ptr))[j])
+#define FINITEV(v) (((v) - (v)) == 0.0f)
+
 static void partial_sums(__global const float *im, const int w, const int h, __global const float *x0,
                          __global const float *J, __global const float *A0, __global const float *M, const int P,
                          const int PP, __local const float *c_l, __local float *red, __global const float *cs) {
@@ -77,46 +105,46 @@ static void partial_sums(__global const float *im, const int w, const int h, __g
         stx += cs[C_SIM2 + k] * cp[k];
         sty += cs[C_SIM2 + 4 + k] * cp[k];
     }
-    float8 acc[NS];
-    for (int r = 0; r < NS; ++r) acc[r] = (float8)(0.0f);
-    const int n8 = PP / 8;
+    floatv acc[NS];
+    for (int r = 0; r < NS; ++r) acc[r] = (floatv)(0.0f);
+    const int nv = PP / VW;
     const float wm1 = (float)(w - 1), hm1 = (float)(h - 1);
-    const int8 lane = (int8)(0, 1, 2, 3, 4, 5, 6, 7);
-    for (int j = lid; j < n8; j += LS) {
+    const intv lane = LANES;
+    for (int j = lid; j < nv; j += LS) {
         // the displacement J c first (small numbers), then cell + fraction (as warp_error)
-        const float8 px = LOAD8(x0, j), py = LOAD8(x0 + PP, j);
-        float8 dx = px * sa - py * sb + stx, dy = px * sb + py * sa + sty;
+        const floatv px = LOADV(x0, j), py = LOADV(x0 + PP, j);
+        floatv dx = px * sa - py * sb + stx, dy = px * sb + py * sa + sty;
         for (int k = 4; k < NK; ++k) {
-            dx += LOAD8(J + (2 * k) * PP, j) * cp[k];
-            dy += LOAD8(J + (2 * k + 1) * PP, j) * cp[k];
+            dx += LOADV(J + (2 * k) * PP, j) * cp[k];
+            dy += LOADV(J + (2 * k + 1) * PP, j) * cp[k];
         }
-        dx = FINITE8(dx) ? dx : (float8)(0.0f);
-        dy = FINITE8(dy) ? dy : (float8)(0.0f);
-        const float8 xs = px + dx, ys = py + dy;
-        const float8 xc = xs > wm1 ? (float8)(wm1) : (xs < 0.0f ? (float8)(0.0f) : xs);
-        const float8 yc = ys > hm1 ? (float8)(hm1) : (ys < 0.0f ? (float8)(0.0f) : ys);
-        int8 ix = convert_int8(xc), iy = convert_int8(yc);
-        ix = ix > w - 2 ? (int8)(w - 2) : ix;
-        iy = iy > h - 2 ? (int8)(h - 2) : iy;
-        float8 fx = (px - convert_float8(ix)) + dx;
-        float8 fy = (py - convert_float8(iy)) + dy;
-        fx = xs <= 0.0f ? (float8)(0.0f) : (xs >= wm1 ? (float8)(1.0f) : fx);
-        fy = ys <= 0.0f ? (float8)(0.0f) : (ys >= hm1 ? (float8)(1.0f) : fy);
-        const int8 i00 = iy * w + ix;
-        const int8 i10 = i00 + w;
-        const float8 v00 = GATHER8(im, i00);
-        const float8 v01 = GATHER8(im, (i00 + 1));
-        const float8 v10 = GATHER8(im, i10);
-        const float8 v11 = GATHER8(im, (i10 + 1));
-        const float8 top = v00 + (v01 - v00) * fx;
-        const float8 bot = v10 + (v11 - v10) * fx;
-        float8 e = top + (bot - top) * fy - LOAD8(A0, j);
-        e = (lane + 8 * j) < P ? e : (float8)(0.0f);  // the padding does not count
-        for (int r = 0; r < NR; ++r) acc[r] += LOAD8(M + r * PP, j) * e;
+        dx = FINITEV(dx) ? dx : (floatv)(0.0f);
+        dy = FINITEV(dy) ? dy : (floatv)(0.0f);
+        const floatv xs = px + dx, ys = py + dy;
+        const floatv xc = xs > wm1 ? (floatv)(wm1) : (xs < 0.0f ? (floatv)(0.0f) : xs);
+        const floatv yc = ys > hm1 ? (floatv)(hm1) : (ys < 0.0f ? (floatv)(0.0f) : ys);
+        intv ix = CONVERT_INTV(xc), iy = CONVERT_INTV(yc);
+        ix = ix > w - 2 ? (intv)(w - 2) : ix;
+        iy = iy > h - 2 ? (intv)(h - 2) : iy;
+        floatv fx = (px - CONVERT_FLOATV(ix)) + dx;
+        floatv fy = (py - CONVERT_FLOATV(iy)) + dy;
+        fx = xs <= 0.0f ? (floatv)(0.0f) : (xs >= wm1 ? (floatv)(1.0f) : fx);
+        fy = ys <= 0.0f ? (floatv)(0.0f) : (ys >= hm1 ? (floatv)(1.0f) : fy);
+        const intv i00 = iy * w + ix;
+        const intv i10 = i00 + w;
+        const floatv v00 = GATHERV(im, i00);
+        const floatv v01 = GATHERV(im, (i00 + 1));
+        const floatv v10 = GATHERV(im, i10);
+        const floatv v11 = GATHERV(im, (i10 + 1));
+        const floatv top = v00 + (v01 - v00) * fx;
+        const floatv bot = v10 + (v11 - v10) * fx;
+        floatv e = top + (bot - top) * fy - LOADV(A0, j);
+        e = (lane + VW * j) < P ? e : (floatv)(0.0f);  // the padding does not count
+        for (int r = 0; r < NR; ++r) acc[r] += LOADV(M + r * PP, j) * e;
         acc[NR] += e * e;
     }
     for (int r = 0; r < NS; ++r) {
-        const float4 a4 = acc[r].lo + acc[r].hi;
+        const float4 a4 = HSUM4(acc[r]);
         const float2 a2 = a4.lo + a4.hi;
         red[r * LS + lid] = a2.x + a2.y;
     }

@@ -116,6 +116,7 @@ KERNEL_FILE = "fit.cl"
 LEVEL_KERNEL_FILE = "fit_level.cl"
 LEVEL_LS_CPU = 1  # work-group size of fit_level on CPU devices (PoCL runs a group on one core)
 LEVEL_LS_GPU = 128
+LEVEL_VW = 8  # pixels per vector in fit_level's warp and sums (16 on CPUs with 16-float vectors)
 
 
 def _pad_to(n: int, m: int = PAD) -> int:
@@ -591,6 +592,10 @@ class CLKernels:
         # a wide group
         cpu = bool(ctx.devices[0].type & cl.device_type.CPU)
         self.level_ls = LEVEL_LS_CPU if cpu else LEVEL_LS_GPU
+        # the pixels fit_level's work-items take at a time (its float vectors): 16 where the CPU's
+        # native float vectors are that wide (AVX-512: the real model's fit kernels 1.45 -> 0.93 ms
+        # of CPU a fit, measured), else 8
+        self.level_vw = 16 if cpu and ctx.devices[0].native_vector_width_float >= 16 else LEVEL_VW
         self._keep: list = []
         self._last_args: dict = {}
         self._arg_refs: dict = {}
@@ -701,12 +706,12 @@ class CLKernels:
         ``robust`` also kernel ``fit_level_robust`` for ``nt`` mesh triangles, occluding those of a
         mean weight below ``reject`` (:func:`robust_reject_ref`), with the shape prior ``prior``
         (:func:`robust_step_ref`)."""
-        key = (K, q, self.level_ls, robust, nt, float(reject), float(prior))
+        key = (K, q, self.level_ls, self.level_vw, robust, nt, float(reject), float(prior))
         prg = self._level_programs.get(key)
         if prg is None:
             from .opencl import build_program
 
-            opts = (f"-DNK={K}", f"-DNQ={q}", f"-DLS={self.level_ls}")
+            opts = (f"-DNK={K}", f"-DNQ={q}", f"-DLS={self.level_ls}", f"-DVW={self.level_vw}")
             if robust is not None:
                 ntp = -(-nt // 8) * 8
                 opts += (f"-DROBUST={ROBUST.index(robust)}", f"-DNT={nt}", f"-DNTP={ntp}", f"-DNB={HIST_BINS}",
@@ -764,14 +769,15 @@ class CLKernels:
         i32, f32 = np.int32, np.float32
         for li, (dev, args, xf) in enumerate(levels):
             sim_iters, sim_tol, max_iters, tol, patience, composition, final_pass = args
-            kernel = dev.k_level.get(self.level_ls)
+            kkey = (id(self), self.level_ls, self.level_vw)  # not shared: each CLKernels sets its own arguments
+            kernel = dev.k_level.get(kkey)
             if kernel is None:  # one kernel object per level: its arguments stay set between fits
                 if dev.robust is None:
                     kernel = self.cl.Kernel(self.level_program(dev.K, dev.q), "fit_level")
                 else:
                     prg = self.level_program(dev.K, dev.q, dev.robust, dev.NT, dev.reject, dev.prior)
                     kernel = self.cl.Kernel(prg, "fit_level_robust")
-                dev.k_level[self.level_ls] = kernel
+                dev.k_level[kkey] = kernel
             extra = ()
             if dev.robust is not None:
                 extra = (dev.SD, dev.Qrows, dev.Ht, dev.Gt, dev.invn, dev.perm, dev.tstart, scratch,
@@ -1015,7 +1021,7 @@ class _CLLevel:
             # fit_level: [R4; 0; Qᵀ] (the similarity stage with the full stage's row count) and the
             # small constants of the composition, the landmark moves and the quality score
             self.q = q
-            self.k_level: dict = {}  # fit_level kernel objects by work-group size
+            self.k_level: dict = {}  # fit_level kernel objects by (CLKernels, work-group size, vector width)
             self.RQ4z = kern.upload(np.zeros((K + q) * PP, dtype=np.float32))
             kern.cl.enqueue_copy(kern.queue, self.RQ4z, R4, byte_count=4 * 4 * PP)
             kern.cl.enqueue_copy(kern.queue, self.RQ4z, Qrows, byte_count=4 * q * PP, dst_offset=4 * K * PP)
