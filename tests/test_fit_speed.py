@@ -63,8 +63,8 @@ def test_fit_level_at_each_vector_width_matches_the_numpy_loop(setup, vw, ls):
     got = kern.fit_levels(plan, [[pf[li] for li in order] for pf in per_face], c, div)
     want_c, want_div, same = c, div, []
     for i, li in enumerate(order):
-        if i:
-            want_c, want_div = fc._transfers[li + 1](want.c), want.diverged
+        if i:  # the next level starts from this one's end: its reference runs from the kernel's result
+            want_c, want_div = fc._transfers[li + 1](got[i - 1].c), got[i - 1].diverged
         want = fit.fit_level_ref(fc.data[li], [pf[li] for pf in per_face], want_c, want_div, *fc._level_args(li))
         g = got[i]
         moved = np.abs(fc.shape_of(li, g.c) - fc.shape_of(li, want.c)).max(axis=(1, 2))
@@ -72,8 +72,6 @@ def test_fit_level_at_each_vector_width_matches_the_numpy_loop(setup, vw, ls):
         assert np.all(g.diverged == want.diverged) and g.diverged[-1] and g.iterations[-1] == 0
         same.extend(g.iterations[:-1] == want.iterations[:-1])
         assert np.mean(g.stop == want.stop) >= 0.8
-        # the next level starts from this one's end: its reference runs from the kernel's result
-        want.c = g.c
     assert np.mean(same) >= 0.8
     fine = got[-1]
     ref = fit.fit_level_ref(fc.data[0], [pf[0] for pf in per_face], fc._transfers[1](got[-2].c), got[-2].diverged,
