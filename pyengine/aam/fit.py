@@ -778,24 +778,31 @@ class CLKernels:
                     prg = self.level_program(dev.K, dev.q, dev.robust, dev.NT, dev.reject, dev.prior)
                     kernel = self.cl.Kernel(prg, "fit_level_robust")
                 dev.k_level[kkey] = kernel
-            extra = ()
-            if dev.robust is not None:
-                extra = (dev.SD, dev.Qrows, dev.Ht, dev.Gt, dev.invn, dev.perm, dev.tstart, scratch,
-                         i32(ROBUST_MIN_ITERS))  # fmt: skip
-            if xf is None:
-                xbuf, kn = dev.consts, 0  # (unused)
-            else:
-                if xf.device is None:
-                    xf.device = self.upload(_f32(np.concatenate([xf.T.ravel(), xf.t])))
-                xbuf, kn = xf.device, xf.T.shape[0]
-            self._run(
-                kernel, (F * self.level_ls,), (self.level_ls,),
-                buf, i32(li * F * 4), i32(st_off), i32(st_w), i32(img_off),
-                dev.x0, dev.J, dev.A0, dev.RQ, dev.RQ4z, dev.consts, i32(dev.P), i32(dev.PP),
-                i32(sim_iters), f32(sim_tol), i32(max_iters), f32(tol), i32(patience),
-                i32(composition == "first_order"), i32(bool(final_pass)), xbuf, i32(kn), obuf, i32(out_offs[li]),
-                *extra,
-            )  # fmt: skip
+            if xf is not None and xf.device is None:
+                xf.device = self.upload(_f32(np.concatenate([xf.T.ravel(), xf.t])))
+            xbuf = dev.consts if xf is None else xf.device  # (unused on the last level)
+            rbuf = scratch if dev.robust is not None else None
+            # the arguments are those of the last launch of this kernel unless the batch's layout, the
+            # stage's options or a buffer changed: then (only) set them again (building and setting
+            # ~25 arguments costs tens of µs a launch on PoCL, a good part of a one-face fit's host time)
+            sig = (n, F, li, st_w, int(out_offs[li]), args, buf, obuf, xbuf, rbuf)
+            hit = dev.launches.get(kkey)
+            if hit is None or hit[0] != sig:
+                extra = ()
+                if dev.robust is not None:
+                    extra = (dev.SD, dev.Qrows, dev.Ht, dev.Gt, dev.invn, dev.perm, dev.tstart, scratch,
+                             i32(ROBUST_MIN_ITERS))  # fmt: skip
+                kn = 0 if xf is None else xf.T.shape[0]
+                full = (
+                    buf, i32(li * F * 4), i32(st_off), i32(st_w), i32(img_off),
+                    dev.x0, dev.J, dev.A0, dev.RQ, dev.RQ4z, dev.consts, i32(dev.P), i32(dev.PP),
+                    i32(sim_iters), f32(sim_tol), i32(max_iters), f32(tol), i32(patience),
+                    i32(composition == "first_order"), i32(bool(final_pass)), xbuf, i32(kn), obuf,
+                    i32(out_offs[li]), *extra,
+                )  # fmt: skip
+                kernel.set_args(*full)
+                dev.launches[kkey] = (sig, full)  # keeps the buffers of sig alive
+            self.cl.enqueue_nd_range_kernel(self.queue, kernel, (F * self.level_ls,), (self.level_ls,))
         out = self.read(obuf, (int(out_offs[-1]),)).astype(np.float64)
         results = []
         for li, (dev, args, _) in enumerate(levels):
@@ -1022,6 +1029,7 @@ class _CLLevel:
             # small constants of the composition, the landmark moves and the quality score
             self.q = q
             self.k_level: dict = {}  # fit_level kernel objects by (CLKernels, work-group size, vector width)
+            self.launches: dict = {}  # by the same key: (what their arguments were last set from, those arguments)
             self.RQ4z = kern.upload(np.zeros((K + q) * PP, dtype=np.float32))
             kern.cl.enqueue_copy(kern.queue, self.RQ4z, R4, byte_count=4 * 4 * PP)
             kern.cl.enqueue_copy(kern.queue, self.RQ4z, Qrows, byte_count=4 * q * PP, dst_offset=4 * K * PP)
