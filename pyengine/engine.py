@@ -246,6 +246,9 @@ class Engine:
             # the person identified but the AAM failed: the frame got the detector's landmarks on the
             # person's shape model (counted in frames_tracked)
             "frames_from_detector": t.from_detector,
+            # the fit from the previous frame kept on the face's visible part (a hand over it; counted in
+            # frames_tracked)
+            "frames_from_visible": t.from_visible,
             "shot_cuts": t.cuts,
             "identity_checks": t.descriptors,
             "identity_rejections": t.rejected_identity,
@@ -279,7 +282,8 @@ class Person:
         return {
             "source": self.label, "avatar": self.avatar.label, "frames_tracked": self.tracked,
             "frames_skipped": self.frames - self.tracked, "frames_redetected": self.redetected,
-            "frames_from_detector": t.from_detector, "detections": t.detections, "identity_checks": t.descriptors,
+            "frames_from_detector": t.from_detector, "frames_from_visible": t.from_visible,
+            "detections": t.detections, "identity_checks": t.descriptors,
             "identity_rejections": t.rejected_identity, "skip_reasons": dict(self.failures),
         }  # fmt: skip
 
@@ -336,6 +340,7 @@ def track_video(
         "tracked": tracked,
         "detections": tracker.detections,
         "from_detector": tracker.from_detector,
+        "from_visible": tracker.from_visible,
         "shot_cuts": tracker.cuts,
         "seconds": round(el, 3),
         "fps": round(n / el, 2) if el > 0 else None,

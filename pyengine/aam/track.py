@@ -23,6 +23,16 @@ shape says nothing. A fit
 * its centre lies on a face another tracked person holds in this frame
   (``exclude``: several people, :class:`pyengine.engine.Engine`).
 
+A fit from the previous frame that fails only its score or the ``±max_sigma`` test may be the
+person behind something (a hand): it is kept when its **visible part** passes
+(:meth:`Tracker.visible_part`, :mod:`pyengine.aam.accept`): the shape's modes bounded by the
+training set's spread until the mesh is unfolded, at least ``min_visible`` of the face's reference
+pixels in the mesh triangles the robust fit keeps, and the model's calibrated robust threshold on
+those pixels. The identity is carried from the previous kept frame only: within a shot (a cut resets
+it), never on a detection; the first frame of an occlusion is tried after the detections, the next
+ones at once (``from_visible``, ``TrackResult.visible``). A frame lost within a shot leaves the next
+``CARRY_LOST`` frames starting from the last kept fit (then from detections only).
+
 On a failure the tracker detects again: with dlib installed
 (:mod:`pyengine.aam.identity`) dlib's HOG faces with dlib's 68 landmarks as
 the starting shapes and, when the model holds its person's descriptor,
@@ -94,6 +104,14 @@ FINDERS = ("auto", "dlib", "haar")
 MAX_FACE_SCALE = 2.25
 #: The resized crop's margin around the starting shape, in face sizes (the fitter crops again inside it).
 PRESCALE_MARGIN = 0.5
+#: A fit from the previous frame that fails the model's score or the ±max_sigma test is kept when its
+#: visible part (:func:`pyengine.aam.accept.visible`: the mesh triangles the robust fit keeps) is at
+#: least this fraction of the face's reference pixels and scores within the model's calibrated
+#: threshold there (a hand over the face; issue 12). None: off.
+MIN_VISIBLE = 0.3
+#: A frame lost within a shot: the next ones start from the last fit kept, for at most this many lost frames
+#: in a row (then the search starts from detections only), accepted on the whole face or its visible part.
+CARRY_LOST = 15
 
 
 @dataclass
@@ -107,6 +125,7 @@ class TrackResult:
     # person identified but the AAM failed: the detector's landmarks on the shape model), "none"
     reason: str = ""  # why the last attempt failed (empty when tracked)
     fit: FitResult | None = None
+    visible: float | None = None  # accepted on its visible part (a covered face): the kept pixels' fraction
 
 
 class Tracker:
@@ -127,6 +146,7 @@ class Tracker:
         layout_threshold: float = CUT_LAYOUT_THRESHOLD,
         max_face_scale: float | None = MAX_FACE_SCALE,
         batcher: FitBatcher | None = None,
+        min_visible: float | None = MIN_VISIBLE,
         **fit_options,
     ):
         if not 0.0 <= smoothing < 1.0:
@@ -167,6 +187,10 @@ class Tracker:
         # resized crop; None: never
         ref = float(np.ptp(self.fitter.levels[0].s0, axis=0).max()) / self.fitter.levels[0].image_scale
         self.max_face_px = None if max_face_scale is None else float(max_face_scale) * ref
+        if min_visible is not None and not 0.0 < min_visible <= 1.0:
+            raise ValueError(f"min_visible must be in (0, 1] or None, got {min_visible!r}")
+        # the visible-part acceptance needs the robust fit (its triangle rejection is what it scores)
+        self.min_visible = None if min_visible is None or not self.fitter.robust else float(min_visible)
         self.batcher = batcher
         if batcher is not None:
             batcher.bind(self.fitter)
@@ -188,6 +212,10 @@ class Tracker:
         self.descriptors = 0  # descriptor computations
         self.rejected_identity = 0  # detections refused as another person (descriptor)
         self.from_detector = 0  # frames given the detector's landmarks (the AAM fit failed on the person)
+        self.from_visible = 0  # frames kept on their visible part (a covered face, MIN_VISIBLE)
+        self._kept: np.ndarray | None = None  # the last frame's visible triangles (None: the whole face)
+        self._sigma = 0.0  # the robust scale of the last whole-face fit in this shot (accept.visible's floor)
+        self._carry = 0  # lost frames left to start from the last kept fit (CARRY_LOST)
 
     def failure(self, r: FitResult, image_shape) -> str:
         """Why ``r`` is a failed fit ("" when it is good)."""
@@ -263,13 +291,18 @@ class Tracker:
             self.cuts += 1
             self.previous = None
             self._known = []
+            self._kept = None
+            self._sigma = 0.0
+        carried = self.previous  # the last kept fit of this shot
         reason = "no face detected"
         last: FitResult | None = None
         sigma_only: FitResult | None = None
         identified: np.ndarray | None = None  # the person's landmarks from the detector (descriptor match)
 
+        tracked_fit = None  # the fit from the previous frame, when it failed, and why
+
         def attempt(source, start) -> TrackResult | None:
-            nonlocal reason, last, sigma_only
+            nonlocal reason, last, sigma_only, tracked_fit
             r = self.fit(image, start, near=source == "track")
             last = r
             why = self.failure(r, np.shape(image))
@@ -282,9 +315,23 @@ class Tracker:
                 if sigma_only is not None and normalised_error(r.shape, sigma_only.shape) < self.agree:
                     why = ""
                 sigma_only = r
+            vis, shape = None, r.shape
+            if why and source == "track" and self._kept is not None and why.startswith(("quality", "shape mode")):
+                # an occlusion goes on (the last frame was kept on its visible part): no re-detection
+                got = self.visible_part(image, r)
+                if got is not None:
+                    (shape, vis), why = got, ""
+            if why and source == "track":
+                tracked_fit = (r, why)
             if not why:
-                self.previous = r.shape
-                return TrackResult(True, self._smooth(r.shape, source), r.quality, source, "", r)
+                self.previous = shape
+                self._kept = None if vis is None else vis.kept
+                self.from_visible += vis is not None
+                if vis is None and r.robust_scale is not None:
+                    self._sigma = float(r.robust_scale)
+                self._carry = CARRY_LOST
+                return TrackResult(True, self._smooth(shape, source), r.quality, source, "", r,
+                                   None if vis is None else vis.fraction)  # fmt: skip
             reason = why
             return None
 
@@ -292,6 +339,7 @@ class Tracker:
             got = attempt("track", self.previous)
             if got is not None:
                 return got
+        kept, self._kept = self._kept, None
         cands, why = self._candidates(image, exclude)
         if not cands:
             reason = why
@@ -301,17 +349,57 @@ class Tracker:
                 return got
             if d is not None and identified is None:
                 identified = start
+        if tracked_fit is not None and kept is None and self.min_visible is not None:
+            r, why = tracked_fit
+            if why.startswith(("quality", "shape mode")):
+                # no detection fits, but the fit from the previous frame (the same person: no cut between)
+                # may be that person behind something (a hand): scored on the part of the face the robust
+                # fit keeps
+                got = self.visible_part(image, r)
+                if got is not None:
+                    shape, vis = got
+                    self.previous, self._kept = shape, vis.kept
+                    self.from_visible += 1
+                    self._carry = CARRY_LOST
+                    return TrackResult(True, self._smooth(shape, "track"), r.quality, "track", "", r, vis.fraction)
         if identified is not None:
             # the person is there (their descriptor) but the AAM cannot fit them: the frame gets
             # the detector's landmarks projected on the person's shape model
             shape = self._project(identified)
             self.from_detector += 1
-            self.previous = shape
+            self.previous, self._carry = shape, CARRY_LOST
             return TrackResult(True, self._smooth(shape, "detector"), None, "detector", reason, last)
-        self.previous = None
+        if carried is not None and self._carry > 0 and self.min_visible is not None:
+            # lost behind something within the shot: the next frame starts from the last fit kept
+            # again (and its visible part), for at most CARRY_LOST frames in a row
+            self._carry -= 1
+            self.previous, self._kept = carried, kept
+        else:
+            self.previous, self._carry = None, 0
         self._smooth_c = None
         q = None if last is None or not np.isfinite(last.quality) else float(last.quality)
         return TrackResult(False, None, q, "none", reason, last)
+
+    def visible_part(self, image, r: FitResult):
+        """The fit ``r`` of a partly covered face, when its visible part passes: ``(shape,
+        visible)``, else None. The shape is ``r``'s on the shape model with every mode clipped
+        (:meth:`_bounded`: unfolded), inside the image;
+        :func:`pyengine.aam.accept.visible` of it (the IRLS started from the last frame's visible
+        triangles) keeps at least ``min_visible`` of the face and scores within ``max_quality``
+        there."""
+        from . import accept
+
+        if r.diverged or not np.all(np.isfinite(r.shape)):
+            return None
+        shape = self._bounded(r.shape)
+        if shape is None:
+            return None
+        h, w = np.shape(image)[:2]
+        c = shape.mean(axis=0)
+        if not (0 <= c[0] < w and 0 <= c[1] < h):
+            return None
+        v = accept.visible(self.fitter, image, shape, self._kept, self.fitter.data[0].reject, self._sigma)
+        return (shape, v) if v.fraction >= self.min_visible and v.score <= self.max_quality else None
 
     def fit(self, image: np.ndarray, start: np.ndarray, near: bool = False) -> FitResult:
         """The model fitted to ``image`` from the image-space shape ``start`` (``near``: the start is
@@ -353,6 +441,28 @@ class Tracker:
 
         r.params = self.fitter.project(0, to_level(r.shape, self.fitter.levels[0].image_scale))
         return r
+
+    def _bounded(self, shape: np.ndarray) -> np.ndarray | None:
+        """``shape`` (image pixels) on the fine level's shape model with each mode clipped to ±k
+        standard deviations of the training set (times the pose's scale: the modes of ``c`` are in
+        level pixels), for the first k of ``max_sigma``, 2, 1, 0 that leaves the mesh unfolded
+        (what the visible part of a covered face does not hold, the training set's spread bounds;
+        k = 0 is the mean shape in the fit's pose); None when even that folds."""
+        from .model import from_level, to_level
+
+        lv, ld = self.fitter.levels[0], self.fitter.data[0]
+        c = np.array(self.fitter.project(0, to_level(shape, lv.image_scale)), dtype=np.float64)
+        raw = c[:4] @ np.asarray(ld.sim, dtype=np.float64).T  # a - 1, b, tx, ty
+        scale = float(np.hypot(1.0 + raw[0], raw[1]))
+        sd = scale * np.asarray(lv.shape_sd, dtype=np.float64)
+        for k in (self.max_sigma, 2.0, 1.0, 0.0):
+            ck = c.copy()
+            if sd.size:
+                ck[4:] = np.clip(c[4:], -k * sd, k * sd)
+            out = from_level(self.fitter.shape_of(0, ck), lv.image_scale)
+            if not folded_triangles(out, fold_test_triangles()).any():
+                return out
+        return None
 
     def _project(self, shape: np.ndarray) -> np.ndarray:
         """``shape`` (image pixels) projected on the fine level's shape model (similarity + modes,

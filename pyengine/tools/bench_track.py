@@ -23,7 +23,9 @@ frames; ``wrong_on_other_person`` counts the frames among those whose shape cent
 person's face. ``median_error``: the tracker's landmarks against the reference
 (:func:`~pyengine.aam.landmarks.normalised_error`) on the covered frames. ``ms_per_frame``: the
 tracker's ``step`` (fit, failure checks, re-detection, identity checks), and
-``ms_per_frame_tracking`` the same over the frames tracked from the previous frame (nothing lost).
+``ms_per_frame_tracking`` the same over the frames tracked from the previous frame on the whole face
+(nothing lost); ``from_visible`` counts the frames kept on their visible part (a covered face,
+:mod:`pyengine.aam.accept`), ``ms_per_frame_visible`` their mean step.
 The trackers fit as the engine does (robust, with occlusion handling on by default;
 ``--least-squares`` for ``pyengine track``'s fit). ``basin``: on every 8th frame of the woman's and
 the man's clips, 4 fits each from dlib's landmarks scaled by up to ±10%, turned by up to ±10° and
@@ -174,7 +176,9 @@ def score(results, faces: dict[str, list], who: str, times: list[float], present
         else:
             unverified += 1  # on the person's part of the frame where the reference found no face
     tracked = sum(r.tracked for r in results)
-    track_ms = [t for t, r in zip(times, results) if r.source == "track"]
+    # tracked from the previous frame on the whole face (nothing lost), and on the visible part only
+    track_ms = [t for t, r in zip(times, results) if r.source == "track" and getattr(r, "visible", None) is None]
+    visible_ms = [t for t, r in zip(times, results) if getattr(r, "visible", None) is not None]
     return {
         "frames": n,
         "visible": visible,
@@ -188,6 +192,7 @@ def score(results, faces: dict[str, list], who: str, times: list[float], present
         "median_error": round(float(np.median(errs)), 5) if errs else None,
         "ms_per_frame": round(1000 * float(np.mean(times)), 3) if times else None,
         "ms_per_frame_tracking": round(1000 * float(np.mean(track_ms)), 3) if track_ms else None,
+        "ms_per_frame_visible": round(1000 * float(np.mean(visible_ms)), 3) if visible_ms else None,
     }
 
 
@@ -365,7 +370,7 @@ def bench_track(args) -> dict:
                     present = [r is not None for r in truth[who]]
                     sc[who] = {**score(res, faces, who, times, present), "redetections": tr.detections,
                                "shot_cuts": tr.cuts, "from_detector": tr.from_detector,
-                               "identity_checks": tr.descriptors}  # fmt: skip
+                               "from_visible": tr.from_visible, "identity_checks": tr.descriptors}  # fmt: skip
                 out["scenes"][name] = sc
                 if name in ("woman", "man"):  # the basin: fits from ±10% scale, ±10°, ±8% shifts
                     out.setdefault("basin", {})[name] = basin(models[name], frames, faces[name], fit, args.backend)
@@ -380,7 +385,8 @@ def bench_track(args) -> dict:
             res, times = run_tracker(tr, scene.frames)
             faces = {w: scene.visible_shapes(w) for w in scene.subjects}
             present = [s is not None for s in scene.shapes[who]]
-            sc[who] = {**score(res, faces, who, times, present), "redetections": tr.detections, "shot_cuts": tr.cuts}
+            sc[who] = {**score(res, faces, who, times, present), "redetections": tr.detections, "shot_cuts": tr.cuts,
+                       "from_visible": tr.from_visible}  # fmt: skip
         out["scenes"][key] = sc
     out["seconds"] = round(time.perf_counter() - t_all, 2)
     if not getattr(args, "json", False):
