@@ -74,9 +74,16 @@
 typedef float16 floatv;
 typedef int16 intv;
 #define LANES ((int16)(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15))
+#if defined(__AVX512F__) && !defined(NO_HW_GATHER)
+// AVX-512's gather instruction (clang's builtin; PoCL's CPU build defines __AVX512F__ where the
+// CPU has it): the 16 loads of a bilinear corner in one instruction instead of ~9 per pixel of
+// index extraction and lane inserts (the loads are the same, so are the values)
+#define GATHERV(im, i) __builtin_ia32_gathersiv16sf((float16)(0.0f), (im), (i), (ushort)0xffff, 4)
+#else
 #define GATHERV(im, i)                                                                           \
     (float16)(im[i.s0], im[i.s1], im[i.s2], im[i.s3], im[i.s4], im[i.s5], im[i.s6], im[i.s7], \
               im[i.s8], im[i.s9], im[i.sa], im[i.sb], im[i.sc], im[i.sd], im[i.se], im[i.sf])
+#endif
 #define CONVERT_INTV convert_int16
 #define CONVERT_FLOATV convert_float16
 #define HSUM4(v) ((v).lo.lo + (v).lo.hi + (v).hi.lo + (v).hi.hi)

@@ -24,10 +24,11 @@ def setup():
     return model, imgs, truths, fit.Fitter(model, backend="numpy"), fit.Fitter(model, backend="opencl")
 
 
-def _kernels(fc, vw: int, ls: int | None = None):
+def _kernels(fc, vw: int, ls: int | None = None, options: tuple[str, ...] = ()):
     """A fresh kernel set on ``fc``'s context with ``fit_level`` built for vector width ``vw``."""
     kern = fit.CLKernels(fc.kernels.ctx, fc.kernels.queue)
     kern.level_vw = vw
+    kern.level_options = options
     if ls is not None:
         kern.level_ls = ls
     return kern
@@ -42,14 +43,17 @@ def test_cpu_devices_with_16_float_vectors_get_the_16_wide_kernel(setup):
 
 
 @needs_cl
-@pytest.mark.parametrize("vw,ls", [(8, None), (16, None), (16, 16)])
-def test_fit_level_at_each_vector_width_matches_the_numpy_loop(setup, vw, ls):
+@pytest.mark.parametrize(
+    "vw,ls,options", [(8, None, ()), (16, None, ()), (16, None, ("-DNO_HW_GATHER",)), (16, 16, ())]
+)
+def test_fit_level_at_each_vector_width_matches_the_numpy_loop(setup, vw, ls, options):
     """Both levels, one after the other on the device (the level transfer in the kernel), at
-    vector width ``vw`` against :func:`fit_level_ref` level by level: the same fits within
-    0.05 level pixels, the same iteration counts and stops for most faces, the final pass's
-    statistics within float32 rounding."""
+    vector width ``vw`` (16: with AVX-512's gather instruction where the device has it, and
+    without) against :func:`fit_level_ref` level by level: the same fits within 0.05 level
+    pixels, the same iteration counts and stops for most faces, the final pass's statistics
+    within float32 rounding."""
     model, imgs, truths, fn, fc = setup
-    kern = _kernels(fc, vw, ls)
+    kern = _kernels(fc, vw, ls, options)
     rng = np.random.default_rng(21)
     shapes = np.stack([perturb(model, s, rng, 0.10, 10.0, 0.08) for s in truths])  # large perturbations
     per_face, origins = fc._level_images(imgs, shapes)

@@ -596,6 +596,9 @@ class CLKernels:
         # native float vectors are that wide (AVX-512: the real model's fit kernels 1.45 -> 0.93 ms
         # of CPU a fit, measured), else 8
         self.level_vw = 16 if cpu and ctx.devices[0].native_vector_width_float >= 16 else LEVEL_VW
+        # more build options of fit_level (the tests: -DNO_HW_GATHER, the 16-wide build without
+        # AVX-512's gather instruction)
+        self.level_options: tuple[str, ...] = ()
         self._keep: list = []
         self._last_args: dict = {}
         self._arg_refs: dict = {}
@@ -706,12 +709,12 @@ class CLKernels:
         ``robust`` also kernel ``fit_level_robust`` for ``nt`` mesh triangles, occluding those of a
         mean weight below ``reject`` (:func:`robust_reject_ref`), with the shape prior ``prior``
         (:func:`robust_step_ref`)."""
-        key = (K, q, self.level_ls, self.level_vw, robust, nt, float(reject), float(prior))
+        key = (K, q, self.level_ls, self.level_vw, self.level_options, robust, nt, float(reject), float(prior))
         prg = self._level_programs.get(key)
         if prg is None:
             from .opencl import build_program
 
-            opts = (f"-DNK={K}", f"-DNQ={q}", f"-DLS={self.level_ls}", f"-DVW={self.level_vw}")
+            opts = (f"-DNK={K}", f"-DNQ={q}", f"-DLS={self.level_ls}", f"-DVW={self.level_vw}") + self.level_options
             if robust is not None:
                 ntp = -(-nt // 8) * 8
                 opts += (f"-DROBUST={ROBUST.index(robust)}", f"-DNT={nt}", f"-DNTP={ntp}", f"-DNB={HIST_BINS}",
@@ -769,7 +772,8 @@ class CLKernels:
         i32, f32 = np.int32, np.float32
         for li, (dev, args, xf) in enumerate(levels):
             sim_iters, sim_tol, max_iters, tol, patience, composition, final_pass = args
-            kkey = (id(self), self.level_ls, self.level_vw)  # not shared: each CLKernels sets its own arguments
+            # not shared between CLKernels: each sets its own arguments
+            kkey = (id(self), self.level_ls, self.level_vw, self.level_options)
             kernel = dev.k_level.get(kkey)
             if kernel is None:  # one kernel object per level: its arguments stay set between fits
                 if dev.robust is None:
