@@ -29,9 +29,12 @@ person behind something (a hand): it is kept when its **visible part** passes
 training set's spread until the mesh is unfolded, at least ``min_visible`` of the face's reference
 pixels in the mesh triangles the robust fit keeps, and the model's calibrated robust threshold on
 those pixels. The identity is carried from the previous kept frame only: within a shot (a cut resets
-it), never on a detection; the first frame of an occlusion is tried after the detections, the next
-ones at once (``from_visible``, ``TrackResult.visible``). A frame lost within a shot leaves the next
-``CARRY_LOST`` frames starting from the last kept fit (then from detections only).
+it), never on a detection, and after the detections: a face the descriptor identifies as the person
+gets the detector's landmarks first (on the woman's clip they lie nearer dlib's reference than the
+fit's visible part: 0.045 against 0.060 on her hand-over-mouth frames). Without a descriptor, the
+frames after the first of an occlusion are tried at once (``from_visible``,
+``TrackResult.visible``). A frame lost within a shot leaves the next ``CARRY_LOST`` frames starting
+from the last kept fit (then from detections only).
 
 On a failure the tracker detects again: with dlib installed
 (:mod:`pyengine.aam.identity`) dlib's HOG faces with dlib's 68 landmarks as
@@ -316,8 +319,10 @@ class Tracker:
                     why = ""
                 sigma_only = r
             vis, shape = None, r.shape
-            if why and source == "track" and self._kept is not None and why.startswith(("quality", "shape mode")):
-                # an occlusion goes on (the last frame was kept on its visible part): no re-detection
+            if (why and source == "track" and self._kept is not None and self.descriptor is None
+                    and why.startswith(("quality", "shape mode"))):  # fmt: skip
+                # an occlusion goes on (the last frame was kept on its visible part) and no descriptor
+                # could identify the person in a detection: no re-detection
                 got = self.visible_part(image, r)
                 if got is not None:
                     (shape, vis), why = got, ""
@@ -349,19 +354,6 @@ class Tracker:
                 return got
             if d is not None and identified is None:
                 identified = start
-        if tracked_fit is not None and kept is None and self.min_visible is not None:
-            r, why = tracked_fit
-            if why.startswith(("quality", "shape mode")):
-                # no detection fits, but the fit from the previous frame (the same person: no cut between)
-                # may be that person behind something (a hand): scored on the part of the face the robust
-                # fit keeps
-                got = self.visible_part(image, r)
-                if got is not None:
-                    shape, vis = got
-                    self.previous, self._kept = shape, vis.kept
-                    self.from_visible += 1
-                    self._carry = CARRY_LOST
-                    return TrackResult(True, self._smooth(shape, "track"), r.quality, "track", "", r, vis.fraction)
         if identified is not None:
             # the person is there (their descriptor) but the AAM cannot fit them: the frame gets
             # the detector's landmarks projected on the person's shape model
@@ -369,6 +361,20 @@ class Tracker:
             self.from_detector += 1
             self.previous, self._carry = shape, CARRY_LOST
             return TrackResult(True, self._smooth(shape, "detector"), None, "detector", reason, last)
+        if tracked_fit is not None and (kept is None or self.descriptor is not None) and self.min_visible is not None:
+            r, why = tracked_fit
+            if why.startswith(("quality", "shape mode")):
+                # no detection fits, but the fit from the previous frame (the same person: no cut between)
+                # may be that person behind something (a hand): scored on the part of the face the robust
+                # fit keeps
+                self._kept = kept
+                got = self.visible_part(image, r)
+                if got is not None:
+                    shape, vis = got
+                    self.previous, self._kept = shape, vis.kept
+                    self.from_visible += 1
+                    self._carry = CARRY_LOST
+                    return TrackResult(True, self._smooth(shape, "track"), r.quality, "track", "", r, vis.fraction)
         if carried is not None and self._carry > 0 and self.min_visible is not None:
             # lost behind something within the shot: the next frame starts from the last fit kept
             # again (and its visible part), for at most CARRY_LOST frames in a row
