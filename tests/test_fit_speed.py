@@ -127,3 +127,62 @@ def test_repeated_single_fits_give_the_numpy_fits_and_the_batch_answer(setup):
         assert a.stop == r.stop or a.iterations == pytest.approx(r.iterations, abs=2)
         assert np.abs(a.shape - b.shape).max() < 1e-3 and np.abs(a.shape - c.shape).max() < 1e-6
         assert landmarks.normalised_error(a.shape, t) < 0.02
+
+
+@needs_cl
+def test_fits_through_pyopencl_and_through_the_gil_free_launcher_are_identical(setup):
+    """fit_level launched by ctypes (the GIL released) or by pyopencl: the same kernel with the
+    same arguments, so bit-identical fits."""
+    model, imgs, truths, _, fc = setup
+    if fc.kernels.launch is None:
+        pytest.skip("no OpenCL library loadable through ctypes")
+    rng = np.random.default_rng(3)
+    inits = [perturb(model, s, rng) for s in truths]
+    plain = fit.Fitter(model, backend="opencl")
+    plain.kernels = _kernels(fc, fc.kernels.level_vw)
+    plain.kernels.launch = None
+    for img, s in zip(imgs, inits):
+        a, b = fc.fit(img, s), plain.fit(img, s)
+        assert np.array_equal(a.shape, b.shape) and a.quality == b.quality and a.iterations == b.iterations
+
+
+@needs_cl
+def test_the_gil_free_launcher_lets_other_threads_run_during_the_fit_kernels(setup):
+    """PoCL's CPU device mostly runs fit_level inside the enqueue: while the launcher's calls
+    are in it, another Python thread keeps counting (through pyopencl's launch, which holds the
+    GIL for the call, it could not count at all)."""
+    import threading
+
+    model, imgs, truths, _, fc = setup
+    kern = fc.kernels
+    if kern.launch is None:
+        pytest.skip("no OpenCL library loadable through ctypes")
+    count, started, done = [0], threading.Event(), threading.Event()
+
+    def counter():
+        started.set()
+        while not done.is_set():
+            count[0] += 1
+
+    inside, launch = [], kern.launch
+
+    def counting_launch(queue, kernel, gsize, lsize):
+        before = count[0]
+        launch(queue, kernel, gsize, lsize)
+        inside.append(count[0] - before)
+
+    th = threading.Thread(target=counter)
+    th.start()
+    started.wait()
+    kern.launch = counting_launch
+    try:
+        rng = np.random.default_rng(9)
+        for _ in range(4):
+            for img, s in zip(imgs, truths):
+                fc.fit(img, perturb(model, s, rng))
+    finally:
+        kern.launch = launch
+        done.set()
+        th.join()
+    assert len(inside) == 4 * len(imgs) * len(fc.levels)
+    assert sum(inside) > 0

@@ -573,7 +573,7 @@ class CLKernels:
     def __init__(self, ctx, queue):
         import pyopencl as cl
 
-        from .opencl import build_program
+        from .opencl import build_program, gil_free_launcher
 
         self.cl = cl
         self.ctx = ctx
@@ -599,6 +599,9 @@ class CLKernels:
         # more build options of fit_level (the tests: -DNO_HW_GATHER, the 16-wide build without
         # AVX-512's gather instruction)
         self.level_options: tuple[str, ...] = ()
+        # fit_level's launches through ctypes (the GIL released while PoCL runs the kernel inside the
+        # call; None: through pyopencl)
+        self.launch = gil_free_launcher()
         self._keep: list = []
         self._last_args: dict = {}
         self._arg_refs: dict = {}
@@ -806,7 +809,10 @@ class CLKernels:
                 )  # fmt: skip
                 kernel.set_args(*full)
                 dev.launches[kkey] = (sig, full)  # keeps the buffers of sig alive
-            self.cl.enqueue_nd_range_kernel(self.queue, kernel, (F * self.level_ls,), (self.level_ls,))
+            if self.launch is not None:  # the GIL released while the kernel runs
+                self.launch(self.queue, kernel, F * self.level_ls, self.level_ls)
+            else:
+                self.cl.enqueue_nd_range_kernel(self.queue, kernel, (F * self.level_ls,), (self.level_ls,))
         out = self.read(obuf, (int(out_offs[-1]),)).astype(np.float64)
         results = []
         for li, (dev, args, _) in enumerate(levels):

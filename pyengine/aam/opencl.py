@@ -213,3 +213,75 @@ def build_program(ctx, name: str, source: str | None = None, options: tuple[str,
             raise KernelBuildError(f"OpenCL build of {name} failed:\n{log_text}") from None
         _programs[key] = prg
         return prg
+
+
+# --------------------------------------------------------------------------
+# kernel launches without the GIL
+
+_launcher_state: list = []  # [launcher or None] once looked up
+
+
+def _opencl_library() -> str | None:
+    """The OpenCL ICD loader pyopencl itself loaded (its wheel bundles one), else the system's."""
+    try:
+        with open("/proc/self/maps", encoding="utf-8", errors="replace") as f:
+            for line in f:
+                path = line.split()[-1] if line.strip() else ""
+                if "libOpenCL" in os.path.basename(path) and os.path.isfile(path):
+                    return path
+    except OSError:
+        pass
+    import ctypes.util
+
+    return ctypes.util.find_library("OpenCL")
+
+
+class GilFreeLauncher:
+    """``clEnqueueNDRangeKernel`` called through :mod:`ctypes`, which releases the GIL for the call.
+
+    pyopencl's ``enqueue_nd_range_kernel`` holds the GIL for the whole OpenCL call, and PoCL's
+    CPU device runs a kernel inside that call: a one-face fit held the GIL for its whole kernel
+    time (~0.45 ms of a ~1.5 ms fit, measured), stalling every other Python thread of the
+    pipeline. The kernel's arguments are those set on the pyopencl kernel object
+    (``Kernel.set_args``); the launch makes no event. Objects are passed by their ``int_ptr``
+    (ICD handles: any loader dispatches them)."""
+
+    def __init__(self, path: str):
+        import ctypes
+
+        self._c = ctypes
+        lib = ctypes.CDLL(path)  # CDLL (not PyDLL): the GIL is released during each call
+        fn = lib.clEnqueueNDRangeKernel
+        fn.restype = ctypes.c_int32
+        sz = ctypes.POINTER(ctypes.c_size_t)
+        fn.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_uint32, sz, sz, sz, ctypes.c_uint32,
+                       ctypes.c_void_p, ctypes.c_void_p]  # fmt: skip
+        self._fn = fn
+        self._sizes: dict = {}
+
+    def __call__(self, queue, kernel, gsize: int, lsize: int) -> None:
+        """Launch ``kernel`` (its arguments set) on ``queue`` over ``gsize`` work-items in groups of ``lsize``."""
+        s = self._sizes.get((gsize, lsize))
+        if s is None:
+            s = self._sizes[(gsize, lsize)] = ((self._c.c_size_t * 1)(gsize), (self._c.c_size_t * 1)(lsize))
+        err = self._fn(queue.int_ptr, kernel.int_ptr, 1, None, s[0], s[1], 0, None, None)
+        if err != 0:
+            raise RuntimeError(f"clEnqueueNDRangeKernel failed with OpenCL error {err}")
+
+
+def gil_free_launcher() -> GilFreeLauncher | None:
+    """The process's :class:`GilFreeLauncher`, or ``None`` where no OpenCL library can be loaded
+    through ctypes (callers then launch through pyopencl, holding the GIL);
+    ``PYENGINE_GIL_FREE_LAUNCH=0`` turns it off."""
+    with _lock:
+        if not _launcher_state:
+            launcher = None
+            if os.environ.get("PYENGINE_GIL_FREE_LAUNCH", "1") != "0":
+                path = _opencl_library()
+                if path:
+                    try:
+                        launcher = GilFreeLauncher(path)
+                    except (OSError, AttributeError):
+                        launcher = None
+            _launcher_state.append(launcher)
+        return _launcher_state[0]
