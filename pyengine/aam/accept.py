@@ -12,15 +12,17 @@ the person's. :func:`visible_score` scores the same fit on the face's visible pa
    squares of ``t`` on ``span{1, A0, A}`` (the model's gain, bias and appearance,
    ``Q`` orthonormal), every mesh triangle whose mean weight falls below the fitter's
    ``ROBUST_TRIANGLE_MIN`` counted as covered as a whole (the fit's own rule,
-   :func:`pyengine.aam.fit.robust_reject_ref`), the appearance fitted on the other triangles only;
+   :func:`pyengine.aam.fit.robust_reject_ref`; a triangle already kept -- the last frame's visible
+   part -- leaves only below ``KEEP_MIN``), the appearance fitted on the other triangles only;
 3. the score is ``1.4826 median|r| / sd(t)`` over the kept triangles' pixels: the calibrated
    robust score's definition (:func:`pyengine.aam.model.calibrate_quality`) on the visible part.
    With every triangle kept and the appearance's least-squares fit it *is* that score, so the
    model's calibrated ``max_robust_quality`` applies to it.
 
-``visible`` is the kept pixels' fraction. Another person's face keeps few triangles and scores
-high on those it keeps; the person's face behind a hand keeps the uncovered ones and scores as if
-nothing covered them.
+``fraction`` is the kept pixels' share. The person's face behind a hand keeps the uncovered
+triangles and scores there about as if nothing covered them (``synth_occluders``: 0.05-0.2 against
+the model's 0.233); another person's face scores above the threshold on whatever it keeps (0.29-0.31
+on the synthetic scenes' two subjects).
 """
 
 from __future__ import annotations
@@ -34,6 +36,12 @@ from .model import to_level
 
 #: IRLS iterations of :func:`visible_score` (the kept set is stable after 2-3 on the scenes measured).
 ITERATIONS = 4
+#: A kept triangle leaves the visible part only when its mean weight falls below this (a triangle joins at
+#: the fit's ``ROBUST_TRIANGLE_MIN``): the hysteresis keeps the visible part from shrinking frame after
+#: frame onto the best-fitting triangles when the fit of a covered face is a little off (``synth_occluders``
+#: frames 29-31: 0.24-0.30 of the face kept without it, 0.50-0.56 with it; another person's face scores
+#: higher with it, not lower: 0.286-0.313 against 0.270-0.301, measured on the synthetic scenes' kept sets).
+KEEP_MIN = 0.6
 
 
 @dataclass
@@ -63,11 +71,14 @@ def visible_score(
     reject: float = ROBUST_TRIANGLE_MIN,
     sigma_min: float = 0.0,
     iterations: int = ITERATIONS,
+    keep: float = KEEP_MIN,
 ) -> Visible:
     """The robust score of the texture ``t`` (P,) on its visible part (module docstring), the IRLS
     started from the triangles ``kept`` (NT,) bool (the previous frame's visible part; None: all),
     its weights' scale at least ``sigma_min`` (the robust scale of the last whole-face fit: the
-    scale of the kept pixels alone shrinks as the worst of them leave, and would take the next)."""
+    scale of the kept pixels alone shrinks as the worst of them leave, and would take the next). A
+    triangle joins the visible part at a mean weight of ``reject``; one of the ``kept`` given leaves it
+    only below ``min(keep, reject)``."""
     ld = fitter.data[0]
     tri = np.asarray(ld.level.pixel_tri, dtype=np.int64)
     count = np.bincount(tri).astype(np.float64)
@@ -75,6 +86,8 @@ def visible_score(
     Q = np.asarray(ld.Q, dtype=np.float64)
     t = np.asarray(t, dtype=np.float64)
     has = count > 0
+    # the hysteresis holds for a visible part carried from the last frame; from the whole face, one rule
+    leave = reject if kept is None else min(keep, reject)
     kept = has.copy() if kept is None else (np.asarray(kept, dtype=bool)[:NT] & has)
     w = np.ones(len(t))
 
@@ -91,7 +104,8 @@ def visible_score(
         sigma = max(MAD_SCALE * float(np.median(np.abs(r[m]))), sigma_min, 1e-6)
         u = r / (TUKEY_C * sigma)
         w = np.where(np.abs(u) < 1.0, (1.0 - u * u) ** 2, 0.0)
-        new = (np.bincount(tri, weights=w, minlength=NT) / np.maximum(count, 1.0) >= reject) & has
+        mean_w = np.bincount(tri, weights=w, minlength=NT) / np.maximum(count, 1.0)
+        new = np.where(kept, mean_w >= leave, mean_w >= reject) & has
         if np.array_equal(new, kept):
             break
         kept = new
