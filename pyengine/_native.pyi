@@ -102,6 +102,20 @@ def pca_matrix(
     ``params`` = source mean (3), source covariance (9, row-major), reference mean (3),
     reference covariance (9). A few microseconds; the GIL is kept."""
 
+def forehead_blend_texture(
+    u: NDArray[np.float64],
+    v: NDArray[np.float64],
+    bu: NDArray[np.float64],
+    bv: NDArray[np.float64],
+    params: tuple[float, float, float, float, float, float, float, float],
+    skin: tuple[float, float, float],
+) -> tuple[NDArray[np.uint8], bool]:
+    """The forehead blend's premultiplied texture ``(nv, nu, 4)`` uint8 on the face-frame grid
+    ``v`` (rows) × ``u`` (columns) (``pyengine.avatar.transfer._forehead_alpha_uv``'s alpha;
+    ``bu``, ``bv`` the brow line sorted by ``u``; ``params`` = ``(u_lo, u_hi, left, right, d,
+    feather, min_rise, rise)``; ``skin`` RGB, clipped to [0, 255]) and whether any alpha is
+    above 0."""
+
 class CloneSynth:
     """Clone-mode texture synthesis of an avatar's components (Eq. 14–15),
     the matrices registered once (``pyengine.avatar.native_transfer``)."""

@@ -12,7 +12,8 @@
 //! clone-mode texture synthesis of the streaming transfer (Eq. 14–15);
 //! [`outline`] the keep mask that holds a wider avatar inside the person's
 //! outline; [`colour`] Eq. 16's robust colour statistics; [`colour_matrix`]
-//! Eq. 16's PCA colour matrix.
+//! Eq. 16's PCA colour matrix; [`transfer_forehead`] the forehead blend's
+//! texture.
 
 pub mod colour;
 pub mod colour_matrix;
@@ -21,6 +22,7 @@ pub mod layer;
 pub mod outline;
 pub mod pixels;
 pub mod synth;
+pub mod transfer_forehead;
 
 mod raster;
 mod skia;

@@ -814,6 +814,54 @@ fn pca_matrix<'py>(
     Ok(PyArray::from_vec(py, flat).reshape([3, 4])?.into_any())
 }
 
+// ---- transfer_forehead (helper E, issue 14): the forehead blend's texture
+/// The forehead blend's premultiplied texture (`crate::transfer_forehead`,
+/// the numpy reference `pyengine.avatar.transfer._forehead_alpha_uv`): `u`
+/// (nu,) and `v` (nv,) float64 the grid's face-frame positions, `bu`, `bv`
+/// the brow line sorted by `u`, `params` = `(u_lo, u_hi, left, right, d,
+/// feather, min_rise, rise)`, `skin` RGB. Returns `((nv, nu, 4) uint8, any
+/// alpha above 0)`.
+#[pyfunction]
+fn forehead_blend_texture<'py>(
+    py: Python<'py>,
+    u: PyReadonlyArray<'py, f64, numpy::Ix1>,
+    v: PyReadonlyArray<'py, f64, numpy::Ix1>,
+    bu: PyReadonlyArray<'py, f64, numpy::Ix1>,
+    bv: PyReadonlyArray<'py, f64, numpy::Ix1>,
+    params: (f64, f64, f64, f64, f64, f64, f64, f64),
+    skin: (f32, f32, f32),
+) -> PyResult<(Bound<'py, PyAny>, bool)> {
+    let (us, vs) = (slice(&u, "u")?, slice(&v, "v")?);
+    let (bus, bvs) = (slice(&bu, "bu")?, slice(&bv, "bv")?);
+    if bus.is_empty() || bus.len() != bvs.len() {
+        return Err(value_error(format!(
+            "bu, bv: expected as many values, at least one, got {} and {}",
+            bus.len(),
+            bvs.len()
+        )));
+    }
+    if bus.iter().any(|b| b.is_nan()) || bus.windows(2).any(|w| w[0] > w[1]) {
+        return Err(value_error("bu: expected increasing values".into()));
+    }
+    let (u_lo, u_hi, left, right, d, feather, min_rise, rise) = params;
+    let blend = crate::transfer_forehead::ForeheadBlend {
+        bu: bus.to_vec(),
+        bv: bvs.to_vec(),
+        u_lo,
+        u_hi,
+        left,
+        right,
+        d,
+        feather,
+        min_rise,
+        rise,
+    };
+    let (tex, any) = blend.texture(us, vs, [skin.0, skin.1, skin.2]);
+    let arr = PyArray::from_vec(py, tex).reshape([vs.len(), us.len(), 4])?;
+    Ok((arr.into_any(), any))
+}
+// ---- end transfer_forehead
+
 #[pymodule]
 fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", crate::VERSION)?;
@@ -827,5 +875,6 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(pca_matrix, m)?)?;
     m.add_class::<CloneSynth>()?;
     m.add_class::<InsideOutline>()?;
+    m.add_function(wrap_pyfunction!(forehead_blend_texture, m)?)?; // transfer_forehead (helper E)
     Ok(())
 }

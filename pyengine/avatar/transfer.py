@@ -882,6 +882,8 @@ class Avatar:
     #: Eq. 16's robust colour statistics, its pca matrices and the per-channel medians (the gain's centres, the
     #: forehead blend's skin) in Rust when the native module has them (False: numpy)
     native_colour = True
+    #: the forehead blend's alpha and texture in Rust when the native module has it (False: numpy)
+    native_forehead = True
 
     def _native_clone(self):
         """The avatar's registered native synthesis (pyengine.avatar.native_transfer), or None."""
@@ -976,7 +978,8 @@ class Avatar:
             else:
                 skin = self._forehead_skin(np.take(boxes["face"], part.upper_index, axis=0)[:, :3])
             fl = forehead_blend_layer(pts, sh["target_points"], skin, matrices.get("face"),
-                                      silhouette_feather_px(sh["target_points"]), occlusion)  # fmt: skip
+                                      silhouette_feather_px(sh["target_points"]), occlusion,
+                                      native=self.native_forehead)  # fmt: skip
             if fl is not None:
                 layers.insert(0, fl)
         if self.forehead:
@@ -1152,7 +1155,7 @@ class Avatar:
             flat = grid_image(ft.textures["face"], "face").reshape(-1, 3)
             skin = self._forehead_skin(flat[_upper_skin()])
             fl = forehead_blend_layer(ft.image_points, ft.target_points, skin, ft.colour_matrices.get("face"),
-                                      silhouette_feather_px(ft.target_points))  # fmt: skip
+                                      silhouette_feather_px(ft.target_points), native=False)  # fmt: skip
             if fl is not None:
                 layers.insert(0, fl)
         if self.forehead:
@@ -1307,7 +1310,7 @@ def missing_texture_layer(
     p = pts[used]
     lo = np.clip(np.floor(p.min(axis=0)) - margin, 0, lim).astype(int)
     hi = np.clip(np.ceil(p.max(axis=0)) + margin, 0, lim).astype(int)
-    tex = _opaque_crop(rgb[lo[1] : hi[1] + 1, lo[0] : hi[0] + 1])
+    tex = _opaque_crop(np.asarray(frame_rgb)[lo[1] : hi[1] + 1, lo[0] : hi[0] + 1])
     return Layer(texture=tex, src=(pts - lo).astype(np.float32), dst=target_points, triangles=triangles)
 
 
@@ -1327,11 +1330,17 @@ def _used_vertices(triangles) -> np.ndarray:
 
 
 def _opaque_crop(crop: np.ndarray) -> np.ndarray:
-    """(h, w, 4) uint8 RGBA copy of an RGB crop with alpha 255."""
+    """(h, w, 4) uint8 RGBA copy of an RGB(A) crop (RGB first) with alpha 255."""
     if crop.dtype == np.uint8 and crop.strides[1:] == (3, 1):
         import cv2
 
         return cv2.cvtColor(crop, cv2.COLOR_RGB2RGBA)  # (much faster than numpy's strided copy)
+    if crop.dtype == np.uint8 and crop.ndim == 3 and crop.shape[2] == 4 and crop.strides[1:] == (4, 1):
+        import cv2
+
+        tex = np.array(crop)  # an RGBA frame's crop: its rows copied whole, then alpha set (~15x the strided copy)
+        return cv2.bitwise_or(tex, (0, 0, 0, 255), dst=tex)
+    crop = crop[..., :3]
     tex = np.empty(crop.shape[:2] + (4,), dtype=np.uint8)
     tex[..., :3] = crop
     tex[..., 3] = 255
@@ -1385,7 +1394,7 @@ def forehead_layer(
     lim = np.array([w - 1, h - 1])
     lo = np.clip(np.floor(verts_src.min(axis=0)) - 2, 0, lim).astype(int)
     hi = np.clip(np.ceil(verts_src.max(axis=0)) + 2, 0, lim).astype(int)
-    tex = _opaque_crop(rgb[lo[1] : hi[1] + 1, lo[0] : hi[0] + 1])
+    tex = _opaque_crop(np.asarray(frame_rgb)[lo[1] : hi[1] + 1, lo[0] : hi[0] + 1])
     keep = None
     if occlusion is not None:
         keep = _band_keep(occlusion, tex.shape[:2], (verts_src - lo).astype(np.float32), verts_dst, tris, src, e, up, d)
@@ -1561,6 +1570,7 @@ def forehead_blend_layer(
     color: np.ndarray | None = None,
     feather_px: float = 4.0,
     occlusion=None,
+    native: bool = True,
 ) -> Layer | None:
     """The avatar's skin (``skin_rgb``, its own colours: the layer's ``color`` — the bare face's
     colour matrix — takes it into the scene's light like the face) drawn above the avatar's
@@ -1574,7 +1584,9 @@ def forehead_blend_layer(
     ``occlusion`` (a :class:`~pyengine.aam.occlusion.FrameMask`) gives its keep mask at the
     texels' frame positions, and above the brows at least the mask's value at the column's
     brow line (the fit's mask ends at the brows: hair or a hand over them goes on up). None
-    when the blend is empty."""
+    when the blend is empty. ``native``: the alpha and texture in one Rust call
+    (``pyengine._native.forehead_blend_texture``) when the module has it, else numpy's
+    :func:`_forehead_alpha_uv` (the reference, held to it by ``tests/test_transfer_host.py``)."""
     g = _forehead_geometry(source_points, target_points)
     step = g.d / FOREHEAD_TEXELS
     f = max(float(feather_px), 1.0)
@@ -1585,12 +1597,21 @@ def forehead_blend_layer(
     nv = int(np.ceil((v_top - v_bot) / step)) + 1
     u = u0 + step * np.arange(nu, dtype=np.float64)
     v = v_top - step * np.arange(nv, dtype=np.float64)
-    a = _forehead_alpha_uv(g, u[None, :], v[:, None], f)
-    if not np.any(a > 0):
-        return None
-    tex = np.empty(a.shape + (4,), dtype=np.uint8)  # premultiplied: (skin · a, 255 a)
-    tex[..., :3] = np.rint(a[..., None] * np.clip(np.asarray(skin_rgb, dtype=np.float32), 0, 255))
-    tex[..., 3] = np.rint(a * 255.0)
+    fast = _native_forehead() if native else None
+    if fast is not None:
+        s3 = np.asarray(skin_rgb, dtype=np.float32).reshape(3)
+        params = (g.u_lo, g.u_hi, g.left, g.right, g.d, f, FOREHEAD_MIN_RISE, FOREHEAD_RISE)
+        tex, drawn = fast(u, v, np.ascontiguousarray(g.bu), np.ascontiguousarray(g.bv), params,
+                          (float(s3[0]), float(s3[1]), float(s3[2])))  # fmt: skip
+        if not drawn:
+            return None
+    else:
+        a = _forehead_alpha_uv(g, u[None, :], v[:, None], f)
+        if not np.any(a > 0):
+            return None
+        # premultiplied: (skin · a, 255 a), in float32, rounded half to even, in one product
+        skin4 = np.append(np.clip(np.asarray(skin_rgb, dtype=np.float32), 0, 255), np.float32(255.0))
+        tex = np.rint(a[..., None] * skin4).astype(np.uint8)
     corners_uv = np.array([[u[0], v[0]], [u[-1], v[0]], [u[-1], v[-1]], [u[0], v[-1]]])
     dst = g.c + corners_uv[:, :1] * g.e + corners_uv[:, 1:] * g.up
     src = np.array([[0, 0], [nu - 1, 0], [nu - 1, nv - 1], [0, nv - 1]], dtype=np.float32)
@@ -1610,3 +1631,12 @@ def forehead_blend_layer(
 
 
 _QUAD = _readonly(np.array([[0, 1, 2], [0, 2, 3]], dtype=np.int32))
+
+
+def _native_forehead():
+    """``pyengine._native.forehead_blend_texture``, or None without it."""
+    try:
+        from .. import _native
+    except ImportError:
+        return None
+    return getattr(_native, "forehead_blend_texture", None)
