@@ -164,3 +164,58 @@ class InsideOutline:
         ``soft`` (> 0) × the eye-corner distance, at each pixel's frame position), or None when
         the avatar's jaw (``target``) lies inside the outline of ``source`` (``(n_points, 2)``
         float64 landmarks); the GIL is released while computing."""
+
+class OcclusionPass:
+    """One frame of the occlusion mask in one pass (``engine_rs::occlusion``; behind
+    ``pyengine.aam.occlusion.OcclusionTracker.update``, whose ``update_numpy`` is the
+    reference): the level's constants and the tracker's settings registered once, the memory
+    between frames kept here."""
+
+    def __init__(
+        self,
+        h: int,
+        w: int,
+        pix: NDArray[np.int64],
+        grey_weight: NDArray[np.float32],
+        inside_u8: NDArray[np.uint8],
+        inside_255: NDArray[np.float32],
+        inv_den: NDArray[np.float32] | None,
+        face_weight: NDArray[np.float32],
+        sub_pix: NDArray[np.int64],
+        sub_vert: NDArray[np.int64],
+        sub_weight: NDArray[np.float32],
+        colour: tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.float32], NDArray[np.int64]] | None,
+        kernels: tuple[NDArray[np.uint8] | None, NDArray[np.uint8] | None, NDArray[np.uint8] | None,
+                       NDArray[np.uint8] | None],
+        lo: float,
+        hi: float,
+        colour_lo: float,
+        colour_hi: float,
+        least: float,
+        confirm: bool,
+        blur_sigma: float,
+        decay: float,
+        n_points: int,
+    ) -> None:
+        """The fine level's reference frame ``h, w``; ``pix (P,)`` its face pixels (flat) with
+        ``grey_weight (P,)``; ``inside_u8 (h, w)`` (0/1); on the cells (``ceil(h/2) × ceil(w/2)``)
+        ``inside_255``, ``inv_den`` (None: no blur), ``face_weight``; the cells' own pixels
+        ``sub_pix (n,)`` with their warp ``sub_vert (n, 3)`` / ``sub_weight (n, 3)``; ``colour``
+        ``(mean (2, n), inv_sd (2, n), valid (n,), probe (k,))`` or None; ``kernels`` the
+        structuring elements (open, motion, close, grow; None: that step off); ``least`` the
+        smallest blob kept in pixels (0: none); ``blur_sigma`` the Gaussian's σ (0: none)."""
+
+    def reset(self) -> None:
+        """Forget the previous frames."""
+
+    def update(
+        self,
+        residual: NDArray[np.float32],
+        sigma: float,
+        points: NDArray[np.float32],
+        frame: NDArray[np.uint8] | None,
+    ) -> tuple[NDArray[np.float32], float, NDArray[np.float32] | None]:
+        """One frame: the fit's ``residual``, its robust scale ``sigma`` (> 0), the landmarks
+        ``points (n_points, 2)``, the frame ``(H, W, C)`` C-contiguous (None: no colour cue).
+        ``(mask (h2, w2), fraction, the cells' pixels' frame positions (n, 2) or None)``; the GIL
+        is released while computing."""

@@ -13,12 +13,14 @@
 //! [`outline`] the keep mask that holds a wider avatar inside the person's
 //! outline; [`colour`] Eq. 16's robust colour statistics; [`colour_matrix`]
 //! Eq. 16's PCA colour matrix; [`transfer_forehead`] the forehead blend's
-//! texture.
+//! texture; [`occlusion`] one frame of the occlusion mask (scores,
+//! cleaning, stability in time) in one pass.
 
 pub mod colour;
 pub mod colour_matrix;
 pub mod compose;
 pub mod layer;
+pub mod occlusion;
 pub mod outline;
 pub mod pixels;
 pub mod synth;

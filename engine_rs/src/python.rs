@@ -778,6 +778,266 @@ impl InsideOutline {
     }
 }
 
+/// One frame of the occlusion mask in one pass (`engine_rs::occlusion`): the level's
+/// constants and the tracker's settings registered once, the memory between frames kept
+/// here; `update` releases the GIL.
+#[pyclass(module = "pyengine._native")]
+struct OcclusionPass {
+    geo: crate::occlusion::Geometry,
+    params: crate::occlusion::Params,
+    state: crate::occlusion::State,
+    n_points: usize,
+}
+
+fn vec_of<T: Element + Copy>(
+    obj: &Bound<'_, PyAny>,
+    what: &str,
+    n: Option<usize>,
+    layout: &str,
+) -> PyResult<Vec<T>> {
+    Ok(owned::<T, numpy::Ix1>(obj, what, &[n], layout)?.0)
+}
+
+fn index_vec(obj: &Bound<'_, PyAny>, what: &str, n: Option<usize>) -> PyResult<Vec<usize>> {
+    let v = vec_of::<i64>(obj, what, n, "(n,) int64")?;
+    if v.iter().any(|&i| i < 0) {
+        return Err(value_error(format!("{what}: a negative index")));
+    }
+    Ok(v.into_iter().map(|i| i as usize).collect())
+}
+
+fn kernel_of(obj: &Bound<'_, PyAny>, what: &str) -> PyResult<Option<crate::occlusion::Kernel>> {
+    if obj.is_none() {
+        return Ok(None);
+    }
+    let (k, shape) = owned::<u8, numpy::Ix2>(obj, what, &[None, None], "(h, w) uint8")?;
+    crate::occlusion::Kernel::centred(&k, shape[0], shape[1])
+        .map(Some)
+        .map_err(value_error)
+}
+
+#[pymethods]
+impl OcclusionPass {
+    /// The fine level's reference frame `h, w`; `pix (P,) int64` its face pixels (flat),
+    /// `grey_weight (P,) float32`; `inside_u8 (h, w) uint8` (0/1); on the cells
+    /// (`ceil(h/2) × ceil(w/2)`): `inside_255`, `inv_den` (or None: no blur), `face_weight`
+    /// float32; the cells' own pixels `sub_pix (n,) int64` with their warp `sub_vert (n, 3)
+    /// int64`, `sub_weight (n, 3) float32`; `colour`: None or `(mean (2, n), inv_sd (2, n),
+    /// valid (n,) float32, probe (k,) int64)`; `kernels`: `(open, motion, close, grow)`,
+    /// each None or an `(h, w) uint8` structuring element (anchored at its centre);
+    /// `least`: the smallest blob kept in pixels (0: none); `blur_sigma` the Gaussian's σ
+    /// on the cells (0: none).
+    #[new]
+    #[allow(clippy::too_many_arguments)]
+    fn new(
+        h: usize,
+        w: usize,
+        pix: &Bound<'_, PyAny>,
+        grey_weight: &Bound<'_, PyAny>,
+        inside_u8: &Bound<'_, PyAny>,
+        inside_255: &Bound<'_, PyAny>,
+        inv_den: &Bound<'_, PyAny>,
+        face_weight: &Bound<'_, PyAny>,
+        sub_pix: &Bound<'_, PyAny>,
+        sub_vert: &Bound<'_, PyAny>,
+        sub_weight: &Bound<'_, PyAny>,
+        colour: &Bound<'_, PyAny>,
+        kernels: &Bound<'_, PyAny>,
+        lo: f64,
+        hi: f64,
+        colour_lo: f64,
+        colour_hi: f64,
+        least: f64,
+        confirm: bool,
+        blur_sigma: f64,
+        decay: f64,
+        n_points: usize,
+    ) -> PyResult<Self> {
+        use crate::occlusion::{Colour, Geometry, Params, State};
+        if h < 2 || w < 2 {
+            return Err(value_error(format!("reference frame {h}×{w}: too small")));
+        }
+        if !(0.0 < lo && lo < hi && 0.0 < colour_lo && colour_lo < colour_hi) {
+            return Err(value_error(
+                "need 0 < lo < hi and 0 < colour_lo < colour_hi".into(),
+            ));
+        }
+        let (h2, w2) = (h.div_ceil(2), w.div_ceil(2));
+        let pix = index_vec(pix, "pix", None)?;
+        let np_ = pix.len();
+        let grey_weight = vec_of::<f32>(grey_weight, "grey_weight", Some(np_), "(P,) float32")?;
+        let inside_u8 =
+            owned::<u8, numpy::Ix2>(inside_u8, "inside_u8", &[Some(h), Some(w)], "(h, w) uint8")?.0;
+        let cells = |o: &Bound<'_, PyAny>, what: &str| -> PyResult<Vec<f32>> {
+            Ok(owned::<f32, numpy::Ix2>(o, what, &[Some(h2), Some(w2)], "(h2, w2) float32")?.0)
+        };
+        let inside_255 = cells(inside_255, "inside_255")?;
+        let inv_den = if inv_den.is_none() {
+            None
+        } else {
+            Some(cells(inv_den, "inv_den")?)
+        };
+        let face_weight = cells(face_weight, "face_weight")?;
+        let sub_pix = index_vec(sub_pix, "sub_pix", None)?;
+        let m = sub_pix.len();
+        let sv =
+            owned::<i64, numpy::Ix2>(sub_vert, "sub_vert", &[Some(m), Some(3)], "(n, 3) int64")?.0;
+        if sv.iter().any(|&v| v < 0) {
+            return Err(value_error("sub_vert: a negative index".into()));
+        }
+        let sw = owned::<f32, numpy::Ix2>(
+            sub_weight,
+            "sub_weight",
+            &[Some(m), Some(3)],
+            "(n, 3) float32",
+        )?
+        .0;
+        let colour = if colour.is_none() {
+            None
+        } else {
+            let t = colour.cast::<PyTuple>().map_err(|_| {
+                value_error("colour: expected None or a tuple (mean, inv_sd, valid, probe)".into())
+            })?;
+            if t.len() != 4 {
+                return Err(value_error(
+                    "colour: expected (mean, inv_sd, valid, probe)".into(),
+                ));
+            }
+            let two = |i: usize, what: &str| -> PyResult<[Vec<f32>; 2]> {
+                let v = owned::<f32, numpy::Ix2>(
+                    &t.get_item(i)?,
+                    what,
+                    &[Some(2), Some(m)],
+                    "(2, n) float32",
+                )?
+                .0;
+                Ok([v[..m].to_vec(), v[m..].to_vec()])
+            };
+            Some(Colour {
+                mean: two(0, "colour mean")?,
+                inv_sd: two(1, "colour inv_sd")?,
+                valid: vec_of::<f32>(&t.get_item(2)?, "colour valid", Some(m), "(n,) float32")?,
+                probe: index_vec(&t.get_item(3)?, "colour probe", None)?,
+            })
+        };
+        let ks = kernels.cast::<PyTuple>().map_err(|_| {
+            value_error("kernels: expected a tuple (open, motion, close, grow)".into())
+        })?;
+        if ks.len() != 4 {
+            return Err(value_error(
+                "kernels: expected 4 items (open, motion, close, grow)".into(),
+            ));
+        }
+        let geo = Geometry {
+            h,
+            w,
+            pix,
+            grey_weight,
+            inside_u8,
+            inside_255,
+            inv_den,
+            face_weight,
+            sub_pix,
+            sub_vert: sv
+                .chunks_exact(3)
+                .map(|v| [v[0] as usize, v[1] as usize, v[2] as usize])
+                .collect(),
+            sub_weight: sw.chunks_exact(3).map(|v| [v[0], v[1], v[2]]).collect(),
+            colour,
+        };
+        geo.validate(n_points).map_err(value_error)?;
+        if blur_sigma > 0.0 && geo.inv_den.is_none() {
+            return Err(value_error("inv_den: needed with a blur".into()));
+        }
+        let params = Params {
+            lo,
+            hi,
+            colour_lo,
+            colour_hi,
+            open: kernel_of(&ks.get_item(0)?, "open kernel")?,
+            motion: kernel_of(&ks.get_item(1)?, "motion kernel")?,
+            close: kernel_of(&ks.get_item(2)?, "close kernel")?,
+            grow: kernel_of(&ks.get_item(3)?, "grow kernel")?,
+            least: least.max(0.0),
+            confirm,
+            blur_sigma: blur_sigma.max(0.0),
+            decay,
+        };
+        Ok(OcclusionPass {
+            geo,
+            params,
+            state: State::default(),
+            n_points,
+        })
+    }
+
+    /// Forget the previous frames.
+    fn reset(&mut self) {
+        self.state.reset();
+    }
+
+    /// One frame: `residual (≥ P,) float32`, its robust scale `sigma` (> 0), the fitted
+    /// landmarks `points (n_points, 2) float32`, the frame `(H, W, C) uint8` C-contiguous
+    /// or None (no colour cue). Returns `(mask (h2, w2) float32, fraction, positions (n, 2)
+    /// float32 or None)`; the GIL is released while computing.
+    fn update<'py>(
+        &mut self,
+        py: Python<'py>,
+        residual: PyReadonlyArray<'py, f32, numpy::Ix1>,
+        sigma: f64,
+        points: &Bound<'py, PyAny>,
+        frame: Option<PyReadonlyArray<'py, u8, numpy::Ix3>>,
+    ) -> PyResult<(Bound<'py, PyAny>, f64, Option<Bound<'py, PyAny>>)> {
+        let r = slice(&residual, "residual")?;
+        if r.len() < self.geo.pix.len() {
+            return Err(value_error(format!(
+                "residual: {} values for {} pixels",
+                r.len(),
+                self.geo.pix.len()
+            )));
+        }
+        if !(sigma.is_finite() && sigma > 0.0) {
+            return Err(value_error(format!(
+                "sigma: expected a finite value > 0, got {sigma}"
+            )));
+        }
+        let layout = format!("({}, 2) float32", self.n_points);
+        let (pv, _) =
+            owned::<f32, numpy::Ix2>(points, "points", &[Some(self.n_points), Some(2)], &layout)?;
+        let pts: Vec<[f32; 2]> = pv.chunks_exact(2).map(|v| [v[0], v[1]]).collect();
+        let fshape = frame.as_ref().map(|f| f.shape().to_vec());
+        let fdata = match &frame {
+            Some(f) => Some(slice(f, "frame")?),
+            None => None,
+        };
+        let view = match (fdata, fshape) {
+            (Some(d), Some(s)) if s[0] > 0 && s[1] > 0 => Some(crate::occlusion::FrameView {
+                data: d,
+                h: s[0],
+                w: s[1],
+                channels: s[2],
+            }),
+            _ => None,
+        };
+        let (geo, params, state) = (&self.geo, &self.params, &mut self.state);
+        let out = py
+            .detach(|| crate::occlusion::update(geo, params, state, r, sigma, &pts, view.as_ref()));
+        let (h2, w2) = geo.cells();
+        let mask = PyArray::from_vec(py, out.mask)
+            .reshape([h2, w2])?
+            .into_any();
+        let pos = match out.positions {
+            Some(p) => {
+                let n = p.len();
+                let flat: Vec<f32> = p.into_iter().flatten().collect();
+                Some(PyArray::from_vec(py, flat).reshape([n, 2])?.into_any())
+            }
+            None => None,
+        };
+        Ok((mask, out.fraction, pos))
+    }
+}
+
 /// Eq. 16's PCA colour matrix (`crate::colour_matrix::pca_matrix`): `params`
 /// = source mean (3), source covariance (9, row-major), reference mean (3),
 /// reference covariance (9), float64; returns the (3, 4) float32 matrix.
@@ -876,5 +1136,6 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<CloneSynth>()?;
     m.add_class::<InsideOutline>()?;
     m.add_function(wrap_pyfunction!(forehead_blend_texture, m)?)?; // transfer_forehead (helper E)
+    m.add_class::<OcclusionPass>()?;
     Ok(())
 }

@@ -140,7 +140,7 @@ class OcclusionTracker:
                  colour_lo: float = 2.0, colour_hi: float = 3.5, open_frac: float = 0.025,
                  close_frac: float = 0.3, grow_frac: float = 0.03, min_area: float = 0.02,
                  confirm: bool = True, motion_frac: float = 0.08, blur: float = 1.5, decay: float = 0.6,
-                 min_fraction: float = 0.005):  # fmt: skip
+                 min_fraction: float = 0.005, native: bool | None = None):  # fmt: skip
         if not 0 < lo < hi or not 0 < colour_lo < colour_hi:
             raise ValueError("need 0 < lo < hi and 0 < colour_lo < colour_hi")
         self.model = model
@@ -151,6 +151,8 @@ class OcclusionTracker:
         self.blur = float(blur)
         self.decay = float(decay)
         self.min_fraction = float(min_fraction)
+        self.native = native_available() if native is None else bool(native)
+        self._pass: tuple | None = None  # (level, its colour model or None, its _native.OcclusionPass)
         self.reset()
 
     def reset(self) -> None:
@@ -159,6 +161,8 @@ class OcclusionTracker:
         self._raw: np.ndarray | None = None  # the last opened score (uint8)
         self._key: int | None = None
         self.last: Occlusion | None = None  # the last update's mask (None: nothing occluded)
+        if getattr(self, "_pass", None) is not None:
+            self._pass[2].reset()
 
     def update(self, fit, level, frame=None) -> Occlusion | None:
         """The mask of a robust fit ``fit`` (:class:`~pyengine.aam.fit.FitResult` with
@@ -166,7 +170,66 @@ class OcclusionTracker:
         ``None`` (no fit, not robust, or nothing occluded). ``frame``: the frame fitted (RGB or
         RGBA uint8, image coordinates of ``fit.shape``), for the colour cue. ``None`` for a
         frame without a fit also resets the memory. The mask is on every 2nd reference pixel
-        (``Occlusion.step`` 2): the cleaning's sizes are fractions of the face anyway."""
+        (``Occlusion.step`` 2): the cleaning's sizes are fractions of the face anyway.
+
+        With ``native`` (the default where the extension has it) the whole frame is one Rust
+        pass (``pyengine._native.OcclusionPass``, the GIL released); :meth:`update_numpy` is
+        the numpy/OpenCV reference it is held to (``tests/test_occl_native.py``)."""
+        if not self.native:
+            return self.update_numpy(fit, level, frame)
+        self.last = None
+        if fit is None or fit.residual is None or not fit.robust_scale or not np.isfinite(fit.robust_scale):
+            self.reset()
+            return None
+        p, has_colour = self._native_pass(level)
+        pts = np.asarray(fit.shape, dtype=np.float64)
+        f = None
+        if has_colour and frame is not None:
+            f = np.asarray(frame)
+            if f.ndim != 3 or f.dtype != np.uint8:
+                f = np.ascontiguousarray(f.reshape(f.shape[0], f.shape[1], -1) if f.ndim >= 2 else f, np.uint8)
+            elif not f.flags.c_contiguous:
+                f = np.ascontiguousarray(f)
+        res = np.asarray(fit.residual, dtype=np.float32)
+        img, frac, pos = p.update(res if res.flags.c_contiguous else np.ascontiguousarray(res),
+                                  float(fit.robust_scale), pts.astype(np.float32), f)  # fmt: skip
+        self.last = None if frac < self.min_fraction else Occlusion(img, float(frac), id(level), pts, pos, 2)
+        return self.last
+
+    def _native_pass(self, level):
+        """``(the registered native pass of level, whether it has the colour cue)``, made on
+        first use; a new level starts without memory, as in :meth:`update_numpy`."""
+        hit = self._pass
+        if hit is not None and hit[0] is level:
+            return hit[2], hit[1] is not None
+        from .. import _native
+
+        cm = None if self.model is None else colour_model(self.model, level)
+        g = _geometry(level)
+        h, w = level.frame_shape
+        w2 = g.cells[1]
+        op, mv = int(round(self.open_frac * w)), int(round(self.motion_frac * w2))
+        gr, cl = int(round(self.grow_frac * w2)), int(round(self.close_frac * w2 / 2))
+        kern = tuple(_ellipse(n) if n > 1 and on else None
+                     for n, on in ((op, True), (mv, self.confirm), (cl, True), (gr, True)))  # fmt: skip
+        colour = None
+        if cm is not None:
+            colour = (cm.mean, cm.inv_sd, cm._valid_f, np.ascontiguousarray(cm.probe, np.int64))
+        sv, sw = g.sub_rows()
+        blur = self.blur / 2 if self.blur > 0 else 0.0
+        p = _native.OcclusionPass(
+            h, w, g.pix.astype(np.int64), g.grey_weight(self.pixel_scale), g.inside_u8,
+            np.ascontiguousarray(g.inside_255, np.float32), g.inv_den(blur) if blur > 0 else None,
+            np.ascontiguousarray(g.face_weight.reshape(g.cells)), g.pix_sub.astype(np.int64), sv, sw, colour, kern,
+            self.lo, self.hi, self.colour_lo, self.colour_hi, self.min_area * g.P if self.min_area > 0 else 0.0,
+            self.confirm, blur, self.decay, 68)  # fmt: skip
+        if hit is not None:  # (a previous level's memory is not carried over)
+            self.reset()
+        self._pass = (level, cm, p)
+        return p, cm is not None
+
+    def update_numpy(self, fit, level, frame=None) -> Occlusion | None:
+        """The numpy/OpenCV reference of :meth:`update` (the same arguments and result)."""
         self.last = None
         if fit is None or fit.residual is None or not fit.robust_scale or not np.isfinite(fit.robust_scale):
             self.reset()
@@ -389,6 +452,24 @@ class _Geometry:
         self._den: dict = {}
         self._level = level
 
+    def sub_rows(self) -> tuple[np.ndarray, np.ndarray]:
+        """``warp_sub`` as (n, 3) landmark indices (int64, increasing) and weights (float32)."""
+        hit = self._den.get("sub_rows")
+        if hit is None:
+            m = self.warp_sub.tocsr()
+            m.sort_indices()
+            n = m.shape[0]
+            verts = np.zeros((n, 3), np.int64)
+            wts = np.zeros((n, 3), np.float32)
+            for i in range(n):
+                a, b = m.indptr[i], m.indptr[i + 1]
+                if b - a > 3:
+                    raise ValueError("a cell's pixel on more than three landmarks")
+                verts[i, : b - a] = m.indices[a:b]
+                wts[i, : b - a] = m.data[a:b]
+            hit = self._den["sub_rows"] = (verts, wts)
+        return hit
+
     def positions(self, pts: np.ndarray) -> np.ndarray:
         """(n, 2): where the piecewise-affine warp onto ``pts`` (68, 2) puts each cell's pixel."""
         return self.warp_sub @ np.asarray(pts, dtype=np.float32)
@@ -432,6 +513,15 @@ def _scatter_index(idx: np.ndarray, n: int) -> np.ndarray:
 
 
 _GEOM: dict[int, tuple] = {}
+
+
+def native_available() -> bool:
+    """Whether the Rust extension has the occlusion pass (``pyengine._native.OcclusionPass``)."""
+    try:
+        from .. import _native
+    except ImportError:
+        return False
+    return hasattr(_native, "OcclusionPass")
 
 
 def _geometry(level) -> _Geometry:
