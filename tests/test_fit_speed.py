@@ -85,13 +85,13 @@ def test_fit_level_at_each_vector_width_matches_the_numpy_loop(setup, vw, ls, op
 
 
 @needs_cl
-@pytest.mark.parametrize("robust", ["huber", "tukey"])
-def test_robust_kernel_at_vector_width_16_matches_the_numpy_loop(setup, robust):
-    """The robust kernel's similarity-first stage runs partial_sums too: at width 16 it still
-    gives fit_level_ref's robust fit."""
+@pytest.mark.parametrize("robust,vw", [("huber", 16), ("tukey", 16), ("tukey", 8)])
+def test_robust_kernel_at_each_vector_width_matches_the_numpy_loop(setup, robust, vw):
+    """fit_level_robust (its similarity-first stage by partial_sums, VW pixels at a time) built at
+    widths 8 and 16 gives fit_level_ref's robust fit."""
     model, imgs, truths, _, _ = setup
     fc = fit.Fitter(model, backend="opencl", robust=robust, robust_levels=2)
-    kern = _kernels(fc, 16)
+    kern = _kernels(fc, vw)
     rng = np.random.default_rng(5)
     shapes = np.stack([perturb(model, s, rng) for s in truths])
     per_face, origins = fc._level_images(imgs, shapes)
