@@ -17,7 +17,9 @@ the face stops; the levels are launched back to back, each starting where the
 previous one ended (:class:`LevelTransfer` on the device), with one upload of
 the level images before and one read after (:meth:`CLKernels.fit_levels`), so
 the per-command cost of PoCL (tens of µs each) is paid a few times per batch,
-not per iteration):
+not per iteration; on a CPU whose native float vectors are 16 wide the kernel takes 16
+pixels a vector and reads the bilinear corners with AVX-512's gather instruction, and its
+launches release the GIL, :func:`pyengine.aam.opencl.gil_free_launcher`):
 
 * the position of every reference pixel under the face's parameters,
   ``x(c) = x0 + J c`` (level coordinates), a bilinear sample of the level

@@ -13,6 +13,9 @@
 * :func:`build_program` builds a kernel source (``kernels/*.cl`` shipped in
   the package) once per context and caches it; a build failure raises
   :class:`~pyengine.errors.KernelBuildError` carrying the compiler log.
+* :func:`gil_free_launcher` launches kernels through ctypes' ``clEnqueueNDRangeKernel``,
+  which releases the GIL for the call (pyopencl's ``enqueue_nd_range_kernel`` holds it, and
+  PoCL's CPU device runs a kernel inside that call); ``PYENGINE_GIL_FREE_LAUNCH=0`` turns it off.
 * ``POCL_CACHE_DIR`` defaults to ``$PYENGINE_CACHE/pocl`` or
   ``~/.cache/pyengine/pocl`` (``$XDG_CACHE_HOME`` respected), so PoCL's
   compiled kernels survive between runs (~1 s cold build, ~60 ms warm).
