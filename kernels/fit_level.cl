@@ -121,6 +121,7 @@ static void partial_sums(__global const float *im, const int w, const int h, __g
         // the displacement J c first (small numbers), then cell + fraction (as warp_error)
         const floatv px = LOADV(x0, j), py = LOADV(x0 + PP, j);
         floatv dx = px * sa - py * sb + stx, dy = px * sb + py * sa + sty;
+#pragma unroll
         for (int k = 4; k < NK; ++k) {
             dx += LOADV(J + (2 * k) * PP, j) * cp[k];
             dy += LOADV(J + (2 * k + 1) * PP, j) * cp[k];
@@ -147,6 +148,8 @@ static void partial_sums(__global const float *im, const int w, const int h, __g
         const floatv bot = v10 + (v11 - v10) * fx;
         floatv e = top + (bot - top) * fy - LOADV(A0, j);
         e = (lane + VW * j) < P ? e : (floatv)(0.0f);  // the padding does not count
+        // unrolled: the accumulators stay in registers (measured: ~10 % of the kernel on AVX-512)
+#pragma unroll
         for (int r = 0; r < NR; ++r) acc[r] += LOADV(M + r * PP, j) * e;
         acc[NR] += e * e;
     }
