@@ -116,6 +116,25 @@ def forehead_blend_texture(
     feather, min_rise, rise)``; ``skin`` RGB, clipped to [0, 255]) and whether any alpha is
     above 0."""
 
+def target_points(
+    points: NDArray[np.float64],
+    mean_shape: NDArray[np.float64],
+    lin: NDArray[np.float64],
+    off: NDArray[np.float64],
+    neutral: NDArray[np.float64],
+    triangles: NDArray[np.int32],
+    ref_sign: NDArray[np.float64],
+    part: NDArray[np.int64],
+    n_parts: int,
+    steps: int,
+) -> NDArray[np.float64]:
+    """The avatar's ``(n, 2)`` landmarks in the frame for the frame's ``points``
+    (``pyengine.avatar.transfer.Avatar.target_points``' numpy steps in one call: the
+    similarity onto ``mean_shape``, ``motion = lin · aligned + off``, the unfolding of
+    ``neutral + motion`` on ``triangles`` (template orientations ``ref_sign``, each point's
+    ``part``, ``steps`` halvings), the pose put back). ValueError on bad shapes or a
+    degenerate ``points``."""
+
 class CloneSynth:
     """Clone-mode texture synthesis of an avatar's components (Eq. 14–15),
     the matrices registered once (``pyengine.avatar.native_transfer``)."""

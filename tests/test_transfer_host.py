@@ -96,3 +96,57 @@ def test_band_and_openings_layers_alike_from_rgb_and_rgba(alice_performance):
         np.testing.assert_array_equal(a.texture, b.texture)
         np.testing.assert_array_equal(a.src, b.src)
         assert np.all(b.texture[..., 3] == 255)
+
+
+needs_shape = pytest.mark.skipif(not hasattr(native, "target_points"), reason="no native shape")
+
+
+@needs_shape
+def test_native_target_points_match_the_numpy_steps(subject_models, alice_performance, monkeypatch):
+    """The streaming shape in Rust against the numpy steps it replaces (similarity, the motion
+    map, the unfolding, the pose) on poses that fold too (where the unfolding halves a part)."""
+    av = Avatar(subject_models["alice"], {"face": subject_models["ogre"], "right_eye": subject_models["joker"],
+                "left_eye": subject_models["joker"], "nose": subject_models["ogre"],
+                "mouth": subject_models["goblin"]})  # fmt: skip
+    calls = []
+    folded = T._folded
+    monkeypatch.setattr(T, "_folded", lambda p, t: calls.append(1) or folded(p, t))
+    rng = np.random.default_rng(5)
+    refolded, worst = 0, 0.0
+    for k, (_rgb, pts) in enumerate(alice_performance[:3]):
+        for q in list(_poses(pts, 8, k)):
+            for jitter in (0.0, 3.0, 8.0):
+                p = q.copy()
+                p[27:68] += rng.normal(0.0, jitter, (41, 2))  # the inner components pulled about: folds
+                av.native_shape = False
+                calls.clear()
+                ref = av.target_points(p)
+                refolded += len(calls) > 1
+                av.native_shape = True
+                got = av.target_points(p)
+                assert got.shape == (68, 2) and got.dtype == np.float64
+                worst = max(worst, float(np.abs(got - ref).max()))
+    assert refolded >= 5, refolded  # the unfolding's halvings were exercised
+    assert worst < 1e-9, worst
+    # and the fast path against the full reference transfer (Eq. 12 per component)
+    _rgb, pts = alice_performance[0]
+    np.testing.assert_allclose(av.target_points(pts), av.transfer_shape(pts)["target_points"], atol=1e-9)
+
+
+@needs_shape
+def test_native_target_points_errors(subject_models, alice_performance):
+    av = Avatar(subject_models["alice"], {c: subject_models["ogre"] for c in
+                ("face", "right_eye", "left_eye", "nose", "mouth")})  # fmt: skip
+    with pytest.raises(ValueError, match="finite"):
+        av.target_points(np.full((68, 2), np.nan))
+    from pyengine.errors import TrainingError
+
+    with pytest.raises(TrainingError):  # all landmarks in one place: numpy's error, as before
+        av.target_points(np.ones((68, 2)))
+    lin, off = av._motion_map()
+    n = av.layout.neutral
+    fn, mean, tris, ref, part = av._native_shape()
+    with pytest.raises(ValueError, match="part"):
+        fn(np.ones((68, 2)) + np.arange(136).reshape(68, 2), mean, lin, off, n, tris, ref, part + 10, 5, 8)
+    with pytest.raises(ValueError, match="lin"):
+        fn(np.ones((68, 2)), mean, lin[:10], off, n, tris, ref, part, 5, 8)

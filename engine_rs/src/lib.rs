@@ -13,8 +13,9 @@
 //! [`outline`] the keep mask that holds a wider avatar inside the person's
 //! outline; [`colour`] Eq. 16's robust colour statistics; [`colour_matrix`]
 //! Eq. 16's PCA colour matrix; [`transfer_forehead`] the forehead blend's
-//! texture; [`occlusion`] one frame of the occlusion mask (scores,
-//! cleaning, stability in time) in one pass.
+//! texture; [`transfer_shape`] the streaming transfer's shape (Eq. 12);
+//! [`occlusion`] one frame of the occlusion mask (scores, cleaning,
+//! stability in time) in one pass.
 
 pub mod colour;
 pub mod colour_matrix;
@@ -25,6 +26,7 @@ pub mod outline;
 pub mod pixels;
 pub mod synth;
 pub mod transfer_forehead;
+pub mod transfer_shape;
 
 mod raster;
 mod skia;

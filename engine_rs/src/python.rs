@@ -1122,6 +1122,83 @@ fn forehead_blend_texture<'py>(
 }
 // ---- end transfer_forehead
 
+// ---- transfer_shape (helper E, issue 14): the streaming transfer's shape
+/// The avatar's landmarks in the frame (`crate::transfer_shape`, the numpy
+/// reference `pyengine.avatar.transfer.Avatar.target_points`): `points`
+/// (n, 2) the frame's landmarks, `mean_shape` (n, 2) the source model's,
+/// `lin` (2n, 2n) and `off` (2n,) the motion map, `neutral` (n, 2) the
+/// hybrid's neutral shape, `triangles` (T, 3) int32 and `ref_sign` (T,) the
+/// mesh checked for folds and its template orientations, `part` (n,) int64
+/// each point's part (< `n_parts`), `steps` the unfolding's halvings.
+#[pyfunction]
+#[allow(clippy::too_many_arguments)]
+fn target_points<'py>(
+    py: Python<'py>,
+    points: PyReadonlyArray<'py, f64, numpy::Ix2>,
+    mean_shape: PyReadonlyArray<'py, f64, numpy::Ix2>,
+    lin: PyReadonlyArray<'py, f64, numpy::Ix2>,
+    off: PyReadonlyArray<'py, f64, numpy::Ix1>,
+    neutral: PyReadonlyArray<'py, f64, numpy::Ix2>,
+    triangles: PyReadonlyArray<'py, i32, numpy::Ix2>,
+    ref_sign: PyReadonlyArray<'py, f64, numpy::Ix1>,
+    part: PyReadonlyArray<'py, i64, numpy::Ix1>,
+    n_parts: usize,
+    steps: usize,
+) -> PyResult<Bound<'py, PyAny>> {
+    let n = points.shape()[0];
+    let check = |what: &str, got: &[usize], want: &[usize]| {
+        if got == want {
+            Ok(())
+        } else {
+            Err(value_error(format!(
+                "{what}: expected shape {want:?}, got {got:?}"
+            )))
+        }
+    };
+    check("points", points.shape(), &[n, 2])?;
+    check("mean_shape", mean_shape.shape(), &[n, 2])?;
+    check("lin", lin.shape(), &[2 * n, 2 * n])?;
+    check("off", off.shape(), &[2 * n])?;
+    check("neutral", neutral.shape(), &[n, 2])?;
+    let nt = triangles.shape()[0];
+    check("triangles", triangles.shape(), &[nt, 3])?;
+    check("ref_sign", ref_sign.shape(), &[nt])?;
+    check("part", part.shape(), &[n])?;
+    let pts = slice(&points, "points")?;
+    if pts.iter().any(|v| !v.is_finite()) {
+        return Err(value_error("points: not all finite".into()));
+    }
+    let tri = slice(&triangles, "triangles")?;
+    if tri.iter().any(|&v| v < 0 || v as usize >= n) {
+        return Err(value_error(format!("triangles: an index out of 0..{n}")));
+    }
+    let parts = slice(&part, "part")?;
+    if parts.iter().any(|&v| v < 0 || v as usize >= n_parts) {
+        return Err(value_error(format!("part: a value out of 0..{n_parts}")));
+    }
+    let tris: Vec<[u32; 3]> = tri
+        .chunks_exact(3)
+        .map(|t| [t[0] as u32, t[1] as u32, t[2] as u32])
+        .collect();
+    let parts: Vec<usize> = parts.iter().map(|&v| v as usize).collect();
+    let map = crate::transfer_shape::ShapeMap {
+        mean_shape: slice(&mean_shape, "mean_shape")?,
+        lin: slice(&lin, "lin")?,
+        off: slice(&off, "off")?,
+        neutral: slice(&neutral, "neutral")?,
+        triangles: &tris,
+        ref_sign: slice(&ref_sign, "ref_sign")?,
+        part: &parts,
+        n_parts,
+        steps,
+    };
+    let out = map
+        .target_points(pts)
+        .ok_or_else(|| value_error("points: degenerate shape (all landmarks coincide)".into()))?;
+    Ok(PyArray::from_vec(py, out).reshape([n, 2])?.into_any())
+}
+// ---- end transfer_shape
+
 #[pymodule]
 fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", crate::VERSION)?;
@@ -1136,6 +1213,7 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<CloneSynth>()?;
     m.add_class::<InsideOutline>()?;
     m.add_function(wrap_pyfunction!(forehead_blend_texture, m)?)?; // transfer_forehead (helper E)
+    m.add_function(wrap_pyfunction!(target_points, m)?)?; // transfer_shape (helper E)
     m.add_class::<OcclusionPass>()?;
     Ok(())
 }

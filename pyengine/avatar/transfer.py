@@ -191,6 +191,10 @@ def mesh_triangles() -> np.ndarray:
     return np.unique(np.sort(np.concatenate(tris), axis=1), axis=0).astype(np.int32)
 
 
+#: :func:`unfold`'s halvings (its default).
+_UNFOLD_STEPS = 8
+
+
 def unfold(base: np.ndarray, target: np.ndarray, triangles: np.ndarray | None = None, steps: int = 8) -> np.ndarray:
     """Move ``base`` (fold-free) towards ``target`` as far as possible without folds.
 
@@ -764,11 +768,39 @@ class Avatar:
         pts = np.asarray(image_points, dtype=np.float64)
         if pts.shape != (68, 2) or not np.all(np.isfinite(pts)):
             raise ValueError(f"expected finite (68, 2) image landmarks, got {pts.shape}")
-        m, t = aligning_similarity(pts, self.source)
         lin, off = self._motion_map()
-        motion = (lin @ (pts @ m.T + t).ravel() + off).reshape(-1, 2)
         neutral = self.layout.neutral
-        return to_image(unfold(neutral, neutral + motion, self._triangles), m, t)
+        fast = self._native_shape() if self.native_shape else None
+        if fast is not None:  # the same steps in one Rust call (held to these by tests/test_transfer_host.py)
+            fn, mean, tris, ref, part = fast
+            try:
+                return fn(np.ascontiguousarray(pts), mean, lin, off, np.ascontiguousarray(neutral, dtype=np.float64),
+                          tris, ref, part, len(INNER_COMPONENTS) + 1, _UNFOLD_STEPS)  # fmt: skip
+            except ValueError:  # a degenerate shape: numpy's path says so (TrainingError)
+                pass
+        m, t = aligning_similarity(pts, self.source)
+        motion = (lin @ (pts @ m.T + t).ravel() + off).reshape(-1, 2)
+        return to_image(unfold(neutral, neutral + motion, self._triangles, _UNFOLD_STEPS), m, t)
+
+    def _native_shape(self):
+        """``(pyengine._native.target_points, the source's mean shape, the fold check's template
+        orientations, each point's part)`` for :meth:`target_points`, or None without it."""
+        hit = self.__dict__.get("_shape_native")
+        if hit is None or hit[0] is not self.source or hit[1] is not self._triangles:
+            try:
+                from .. import _native
+            except ImportError:
+                _native = None
+            fn = getattr(_native, "target_points", None)
+            fast = None
+            if fn is not None:
+                tris = np.ascontiguousarray(self._triangles, dtype=np.int32)
+                ref = np.ascontiguousarray(np.sign(signed_areas(canonical_template().points, tris)), dtype=np.float64)
+                mean = np.ascontiguousarray(self.source.mean_shape, dtype=np.float64)
+                part = np.ascontiguousarray(_parts_of_points(), dtype=np.int64)
+                fast = (fn, mean, tris, ref, part)
+            hit = self._shape_native = (self.source, self._triangles, fast)
+        return hit[2]
 
     # -------------------------------------------------------------- texture
     def source_textures(self, frame_rgb: np.ndarray, image_points: np.ndarray) -> dict[str, np.ndarray]:
@@ -884,6 +916,8 @@ class Avatar:
     native_colour = True
     #: the forehead blend's alpha and texture in Rust when the native module has it (False: numpy)
     native_forehead = True
+    #: the streaming path's shape (:meth:`target_points`) in Rust when the native module has it (False: numpy)
+    native_shape = True
 
     def _native_clone(self):
         """The avatar's registered native synthesis (pyengine.avatar.native_transfer), or None."""
