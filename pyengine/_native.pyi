@@ -116,6 +116,13 @@ def forehead_blend_texture(
     feather, min_rise, rise)``; ``skin`` RGB, clipped to [0, 255]) and whether any alpha is
     above 0."""
 
+def forehead_band(
+    src: NDArray[np.float64], dst: NDArray[np.float64], lift: float, band: float
+) -> tuple[NDArray[np.float64], NDArray[np.float64], tuple[float, float], float]:
+    """The forehead band's mesh (``pyengine.avatar.transfer.forehead_layer``'s numpy steps):
+    ``src``, ``dst`` (68, 2) landmarks; ``(verts_src (24, 2), verts_dst (24, 2), e, d)`` (the
+    source's eye-line unit vector and outer-eye-corner distance)."""
+
 def target_points(
     points: NDArray[np.float64],
     mean_shape: NDArray[np.float64],

@@ -1120,6 +1120,41 @@ fn forehead_blend_texture<'py>(
     let arr = PyArray::from_vec(py, tex).reshape([vs.len(), us.len(), 4])?;
     Ok((arr.into_any(), any))
 }
+
+/// The forehead band's mesh (`crate::transfer_forehead::band_vertices`, the numpy reference
+/// `pyengine.avatar.transfer.forehead_layer`): `src`, `dst` (68, 2) float64 landmarks.
+/// Returns `(verts_src (24, 2), verts_dst (24, 2) float64, e (x, y), d)`.
+#[pyfunction]
+#[allow(clippy::type_complexity)]
+fn forehead_band<'py>(
+    py: Python<'py>,
+    src: PyReadonlyArray<'py, f64, numpy::Ix2>,
+    dst: PyReadonlyArray<'py, f64, numpy::Ix2>,
+    lift: f64,
+    band: f64,
+) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>, (f64, f64), f64)> {
+    for (what, a) in [("src", &src), ("dst", &dst)] {
+        if a.shape() != [68, 2] {
+            return Err(value_error(format!(
+                "{what}: expected shape (68, 2) float64, got {:?}",
+                a.shape()
+            )));
+        }
+    }
+    let (vs, vd, e, d) = crate::transfer_forehead::band_vertices(
+        slice(&src, "src")?,
+        slice(&dst, "dst")?,
+        lift,
+        band,
+    );
+    let (n_s, n_d) = (vs.len() / 2, vd.len() / 2);
+    Ok((
+        PyArray::from_vec(py, vs).reshape([n_s, 2])?.into_any(),
+        PyArray::from_vec(py, vd).reshape([n_d, 2])?.into_any(),
+        (e[0], e[1]),
+        d,
+    ))
+}
 // ---- end transfer_forehead
 
 // ---- transfer_shape (helper E, issue 14): the streaming transfer's shape
@@ -1213,6 +1248,7 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<CloneSynth>()?;
     m.add_class::<InsideOutline>()?;
     m.add_function(wrap_pyfunction!(forehead_blend_texture, m)?)?; // transfer_forehead (helper E)
+    m.add_function(wrap_pyfunction!(forehead_band, m)?)?; // transfer_forehead (helper E)
     m.add_function(wrap_pyfunction!(target_points, m)?)?; // transfer_shape (helper E)
     m.add_class::<OcclusionPass>()?;
     Ok(())

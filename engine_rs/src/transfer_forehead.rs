@@ -135,6 +135,60 @@ impl ForeheadBlend {
     }
 }
 
+/// The forehead band's mesh (`pyengine.avatar.transfer.forehead_layer`, the numpy
+/// reference): `src`, `dst` the source's and the avatar's landmarks (68 points, x, y),
+/// `lift` and `band` (× the source's outer-eye-corner distance `d`). Returns the band's
+/// vertices in the source frame and where they go (`2 (10 + 2)` points each: the lower edge
+/// — the two ends beyond the brows, mapped onto themselves, and the brows, lifted in the
+/// source — then the upper edge, above both, mapped onto itself), the source's eye-line
+/// unit vector `e` and `d`.
+pub fn band_vertices(
+    src: &[f64],
+    dst: &[f64],
+    lift: f64,
+    band: f64,
+) -> (Vec<f64>, Vec<f64>, [f64; 2], f64) {
+    let p = |a: &[f64], i: usize| [a[2 * i], a[2 * i + 1]];
+    let dot = |a: [f64; 2], b: [f64; 2]| a[0] * b[0] + a[1] * b[1];
+    let eye = [src[90] - src[72], src[91] - src[73]]; // points 45 - 36
+    let d = (eye[0] * eye[0] + eye[1] * eye[1]).sqrt();
+    let e = [eye[0] / d.max(1e-9), eye[1] / d.max(1e-9)];
+    let up = [e[1], -e[0]];
+    let ld = lift * d;
+    let (s17, s26, d17, d26) = (p(src, 17), p(src, 26), p(dst, 17), p(dst, 26));
+    let left = dot(s17, e).min(dot(d17, e)) - 0.08 * d;
+    let right = dot(s26, e).max(dot(d26, e)) + 0.08 * d;
+    let (l17, l26) = (left - dot(d17, e), right - dot(d26, e));
+    let end_l = [d17[0] + l17 * e[0], d17[1] + l17 * e[1]];
+    let end_r = [d26[0] + l26 * e[0], d26[1] + l26 * e[1]];
+    let mut lo_src = vec![end_l];
+    let mut lo_dst = vec![end_l];
+    for k in 17..27 {
+        let q = p(src, k);
+        lo_src.push([q[0] + ld * up[0], q[1] + ld * up[1]]);
+        lo_dst.push(p(dst, k));
+    }
+    lo_src.push(end_r);
+    lo_dst.push(end_r);
+    let reach: Vec<f64> = lo_src
+        .iter()
+        .zip(&lo_dst)
+        .map(|(a, b)| dot([a[0] - b[0], a[1] - b[1]], up).max(0.0))
+        .collect();
+    let most = reach.iter().fold(f64::NEG_INFINITY, |m, &r| m.max(r));
+    let top: Vec<[f64; 2]> = lo_dst
+        .iter()
+        .zip(&reach)
+        .map(|(b, &r)| {
+            let h = most * 0.5 + r * 0.5 + band * d;
+            [b[0] + h * up[0], b[1] + h * up[1]]
+        })
+        .collect();
+    let flat =
+        |a: &[[f64; 2]], b: &[[f64; 2]]| a.iter().chain(b).flatten().copied().collect::<Vec<f64>>();
+    (flat(&lo_src, &top), flat(&lo_dst, &top), e, d)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -152,6 +206,39 @@ mod tests {
             min_rise: 0.1,
             rise: 0.3,
         }
+    }
+
+    /// A level face: the band's lower edge on the avatar's brows, its upper edge `band d`
+    /// above the higher of the two edges, its ends beyond both brow ends on the eye line.
+    #[test]
+    fn band_by_hand() {
+        let mut src = vec![0.0; 136];
+        for k in 17..27 {
+            src[2 * k] = 10.0 * k as f64;
+            src[2 * k + 1] = 100.0;
+        }
+        src[72] = 150.0; // 36
+        src[73] = 120.0;
+        src[90] = 250.0; // 45: d = 100, e = (1, 0), up = (0, -1)
+        src[91] = 120.0;
+        let mut dst = src.clone();
+        for k in 17..27 {
+            dst[2 * k + 1] = 104.0; // the avatar's brows 4 px lower
+        }
+        let (vs, vd, e, d) = band_vertices(&src, &dst, 0.06, 0.1);
+        assert_eq!((e, d), ([1.0, 0.0], 100.0));
+        assert_eq!(vs.len(), 48);
+        // ends at x = 170 - 8 and 260 + 8 on the avatar's brows' line, mapped onto themselves
+        assert_eq!(&vs[0..2], &[162.0, 104.0]);
+        assert_eq!(&vd[0..2], &[162.0, 104.0]);
+        assert_eq!(&vs[22..24], &[268.0, 104.0]);
+        // a brow point: lifted by 6 in the source, on the avatar's brow below
+        assert_eq!(&vs[2..4], &[170.0, 94.0]);
+        assert_eq!(&vd[2..4], &[170.0, 104.0]);
+        // the upper edge: reach 10 at the brows (0 at the ends), 5 + r/2 + 10 above the avatar's brows
+        assert_eq!(&vs[26..28], &[170.0, 104.0 - 20.0]);
+        assert_eq!(&vs[24..26], &[162.0, 104.0 - 15.0]);
+        assert_eq!(&vs[24..], &vd[24..]);
     }
 
     #[test]

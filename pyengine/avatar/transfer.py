@@ -914,7 +914,8 @@ class Avatar:
     #: Eq. 16's robust colour statistics, its pca matrices and the per-channel medians (the gain's centres, the
     #: forehead blend's skin) in Rust when the native module has them (False: numpy)
     native_colour = True
-    #: the forehead blend's alpha and texture in Rust when the native module has it (False: numpy)
+    #: the forehead blend's alpha and texture and the forehead band's mesh in Rust when the native module has
+    #: them (False: numpy)
     native_forehead = True
     #: the streaming path's shape (:meth:`target_points`) in Rust when the native module has it (False: numpy)
     native_shape = True
@@ -1017,7 +1018,7 @@ class Avatar:
             if fl is not None:
                 layers.insert(0, fl)
         if self.forehead:
-            layers.insert(0, forehead_layer(frame_rgb, pts, dst, occlusion=occlusion))
+            layers.insert(0, forehead_layer(frame_rgb, pts, dst, occlusion=occlusion, native=self.native_forehead))
         return {"shape": sh, "samples": samples, "lambda": lam, "matrices": matrices, "layers": layers}
 
     def _alpha_key(self, c: str, mode: str, blend: bool):
@@ -1193,7 +1194,7 @@ class Avatar:
             if fl is not None:
                 layers.insert(0, fl)
         if self.forehead:
-            layers.insert(0, forehead_layer(frame_rgb, ft.image_points, dst))
+            layers.insert(0, forehead_layer(frame_rgb, ft.image_points, dst, native=False))
         return layers
 
     def layers(
@@ -1388,6 +1389,7 @@ def forehead_layer(
     lift: float = 0.06,
     band: float = 0.1,
     occlusion=None,
+    native: bool = True,
 ) -> Layer:
     """A band of the source's own forehead skin drawn just above the avatar's
     brow line, under the bare face, so the source's brows do not show above
@@ -1400,31 +1402,38 @@ def forehead_layer(
     :class:`~pyengine.aam.occlusion.FrameMask`): the band is not drawn over what covers the
     frame where it draws, nor, above the brows (where the fit's mask ends), over what covers the
     source's brow line in that column (hair, a hand going on up): :func:`_band_keep`.
+    ``native``: the band's mesh in one Rust call (``pyengine._native.forehead_band``) when the
+    module has it; the numpy steps here are its reference (``tests/test_transfer_host.py``).
     """
-    rgb = np.asarray(frame_rgb)[..., :3]
-    h, w = rgb.shape[:2]
+    h, w = np.shape(frame_rgb)[:2]
     src = np.asarray(source_points, dtype=np.float64)
     dst = np.asarray(target_points, dtype=np.float64)
-    brows = list(range(17, 27))
-    eye_line = src[45] - src[36]
-    d = float(np.linalg.norm(eye_line))
-    e = eye_line / max(d, 1e-9)  # along the brows, towards the image right
-    up = np.array([e[1], -e[0]])  # perpendicular, pointing up the face
-    lo_src = src[brows] + lift * d * up
-    lo_dst = dst[brows]
-    # columns beyond both brow ends, mapped onto themselves, so the band ends without an edge
-    left = min(src[17] @ e, dst[17] @ e) - 0.08 * d
-    right = max(src[26] @ e, dst[26] @ e) + 0.08 * d
-    end_l = dst[17] + (left - dst[17] @ e) * e
-    end_r = dst[26] + (right - dst[26] @ e) * e
-    lo_src = np.vstack([end_l, lo_src, end_r])
-    lo_dst = np.vstack([end_l, lo_dst, end_r])
-    # the upper edge: above both the lifted source brows and the avatar's brows, mapped onto itself
-    reach = np.maximum((lo_src - lo_dst) @ up, 0.0)
-    top = lo_dst + (reach.max() * 0.5 + reach * 0.5 + band * d)[:, None] * up
-    verts_src = np.vstack([lo_src, top])
-    verts_dst = np.vstack([lo_dst, top])
-    tris = _band_triangles(len(lo_src))
+    fast = _native_band() if native else None
+    if fast is not None and src.shape == dst.shape == (68, 2):  # the mesh in one Rust call
+        verts_src, verts_dst, e, d = fast(np.ascontiguousarray(src), np.ascontiguousarray(dst), lift, band)
+        e = np.array(e)
+        up = np.array([e[1], -e[0]])
+    else:
+        brows = list(range(17, 27))
+        eye_line = src[45] - src[36]
+        d = float(np.linalg.norm(eye_line))
+        e = eye_line / max(d, 1e-9)  # along the brows, towards the image right
+        up = np.array([e[1], -e[0]])  # perpendicular, pointing up the face
+        lo_src = src[brows] + lift * d * up
+        lo_dst = dst[brows]
+        # columns beyond both brow ends, mapped onto themselves, so the band ends without an edge
+        left = min(src[17] @ e, dst[17] @ e) - 0.08 * d
+        right = max(src[26] @ e, dst[26] @ e) + 0.08 * d
+        end_l = dst[17] + (left - dst[17] @ e) * e
+        end_r = dst[26] + (right - dst[26] @ e) * e
+        lo_src = np.vstack([end_l, lo_src, end_r])
+        lo_dst = np.vstack([end_l, lo_dst, end_r])
+        # the upper edge: above both the lifted source brows and the avatar's brows, mapped onto itself
+        reach = np.maximum((lo_src - lo_dst) @ up, 0.0)
+        top = lo_dst + (reach.max() * 0.5 + reach * 0.5 + band * d)[:, None] * up
+        verts_src = np.vstack([lo_src, top])
+        verts_dst = np.vstack([lo_dst, top])
+    tris = _band_triangles(len(verts_src) // 2)
     lim = np.array([w - 1, h - 1])
     lo = np.clip(np.floor(verts_src.min(axis=0)) - 2, 0, lim).astype(int)
     hi = np.clip(np.ceil(verts_src.max(axis=0)) + 2, 0, lim).astype(int)
@@ -1665,6 +1674,15 @@ def forehead_blend_layer(
 
 
 _QUAD = _readonly(np.array([[0, 1, 2], [0, 2, 3]], dtype=np.int32))
+
+
+def _native_band():
+    """``pyengine._native.forehead_band``, or None without it."""
+    try:
+        from .. import _native
+    except ImportError:
+        return None
+    return getattr(_native, "forehead_band", None)
 
 
 def _native_forehead():
