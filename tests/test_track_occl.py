@@ -88,6 +88,15 @@ def test_a_covered_half_is_left_out_of_the_score(tracking_model):
     Q = _texture_basis(tracking_model)
     r = t_occ - Q @ (Q.T @ t_occ)
     assert MAD_SCALE * np.median(np.abs(r)) / np.std(t_occ) > 3 * v.score  # the whole-face robust score
+    # the visible part carried from the last frame, when the cover was smaller (hysteresis: a kept
+    # triangle leaves only below KEEP_MIN): the triangles wholly under the grown cover still leave
+    before = accept.visible_score(fitter, np.where(y > 0.7 * h, 200.0, t))
+    carried = accept.visible_score(fitter, t_occ, kept=before.kept)
+    n = np.bincount(tri, minlength=len(v.kept))
+    under = (n > 0) & (np.bincount(tri, weights=covered.astype(float), minlength=len(v.kept)) == n)
+    assert under.sum() > 10 and not carried.kept[under].any()
+    assert before.kept[under].any()  # some of them were kept before the cover grew
+    assert carried.score < 1.5 * clean.score
 
 
 def test_the_covered_face_stays_tracked(tracking_model, occluders):
@@ -147,3 +156,14 @@ def test_projection_keeps_texture_coordinates(tracking_model, occluders):
     x0 = y0 = 4 * f
     t2 = accept.texture(fitter, np.ascontiguousarray(rgb[y0:, x0:]), shape - (x0, y0))
     assert np.allclose(t, t2, atol=1e-3)
+
+
+def test_no_identity_is_carried_over_a_cut(tracking_model, occluders):
+    """alice behind the hand, then a cut to bob (another room): her model never tracks him, neither
+    from her last fit nor on his visible part."""
+    frames = list(occluders.frames[:16]) + [f for f, _ in synth._scene_of("bob", 4, 12, TRACK_SIZE)]
+    tr = Tracker(tracking_model, backend="numpy", **FIT)
+    res = [tr.step(f) for f in frames]
+    assert tr.from_visible > 0  # alice was kept on her visible part before the cut
+    assert tr.cuts >= 1
+    assert not any(r.tracked for r in res[16:])
