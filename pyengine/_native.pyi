@@ -245,3 +245,43 @@ class OcclusionPass:
         ``points (n_points, 2)``, the frame ``(H, W, C)`` C-contiguous (None: no colour cue).
         ``(mask (h2, w2), fraction, the cells' pixels' frame positions (n, 2) or None)``; the GIL
         is released while computing."""
+
+def occlusion_frame_mask(
+    values: NDArray[np.float32],
+    positions: NDArray[np.float32],
+    lo_x: float,
+    lo_y: float,
+    scale: float,
+    sh: int,
+    sw: int,
+    sigma: float = 0.8,
+    min_count: float = 0.05,
+) -> NDArray[np.float32]:
+    """The occlusion mask carried into the frame (``engine_rs::occlusion::frame_mask``;
+    ``pyengine.aam.occlusion.to_frame``): ``values (n,)`` put at ``rint((positions − lo)·scale)``
+    on an ``(sh, sw)`` grid with a hit count, both blurred by σ ``sigma``, the value over the
+    count where the count exceeds ``min_count`` (else 0); the GIL is released."""
+
+class GridKeep:
+    """The avatar's keep on its texture grid from a frame mask (``engine_rs::occlusion::keep_grid``;
+    ``pyengine.aam.occlusion.FrameMask.keep_on_grid``), the sample pixels registered once."""
+
+    def __init__(
+        self,
+        verts: NDArray[np.int64],
+        weights: NDArray[np.float32],
+        hs: int,
+        ws: int,
+        h: int,
+        w: int,
+        step: int,
+        n_points: int,
+    ) -> None:
+        """``verts (hs·ws, 3)`` / ``weights (hs·ws, 3)``: each sample pixel (every ``step``-th of
+        the ``(h, w)`` grid, ``step`` a power of two ≤ 32) as a combination of three landmarks."""
+
+    def run(
+        self, mask: NDArray[np.float32], origin_x: float, origin_y: float, scale: float, points: NDArray[np.float32]
+    ) -> NDArray[np.uint8]:
+        """``255 (1 − m)`` ``(h, w) uint8`` of ``mask`` (frame pixel ``(x, y)`` at mask
+        ``((x − origin)·scale)``, 0 outside) through ``points (n_points, 2)``; the GIL is released."""

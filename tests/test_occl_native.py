@@ -2,7 +2,13 @@
 ``OcclusionTracker.update``) against its numpy/OpenCV reference (``update_numpy``): frame by
 frame on a tracked scene with an occluder (robust fits, the colour cue, the memory in time)
 and on stand-in residuals through every setting's branch, the masks and frame positions are
-identical and the fractions agree to float32 rounding."""
+identical and the fractions agree to float32 rounding; the same for the mask carried into the
+frame (``to_frame``: ``_native.occlusion_frame_mask``) and the avatar's keep on its grid
+(``FrameMask.keep_on_grid``: ``_native.GridKeep``).
+
+The Rust code writes OpenCV's operations out as OpenCV 5.1 computes them on x86-64 (its float
+``remap`` with fused multiply-adds, the Gaussian's 8-lane vector sums): on another OpenCV or
+CPU the two may differ in the last bits, and then these exact comparisons say so."""
 
 from __future__ import annotations
 
@@ -38,7 +44,7 @@ def test_tracked_scene_with_a_hand_gives_the_same_masks(tracking_model):
     robust fit: every frame's mask, with the colour cue and the memory in time, is the
     reference's; the frame masks and keep grids downstream are then the same too."""
     from pyengine.aam.track import Tracker
-    from pyengine.avatar.transfer import frame_keep
+    from pyengine.avatar.transfer import _part, frame_keep
     from pyengine.engine import OCCLUSION_ROBUST
     from pyengine.tools import bench_look, synth
 
@@ -59,11 +65,18 @@ def test_tracked_scene_with_a_hand_gives_the_same_masks(tracking_model):
         _same(a, b, f"frame {i}")
         if a is not None:
             masked += 1
-            fa = occlusion.to_frame(a, lv, r.fit.shape, img.shape[:2])
-            fb = occlusion.to_frame(b, lv, r.fit.shape, img.shape[:2])
-            assert np.array_equal(fa.mask, fb.mask)
-            ka = frame_keep(None, fa, r.shape, r.shape, False)
-            assert np.array_equal(ka, frame_keep(None, fb, r.shape, r.shape, False))
+            fa = occlusion.to_frame(a, lv, r.fit.shape, img.shape[:2], native=True)
+            fb = occlusion.to_frame(b, lv, r.fit.shape, img.shape[:2], native=False)
+            assert fa.mask.dtype == fb.mask.dtype and np.array_equal(fa.mask, fb.mask), f"frame {i}: frame masks"
+            assert np.array_equal(fa.origin, fb.origin) and fa.scale == fb.scale
+            assert fa.mask.max() > 0.5  # (the hand is in the frame mask)
+            part = _part("face")
+            args = (part.grid_map, part.h, part.w, r.shape)
+            ka, kb = fa.keep_on_grid(*args, native=True), fb.keep_on_grid(*args, native=False)
+            assert ka.dtype == np.uint8 and np.array_equal(ka, kb), f"frame {i}: keeps differ"
+            assert ka.min() < 128  # (the hand is kept in front somewhere on the grid)
+            assert np.array_equal(frame_keep(None, fa, r.shape, r.shape, False),
+                                  frame_keep(None, fb, r.shape, r.shape, False))  # fmt: skip
     assert masked >= n // 2  # the hand is found on most frames (not a test of nothing)
 
 
@@ -115,6 +128,29 @@ def test_stand_in_residuals_through_every_setting(kw):
             _same(nat.update(r, lv, img), ref.update(r, lv, img), f"{kw} {frame_kind} frame {t}")
 
 
+def test_keep_on_grid_matches_on_an_affine_map_and_off_the_mask():
+    """A mask sampled partly outside itself (0 there) through a sheared affine grid map: the Rust
+    keep is the reference's, a real comparison (both off and on the mask)."""
+    import scipy.sparse as sp
+
+    h, w = 6 * occlusion.GRID_STEP + 3, 5 * occlusion.GRID_STEP + 1
+    rng = np.random.default_rng(9)
+    mask = rng.uniform(0.0, 1.05, (17, 23)).astype(np.float32)
+    pts = np.zeros((68, 2), np.float32)
+    pts[1] = (0.9, 0.2)  # grid pixel (x, y) -> x · point 1 + y · point 2 + point 3
+    pts[2] = (-0.1, 0.7)
+    pts[3] = (-2.5, 1.25)
+    ys, xs = np.mgrid[0:h, 0:w]
+    rows = np.arange(h * w)
+    gm = sp.csr_matrix((np.r_[xs.ravel(), ys.ravel(), np.ones(h * w)].astype(np.float64),
+                        (np.r_[rows, rows, rows], np.r_[np.ones(h * w, int), np.full(h * w, 2), np.full(h * w, 3)])),
+                       shape=(h * w, 68))  # fmt: skip
+    fm = occlusion.FrameMask(mask, np.array([0.5, -1.0]), 0.8)
+    a, b = fm.keep_on_grid(gm, h, w, pts, native=True), fm.keep_on_grid(gm, h, w, pts, native=False)
+    assert np.array_equal(a, b)
+    assert a.max() == 255 and a.min() < 128  # (samples off the mask: none; on it: some)
+
+
 def test_bad_input_is_a_clear_error():
     from pyengine import _native
 
@@ -131,5 +167,11 @@ def test_bad_input_is_a_clear_error():
         p.update(np.zeros(lv.n_pixels, np.float32), 1.0, np.zeros((5, 2), np.float32), None)
     with pytest.raises(ValueError, match="too small"):
         _native.OcclusionPass(1, 1, *([None] * 11), 2.0, 3.5, 2.0, 3.5, 0.0, True, 0.0, 0.6, 68)
+    with pytest.raises(ValueError, match="step"):
+        _native.GridKeep(np.zeros((4, 3), np.int64), np.zeros((4, 3), np.float32), 2, 2, 8, 8, 3, 68)
+    with pytest.raises(ValueError, match="verts"):
+        _native.GridKeep(np.full((4, 3), 70, np.int64), np.zeros((4, 3), np.float32), 2, 2, 8, 8, 4, 68)
+    with pytest.raises(ValueError, match="positions"):
+        _native.occlusion_frame_mask(np.zeros(3, np.float32), np.zeros((2, 2), np.float32), 0.0, 0.0, 1.0, 4, 4)
     with pytest.raises(ValueError, match="lo < hi"):
         _native.OcclusionPass(8, 8, *([None] * 11), 3.5, 2.0, 2.0, 3.5, 0.0, True, 0.0, 0.6, 68)

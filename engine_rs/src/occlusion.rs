@@ -326,40 +326,43 @@ fn reflect101(i: isize, n: isize) -> usize {
     i as usize
 }
 
-/// The separable Gaussian blur of `src` (`h × w`, float32), `BORDER_REFLECT_101`, summed as
-/// OpenCV's vector code does: along a row the taps from the left with fused multiply-adds;
-/// down a column the centre tap, then each symmetric pair's sum fused in (the last `w % 8`
-/// columns, OpenCV's scalar tail with 8-lane vectors, without fusing).
-fn gaussian_blur(src: &[f32], h: usize, w: usize, sigma: f64) -> Vec<f32> {
+/// The separable Gaussian blur of `src` (`h × w × cn` interleaved, float32),
+/// `BORDER_REFLECT_101`, summed as OpenCV's vector code does: along a row the taps from the
+/// left with fused multiply-adds; down a column the centre tap, then each symmetric pair's
+/// sum fused in (the last `(w·cn) % 8` values of a row, OpenCV's scalar tail with 8-lane
+/// vectors, without fusing).
+fn gaussian_blur(src: &[f32], h: usize, w: usize, cn: usize, sigma: f64) -> Vec<f32> {
     let k = gaussian_kernel(sigma);
     let r = k.len() / 2;
     let (hi, wi) = (h as isize, w as isize);
-    let mut tmp = vec![0f32; h * w];
-    let mut pad = vec![0f32; w + 2 * r];
+    let n = w * cn;
+    let mut tmp = vec![0f32; h * n];
+    let mut pad = vec![0f32; (w + 2 * r) * cn];
     for y in 0..h {
-        let row = &src[y * w..(y + 1) * w];
-        for (i, v) in pad.iter_mut().enumerate() {
-            *v = row[reflect101(i as isize - r as isize, wi)];
+        let row = &src[y * n..(y + 1) * n];
+        for i in 0..w + 2 * r {
+            let x = reflect101(i as isize - r as isize, wi);
+            pad[i * cn..(i + 1) * cn].copy_from_slice(&row[x * cn..(x + 1) * cn]);
         }
-        let t = &mut tmp[y * w..(y + 1) * w];
+        let t = &mut tmp[y * n..(y + 1) * n];
         for (i, &kk) in k.iter().enumerate() {
             t.iter_mut()
-                .zip(&pad[i..i + w])
+                .zip(&pad[i * cn..i * cn + n])
                 .for_each(|(s, &v)| *s = fma32(v, kk, *s));
         }
     }
-    let vec_end = w - w % 8;
-    let mut out = vec![0f32; h * w];
+    let vec_end = n - n % 8;
+    let mut out = vec![0f32; h * n];
     for y in 0..hi {
-        let c = y as usize * w;
-        let o = &mut out[c..c + w];
+        let c = y as usize * n;
+        let o = &mut out[c..c + n];
         o.iter_mut()
-            .zip(&tmp[c..c + w])
+            .zip(&tmp[c..c + n])
             .for_each(|(s, &v)| *s = k[r] * v);
         for t in 1..=r {
             let (a, b) = (
-                reflect101(y - t as isize, hi) * w,
-                reflect101(y + t as isize, hi) * w,
+                reflect101(y - t as isize, hi) * n,
+                reflect101(y + t as isize, hi) * n,
             );
             let kk = k[r + t];
             for (x, s) in o.iter_mut().enumerate() {
@@ -693,7 +696,7 @@ pub fn update(
         .map(|(&v, &s)| v as f32 * s)
         .collect();
     if p.blur_sigma > 0.0 {
-        m = gaussian_blur(&m, h2, w2, p.blur_sigma);
+        m = gaussian_blur(&m, h2, w2, 1, p.blur_sigma);
         if let Some(den) = &g.inv_den {
             m.iter_mut().zip(den).for_each(|(a, &d)| *a *= d);
         }
@@ -724,43 +727,141 @@ pub fn update(
     }
 }
 
-/// Cells to pixels: pixel (x, y) ← cell (x / 2, y / 2), bilinear in OpenCV's fixed point,
-/// `BORDER_REPLICATE` (`cv2.warpAffine` with the half-scale matrix, `WARP_INVERSE_MAP`): a
-/// pixel between two cells is their mean rounded up, between four theirs (+ 2) / 4.
+/// Cells to pixels: pixel (x, y) ← cell (x / 2, y / 2) ([`upscale`] by 2).
 fn half_up(cells: &[u8], h2: usize, w2: usize, h: usize, w: usize) -> Vec<u8> {
+    upscale(cells, h2, w2, h, w, 2)
+}
+
+/// `src` (`sh × sw`) to `h × w`: pixel (x, y) ← source (x / f, y / f), bilinear in OpenCV's
+/// fixed point (`cv2.warpAffine` with the `1 / f` matrix, `WARP_INVERSE_MAP`, `INTER_LINEAR`,
+/// `BORDER_REPLICATE`; `f` a power of two ≤ 32, so the position's 1/32 is exact): weights
+/// `(32 − fx)(32 − fy)·32 …` summing to 2^15, the sum rounded.
+pub fn upscale(src: &[u8], sh: usize, sw: usize, h: usize, w: usize, f: usize) -> Vec<u8> {
+    let step = 32 / f as u32;
+    // the weights factor: (32 − fx)(32 − fy)·32 summed and rounded ≡ each source row
+    // interpolated along x (weights summing to 32), then along y, `(Σ + 512) >> 10`
+    let xs: Vec<(usize, usize, u32)> = (0..w)
+        .map(|x| {
+            (
+                (x / f).min(sw - 1),
+                (x / f + 1).min(sw - 1),
+                step * (x % f) as u32,
+            )
+        })
+        .collect();
+    let rows: Vec<u32> = (0..sh)
+        .flat_map(|r| {
+            let row = &src[r * sw..(r + 1) * sw];
+            xs.iter()
+                .map(move |&(a, b, fx)| row[a] as u32 * (32 - fx) + row[b] as u32 * fx)
+        })
+        .collect();
     let mut out = vec![0u8; h * w];
-    let mut sum = vec![0u16; w2];
-    for y in 0..h {
-        let (ya, yb) = ((y / 2).min(h2 - 1), y.div_ceil(2).min(h2 - 1));
-        let (ra, rb) = (
-            &cells[ya * w2..(ya + 1) * w2],
-            &cells[yb * w2..(yb + 1) * w2],
-        );
-        let o = &mut out[y * w..(y + 1) * w];
-        if y % 2 == 0 {
-            for (x, v) in o.iter_mut().enumerate() {
-                let (xa, xb) = ((x / 2).min(w2 - 1), x.div_ceil(2).min(w2 - 1));
-                *v = if x % 2 == 0 {
-                    ra[xa]
-                } else {
-                    ((ra[xa] as u16 + ra[xb] as u16 + 1) >> 1) as u8
-                };
-            }
-        } else {
-            sum.iter_mut()
-                .zip(ra.iter().zip(rb))
-                .for_each(|(s, (&a, &b))| *s = a as u16 + b as u16);
-            for (x, v) in o.iter_mut().enumerate() {
-                let (xa, xb) = ((x / 2).min(w2 - 1), x.div_ceil(2).min(w2 - 1));
-                *v = if x % 2 == 0 {
-                    ((sum[xa] + 1) >> 1) as u8
-                } else {
-                    ((sum[xa] + sum[xb] + 2) >> 2) as u8
-                };
-            }
+    for (y, o) in out.chunks_exact_mut(w).enumerate() {
+        let (ya, yb) = ((y / f).min(sh - 1), (y / f + 1).min(sh - 1));
+        let fy = step * (y % f) as u32;
+        let (ra, rb) = (&rows[ya * w..(ya + 1) * w], &rows[yb * w..(yb + 1) * w]);
+        for ((v, &a), &b) in o.iter_mut().zip(ra).zip(rb) {
+            *v = ((a * (32 - fy) + b * fy + 512) >> 10) as u8;
         }
     }
     out
+}
+
+/// The occlusion mask carried into the frame (`occlusion.to_frame`): each cell's pixel's
+/// value `values[i]` put at `rint((pos_i − lo)·scale)` on a `sh × sw` grid (a later one
+/// overwrites), with a hit count; both blurred by a Gaussian of σ `sigma`; the value over the
+/// count where the count exceeds `min_count`, else 0.
+#[allow(clippy::too_many_arguments)]
+pub fn frame_mask(
+    values: &[f32],
+    pos: &[[f32; 2]],
+    lo: [f64; 2],
+    scale: f64,
+    sh: usize,
+    sw: usize,
+    sigma: f64,
+    min_count: f32,
+) -> Vec<f32> {
+    let mut both = vec![0f32; sh * sw * 2];
+    for (&v, p) in values.iter().zip(pos) {
+        let cx = ((p[0] as f64 - lo[0]) * scale).round_ties_even();
+        let cy = ((p[1] as f64 - lo[1]) * scale).round_ties_even();
+        if cx < 0.0 || cy < 0.0 || cx >= sw as f64 || cy >= sh as f64 {
+            continue;
+        }
+        let q = (cy as usize * sw + cx as usize) * 2;
+        both[q] = v;
+        both[q + 1] = 1.0;
+    }
+    let b = gaussian_blur(&both, sh, sw, 2, sigma);
+    b.chunks_exact(2)
+        .map(|c| if c[1] > min_count { c[0] / c[1] } else { 0.0 })
+        .collect()
+}
+
+/// `mask` (`mh × mw`, float32) at `(x, y)`, bilinear as OpenCV 5's `remap` (`INTER_LINEAR`,
+/// `BORDER_CONSTANT` 0): the neighbours outside the mask are 0.
+fn sample_mask(mask: &[f32], mh: usize, mw: usize, x: f32, y: f32) -> f32 {
+    let (fx0, fy0) = (floor32(x), floor32(y));
+    let (ax, ay) = (x - fx0, y - fy0);
+    let (x0, y0) = (fx0 as i64, fy0 as i64);
+    let at = |yy: i64, xx: i64| {
+        if xx < 0 || yy < 0 || xx >= mw as i64 || yy >= mh as i64 {
+            0.0
+        } else {
+            mask[yy as usize * mw + xx as usize]
+        }
+    };
+    let (p00, p01, p10, p11) = (
+        at(y0, x0),
+        at(y0, x0 + 1),
+        at(y0 + 1, x0),
+        at(y0 + 1, x0 + 1),
+    );
+    let t = fma32(ax, p01 - p00, p00);
+    let b = fma32(ax, p11 - p10, p10);
+    fma32(ay, b - t, t)
+}
+
+/// The avatar's keep on its `h × w` texture grid from a frame mask (`FrameMask.keep_on_grid`):
+/// at every `step`-th grid pixel (`hs × ws` of them, each a combination of three landmarks
+/// `verts`/`weights` of `pts`) the mask sampled at `((x − origin)·scale)`, clipped to [0, 1],
+/// `rint(|255 − 255 m|)`, brought back to `h × w` by [`upscale`].
+#[allow(clippy::too_many_arguments)]
+pub fn keep_grid(
+    mask: &[f32],
+    mh: usize,
+    mw: usize,
+    origin: [f64; 2],
+    scale: f64,
+    verts: &[[usize; 3]],
+    weights: &[[f32; 3]],
+    pts: &[[f32; 2]],
+    hs: usize,
+    ws: usize,
+    h: usize,
+    w: usize,
+    step: usize,
+) -> Vec<u8> {
+    let small: Vec<u8> = verts
+        .iter()
+        .zip(weights)
+        .map(|(v, b)| {
+            let mut x = 0f32;
+            let mut y = 0f32;
+            for k in 0..3 {
+                x += b[k] * pts[v[k]][0];
+                y += b[k] * pts[v[k]][1];
+            }
+            let mx = ((x as f64 - origin[0]) * scale) as f32;
+            let my = ((y as f64 - origin[1]) * scale) as f32;
+            let m = sample_mask(mask, mh, mw, mx, my).clamp(0.0, 1.0);
+            rint_pos(fma32(m, -255.0, 255.0).abs().min(255.0)) as u8
+        })
+        .collect();
+    debug_assert_eq!(small.len(), hs * ws);
+    upscale(&small, hs, ws, h, w, step)
 }
 
 #[cfg(test)]
@@ -821,7 +922,7 @@ mod tests {
         let k = gaussian_kernel(0.75);
         assert_eq!(k.len(), 7);
         assert!((k.iter().sum::<f32>() - 1.0).abs() < 1e-6);
-        let b = gaussian_blur(&[0.5f32; 20], 4, 5, 0.75);
+        let b = gaussian_blur(&[0.5f32; 20], 4, 5, 1, 0.75);
         assert!(b.iter().all(|&v| (v - 0.5).abs() < 1e-6));
     }
 

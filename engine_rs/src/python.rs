@@ -1038,6 +1038,182 @@ impl OcclusionPass {
     }
 }
 
+/// The occlusion mask carried into the frame (`engine_rs::occlusion::frame_mask`):
+/// `values (n,) float32` at `positions (n, 2) float32` put on an `sh × sw` grid at
+/// `rint((pos − lo)·scale)`, blurred with their hit count by σ `sigma`, divided where the
+/// count exceeds `min_count`. Returns `(sh, sw) float32`; the GIL is released.
+#[pyfunction]
+#[pyo3(signature = (values, positions, lo_x, lo_y, scale, sh, sw, sigma=0.8, min_count=0.05))]
+#[allow(clippy::too_many_arguments)]
+fn occlusion_frame_mask<'py>(
+    py: Python<'py>,
+    values: &Bound<'py, PyAny>,
+    positions: &Bound<'py, PyAny>,
+    lo_x: f64,
+    lo_y: f64,
+    scale: f64,
+    sh: usize,
+    sw: usize,
+    sigma: f64,
+    min_count: f32,
+) -> PyResult<Bound<'py, PyAny>> {
+    let v = typed_array::<f32, numpy::Ix1>(values, "values", &[None], "(n,) float32")?;
+    let n = v.shape()[0];
+    let p = typed_array::<f32, numpy::Ix2>(
+        positions,
+        "positions",
+        &[Some(n), Some(2)],
+        &format!("({n}, 2) float32"),
+    )?;
+    if !(scale.is_finite()
+        && scale > 0.0
+        && sigma.is_finite()
+        && sigma > 0.0
+        && lo_x.is_finite()
+        && lo_y.is_finite())
+    {
+        return Err(value_error(format!("scale {scale}, sigma {sigma}, lo ({lo_x}, {lo_y}): expected finite values, scale and sigma > 0")));
+    }
+    if sh == 0 || sw == 0 || sh.saturating_mul(sw) > 1 << 26 {
+        return Err(value_error(format!(
+            "grid {sh}×{sw}: expected a non-empty grid of at most 2^26 cells"
+        )));
+    }
+    let (vr, pr) = (readonly(&v, "values")?, readonly(&p, "positions")?);
+    let (vs, ps) = (slice(&vr, "values")?, slice(&pr, "positions")?);
+    let pos: Vec<[f32; 2]> = ps.chunks_exact(2).map(|c| [c[0], c[1]]).collect();
+    let out = py.detach(|| {
+        crate::occlusion::frame_mask(vs, &pos, [lo_x, lo_y], scale, sh, sw, sigma, min_count)
+    });
+    Ok(PyArray::from_vec(py, out).reshape([sh, sw])?.into_any())
+}
+
+/// The avatar's keep on an `h × w` texture grid from a frame mask
+/// (`engine_rs::occlusion::keep_grid`): the `hs × ws` sample pixels (every `step`-th) with
+/// their three landmarks and weights registered once; `run` releases the GIL.
+#[pyclass(frozen, module = "pyengine._native")]
+struct GridKeep {
+    verts: Vec<[usize; 3]>,
+    weights: Vec<[f32; 3]>,
+    hs: usize,
+    ws: usize,
+    h: usize,
+    w: usize,
+    step: usize,
+    n_points: usize,
+}
+
+#[pymethods]
+impl GridKeep {
+    /// `verts (hs·ws, 3) int64`, `weights (hs·ws, 3) float32`: each sample pixel's frame
+    /// position as a combination of three landmarks (weight 0: unused); the grid `h × w`
+    /// sampled every `step` (a power of two ≤ 32) pixels; `n_points` landmarks (68).
+    #[new]
+    #[allow(clippy::too_many_arguments)]
+    fn new(
+        verts: &Bound<'_, PyAny>,
+        weights: &Bound<'_, PyAny>,
+        hs: usize,
+        ws: usize,
+        h: usize,
+        w: usize,
+        step: usize,
+        n_points: usize,
+    ) -> PyResult<Self> {
+        let n = hs * ws;
+        if n == 0 || h == 0 || w == 0 {
+            return Err(value_error("an empty grid".into()));
+        }
+        if !(step.is_power_of_two() && step <= 32) {
+            return Err(value_error(format!(
+                "step {step}: expected a power of two ≤ 32"
+            )));
+        }
+        let v = owned::<i64, numpy::Ix2>(
+            verts,
+            "verts",
+            &[Some(n), Some(3)],
+            &format!("({n}, 3) int64"),
+        )?
+        .0;
+        if v.iter().any(|&i| i < 0 || i as usize >= n_points) {
+            return Err(value_error(format!(
+                "verts: an index outside 0..{n_points}"
+            )));
+        }
+        let wt = owned::<f32, numpy::Ix2>(
+            weights,
+            "weights",
+            &[Some(n), Some(3)],
+            &format!("({n}, 3) float32"),
+        )?
+        .0;
+        Ok(GridKeep {
+            verts: v
+                .chunks_exact(3)
+                .map(|c| [c[0] as usize, c[1] as usize, c[2] as usize])
+                .collect(),
+            weights: wt.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
+            hs,
+            ws,
+            h,
+            w,
+            step,
+            n_points,
+        })
+    }
+
+    /// `255 (1 − m)` (`(h, w) uint8`) of `mask (mh, mw) float32` (frame pixel `(x, y)` at mask
+    /// `((x − origin)·scale)`, 0 outside) through the landmarks `points (n_points, 2)
+    /// float32`; the GIL is released.
+    fn run<'py>(
+        &self,
+        py: Python<'py>,
+        mask: &Bound<'py, PyAny>,
+        origin_x: f64,
+        origin_y: f64,
+        scale: f64,
+        points: &Bound<'py, PyAny>,
+    ) -> PyResult<Bound<'py, PyAny>> {
+        let m = typed_array::<f32, numpy::Ix2>(mask, "mask", &[None, None], "(mh, mw) float32")?;
+        let (mh, mw) = (m.shape()[0], m.shape()[1]);
+        if mh == 0 || mw == 0 {
+            return Err(value_error("mask: empty".into()));
+        }
+        if !(scale.is_finite() && scale > 0.0 && origin_x.is_finite() && origin_y.is_finite()) {
+            return Err(value_error(format!(
+                "scale {scale}, origin ({origin_x}, {origin_y}): expected finite values, scale > 0"
+            )));
+        }
+        let layout = format!("({}, 2) float32", self.n_points);
+        let (pv, _) =
+            owned::<f32, numpy::Ix2>(points, "points", &[Some(self.n_points), Some(2)], &layout)?;
+        let pts: Vec<[f32; 2]> = pv.chunks_exact(2).map(|c| [c[0], c[1]]).collect();
+        let mr = readonly(&m, "mask")?;
+        let ms = slice(&mr, "mask")?;
+        let out = py.detach(|| {
+            crate::occlusion::keep_grid(
+                ms,
+                mh,
+                mw,
+                [origin_x, origin_y],
+                scale,
+                &self.verts,
+                &self.weights,
+                &pts,
+                self.hs,
+                self.ws,
+                self.h,
+                self.w,
+                self.step,
+            )
+        });
+        Ok(PyArray::from_vec(py, out)
+            .reshape([self.h, self.w])?
+            .into_any())
+    }
+}
+
 /// Eq. 16's PCA colour matrix (`crate::colour_matrix::pca_matrix`): `params`
 /// = source mean (3), source covariance (9, row-major), reference mean (3),
 /// reference covariance (9), float64; returns the (3, 4) float32 matrix.
@@ -1251,5 +1427,7 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(forehead_band, m)?)?; // transfer_forehead (helper E)
     m.add_function(wrap_pyfunction!(target_points, m)?)?; // transfer_shape (helper E)
     m.add_class::<OcclusionPass>()?;
+    m.add_class::<GridKeep>()?;
+    m.add_function(wrap_pyfunction!(occlusion_frame_mask, m)?)?;
     Ok(())
 }

@@ -453,21 +453,11 @@ class _Geometry:
         self._level = level
 
     def sub_rows(self) -> tuple[np.ndarray, np.ndarray]:
-        """``warp_sub`` as (n, 3) landmark indices (int64, increasing) and weights (float32)."""
+        """``warp_sub`` as (n, 3) landmark indices (int64) and weights (float32), in its rows'
+        stored order (the order scipy sums them in)."""
         hit = self._den.get("sub_rows")
         if hit is None:
-            m = self.warp_sub.tocsr()
-            m.sort_indices()
-            n = m.shape[0]
-            verts = np.zeros((n, 3), np.int64)
-            wts = np.zeros((n, 3), np.float32)
-            for i in range(n):
-                a, b = m.indptr[i], m.indptr[i + 1]
-                if b - a > 3:
-                    raise ValueError("a cell's pixel on more than three landmarks")
-                verts[i, : b - a] = m.indices[a:b]
-                wts[i, : b - a] = m.data[a:b]
-            hit = self._den["sub_rows"] = (verts, wts)
+            hit = self._den["sub_rows"] = _three_per_row(self.warp_sub)
         return hit
 
     def positions(self, pts: np.ndarray) -> np.ndarray:
@@ -552,7 +542,7 @@ class FrameMask:
         my = ((np.asarray(y, np.float32) - self.origin[1]) * self.scale).astype(np.float32)
         return cv2.remap(self.mask, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
 
-    def keep_on_grid(self, grid_map, h: int, w: int, points: np.ndarray) -> np.ndarray:
+    def keep_on_grid(self, grid_map, h: int, w: int, points: np.ndarray, native: bool | None = None) -> np.ndarray:
         """``255 (1 − m)`` (uint8) on an ``(h, w)`` texture grid drawn onto the frame by
         ``points`` (68, 2): ``grid_map`` (sparse ``(h·w, 68)``) gives each grid pixel's frame
         position as ``grid_map @ points``. Sampled at every ``GRID_STEP``-th grid pixel and
@@ -561,6 +551,11 @@ class FrameMask:
         frame, and the mask is blurred)."""
         import cv2
 
+        if native_available() if native is None else native:  # the same in Rust (_native.GridKeep), the GIL released
+            mask = self.mask if self.mask.dtype == np.float32 and self.mask.flags.c_contiguous else \
+                np.ascontiguousarray(self.mask, np.float32)  # fmt: skip
+            return _grid_keep(grid_map, h, w).run(mask, float(self.origin[0]), float(self.origin[1]), float(self.scale),
+                                                  np.asarray(points, dtype=np.float32))  # fmt: skip
         sub, hs, ws = _grid_rows(grid_map, h, w, GRID_STEP)
         xy = sub @ np.asarray(points, dtype=np.float32)  # (hs·ws, 2)
         occ = self.sample(xy[:, 0].reshape(hs, ws), xy[:, 1].reshape(hs, ws))
@@ -585,6 +580,43 @@ def _pool(img: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(cv2.dilate(img, _SQUARE3)[::2, ::2])
 
 
+_KEEPS: dict[tuple, tuple] = {}
+
+
+def _grid_keep(grid_map, h: int, w: int):
+    """The registered ``_native.GridKeep`` of ``grid_map``'s sample rows (every ``GRID_STEP``-th
+    grid pixel: three landmarks and weights each, in the rows' stored order, as scipy sums them)."""
+    key = (id(grid_map), h, w)
+    hit = _KEEPS.get(key)
+    if hit is not None and hit[0] is grid_map:
+        return hit[1]
+    from .. import _native
+
+    sub, hs, ws = _grid_rows(grid_map, h, w, GRID_STEP)
+    verts, wts = _three_per_row(sub)
+    k = _native.GridKeep(verts, wts, hs, ws, h, w, GRID_STEP, 68)
+    if len(_KEEPS) > 16:
+        _KEEPS.clear()
+    _KEEPS[key] = (grid_map, k)
+    return k
+
+
+def _three_per_row(m) -> tuple[np.ndarray, np.ndarray]:
+    """A CSR matrix with at most three entries a row as (n, 3) column indices (int64) and values
+    (float32), in the stored order (unused slots: index 0, weight 0)."""
+    n = m.shape[0]
+    counts = np.diff(m.indptr)
+    if len(counts) and counts.max() > 3:
+        raise ValueError("a row with more than three landmarks")
+    verts = np.zeros((n, 3), np.int64)
+    wts = np.zeros((n, 3), np.float32)
+    slot = np.arange(len(m.indices)) - np.repeat(m.indptr[:-1], counts)
+    rows = np.repeat(np.arange(n), counts)
+    verts[rows, slot] = m.indices
+    wts[rows, slot] = m.data
+    return verts, wts
+
+
 def _grid_rows(grid_map, h: int, w: int, step: int):
     """``(S, hs, ws)``: the rows of ``grid_map`` at every ``step``-th pixel of the ``(h, w)`` grid."""
     key = (id(grid_map), step)
@@ -602,11 +634,14 @@ def _grid_rows(grid_map, h: int, w: int, step: int):
     return out
 
 
-def to_frame(occ: Occlusion, level, shape: np.ndarray, frame_hw: tuple[int, int]) -> FrameMask:
+def to_frame(occ: Occlusion, level, shape: np.ndarray, frame_hw: tuple[int, int],
+             native: bool | None = None) -> FrameMask:  # fmt: skip
     """``occ`` carried into the frame by the fitted ``shape`` (image coordinates, the fit's own):
     every cell's pixel (every 2nd reference pixel) lands where the fit's piecewise-affine warp
     puts it, on a grid of about one such pixel per cell, and the cells between take their
-    neighbours' value (a normalised Gaussian)."""
+    neighbours' value (a normalised Gaussian). ``native`` (default: where the extension has
+    it): the scatter, blur and division in Rust (``_native.occlusion_frame_mask``); with
+    ``False`` the numpy/OpenCV reference."""
     import cv2
 
     g = _geometry(level)
@@ -620,6 +655,14 @@ def to_frame(occ: Occlusion, level, shape: np.ndarray, frame_hw: tuple[int, int]
     area = float(np.prod(np.maximum(hi - lo, 1.0)))
     scale = min(1.0, float(np.sqrt(1.5 * len(g.sub) / area)))  # ~ one cell's pixel per frame cell or more
     size = np.ceil((hi - lo) * scale).astype(int) + 2
+    del frame_hw  # (positions outside the frame are sampled as 0 by FrameMask.sample)
+    if native_available() if native is None else native:  # the same in Rust, the GIL released
+        from .. import _native
+
+        v32, p32 = np.ascontiguousarray(vals, np.float32), np.ascontiguousarray(pos, np.float32)
+        img = _native.occlusion_frame_mask(v32, p32, float(lo[0]), float(lo[1]), scale, int(size[1]), int(size[0]),
+                                           0.8, 0.05)  # fmt: skip
+        return FrameMask(img, lo, scale)
     both = np.zeros((size[1], size[0], 2), np.float32)  # the value and the hit count, blurred together
     cell = np.rint((pos - lo) * scale).astype(np.intp)
     flat = cell[:, 1] * size[0] + cell[:, 0]
@@ -631,7 +674,6 @@ def to_frame(occ: Occlusion, level, shape: np.ndarray, frame_hw: tuple[int, int]
     num, den = both[..., 0], both[..., 1]
     img = np.zeros_like(num)
     np.divide(num, den, out=img, where=den > 0.05)
-    del frame_hw  # (positions outside the frame are sampled as 0 by FrameMask.sample)
     return FrameMask(img, lo, scale)
 
 
