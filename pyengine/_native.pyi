@@ -116,6 +116,18 @@ def forehead_blend_texture(
     feather, min_rise, rise)``; ``skin`` RGB, clipped to [0, 255]) and whether any alpha is
     above 0."""
 
+def forehead_blend(
+    src: NDArray[np.float64],
+    dst: NDArray[np.float64],
+    feather_px: float,
+    skin: tuple[float, float, float],
+    constants: tuple[float, float, float, float],
+) -> tuple[NDArray[np.uint8], NDArray[np.float64]] | None:
+    """The forehead blend's layer without an occlusion mask
+    (``pyengine.avatar.transfer.forehead_blend_layer``'s numpy steps): ``src``, ``dst`` (68, 2)
+    landmarks, ``constants`` = ``(FOREHEAD_TEXELS, FOREHEAD_SIDE, FOREHEAD_MIN_RISE,
+    FOREHEAD_RISE)``; ``(texture (nv, nu, 4) uint8, corners (4, 2))`` or None when empty."""
+
 def forehead_band(
     src: NDArray[np.float64], dst: NDArray[np.float64], lift: float, band: float
 ) -> tuple[NDArray[np.float64], NDArray[np.float64], tuple[float, float], float]:

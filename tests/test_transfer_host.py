@@ -26,7 +26,15 @@ def _poses(pts, n, seed=0):
 
 
 @needs_native
-def test_native_forehead_blend_matches_the_numpy_reference(subject_models, alice_performance):
+@pytest.mark.parametrize("whole", [True, False])
+def test_native_forehead_blend_matches_the_numpy_reference(subject_models, alice_performance, monkeypatch, whole):
+    """``whole``: the frame, grid and texture in one call (``_native.forehead_blend``, the
+    path without an occlusion mask); else the texture alone (``forehead_blend_texture``, the
+    path with one)."""
+    if whole and not hasattr(native, "forehead_blend"):
+        pytest.skip("no native forehead_blend")
+    if not whole:
+        monkeypatch.setattr(T, "_native_blend", lambda: None)
     av = Avatar(subject_models["alice"], {c: subject_models["ogre"] for c in
                 ("face", "right_eye", "left_eye", "nose", "mouth")})  # fmt: skip
     worst, drawn = 0, 0
@@ -43,7 +51,8 @@ def test_native_forehead_blend_matches_the_numpy_reference(subject_models, alice
                 drawn += 1
                 assert got.texture.shape == ref.texture.shape and got.texture.dtype == np.uint8
                 np.testing.assert_array_equal(got.src, ref.src)
-                np.testing.assert_array_equal(got.dst, ref.dst)
+                np.testing.assert_allclose(got.dst, ref.dst, atol=1e-3)  # float32 of (nearly) the same float64
+                np.testing.assert_array_equal(got.triangles, ref.triangles)
                 worst = max(worst, int(np.abs(got.texture.astype(int) - ref.texture.astype(int)).max()))
     assert drawn > 20
     assert worst <= 1, worst  # the same float64 formulas (0 here: bit-identical); at most a rounding

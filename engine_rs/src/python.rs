@@ -1331,6 +1331,54 @@ fn forehead_band<'py>(
         d,
     ))
 }
+
+/// The forehead blend's layer without an occlusion mask
+/// (`crate::transfer_forehead::blend_layer`, the numpy reference
+/// `pyengine.avatar.transfer.forehead_blend_layer`): `src`, `dst` (68, 2) float64,
+/// `constants` = `(texels, side, min_rise, rise)`. Returns `(texture (nv, nu, 4) uint8,
+/// corners (4, 2) float64)` or None when the blend is empty.
+#[pyfunction]
+#[allow(clippy::type_complexity)]
+fn forehead_blend<'py>(
+    py: Python<'py>,
+    src: PyReadonlyArray<'py, f64, numpy::Ix2>,
+    dst: PyReadonlyArray<'py, f64, numpy::Ix2>,
+    feather_px: f64,
+    skin: (f32, f32, f32),
+    constants: (f64, f64, f64, f64),
+) -> PyResult<Option<(Bound<'py, PyAny>, Bound<'py, PyAny>)>> {
+    for (what, a) in [("src", &src), ("dst", &dst)] {
+        if a.shape() != [68, 2] {
+            return Err(value_error(format!(
+                "{what}: expected shape (68, 2) float64, got {:?}",
+                a.shape()
+            )));
+        }
+    }
+    let (texels, side, min_rise, rise) = constants;
+    let k = crate::transfer_forehead::BlendConstants {
+        texels,
+        side,
+        min_rise,
+        rise,
+    };
+    let out = crate::transfer_forehead::blend_layer(
+        slice(&src, "src")?,
+        slice(&dst, "dst")?,
+        feather_px,
+        [skin.0, skin.1, skin.2],
+        k,
+    );
+    match out {
+        None => Ok(None),
+        Some(b) => {
+            let tex = PyArray::from_vec(py, b.texture).reshape([b.nv, b.nu, 4])?;
+            let corners: Vec<f64> = b.corners.iter().flatten().copied().collect();
+            let c = PyArray::from_vec(py, corners).reshape([4, 2])?;
+            Ok(Some((tex.into_any(), c.into_any())))
+        }
+    }
+}
 // ---- end transfer_forehead
 
 // ---- transfer_shape (helper E, issue 14): the streaming transfer's shape
@@ -1425,6 +1473,7 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<InsideOutline>()?;
     m.add_function(wrap_pyfunction!(forehead_blend_texture, m)?)?; // transfer_forehead (helper E)
     m.add_function(wrap_pyfunction!(forehead_band, m)?)?; // transfer_forehead (helper E)
+    m.add_function(wrap_pyfunction!(forehead_blend, m)?)?; // transfer_forehead (helper E)
     m.add_function(wrap_pyfunction!(target_points, m)?)?; // transfer_shape (helper E)
     m.add_class::<OcclusionPass>()?;
     m.add_class::<GridKeep>()?;

@@ -135,6 +135,100 @@ impl ForeheadBlend {
     }
 }
 
+/// The forehead blend's constants (`pyengine.avatar.transfer`'s `FOREHEAD_TEXELS`,
+/// `FOREHEAD_SIDE`, `FOREHEAD_MIN_RISE`, `FOREHEAD_RISE`).
+#[derive(Clone, Copy, Debug)]
+pub struct BlendConstants {
+    pub texels: f64,
+    pub side: f64,
+    pub min_rise: f64,
+    pub rise: f64,
+}
+
+/// What [`blend_layer`] returns: the texture (`nv` rows of `nu` texels, premultiplied RGBA)
+/// and the frame positions of its corners (top left, top right, bottom right, bottom left).
+pub struct BlendLayer {
+    pub texture: Vec<u8>,
+    pub nu: usize,
+    pub nv: usize,
+    pub corners: [[f64; 2]; 4],
+}
+
+/// `pyengine.avatar.transfer.forehead_blend_layer` without an occlusion mask, from the
+/// landmarks (`src` the person's, `dst` the avatar's, 68 points): the face frame
+/// (`_forehead_geometry`), the grid (`FOREHEAD_TEXELS` per eye-corner distance over the span
+/// and the arc's height) and its texture. None when no alpha is above 0.
+pub fn blend_layer(
+    src: &[f64],
+    dst: &[f64],
+    feather_px: f64,
+    skin: [f32; 3],
+    k: BlendConstants,
+) -> Option<BlendLayer> {
+    let p = |a: &[f64], i: usize| [a[2 * i], a[2 * i + 1]];
+    let dot = |a: [f64; 2], b: [f64; 2]| a[0] * b[0] + a[1] * b[1];
+    let eye = [dst[90] - dst[72], dst[91] - dst[73]];
+    let d = (eye[0] * eye[0] + eye[1] * eye[1]).sqrt().max(1e-6);
+    let e = [eye[0] / d, eye[1] / d];
+    let up = [e[1], -e[0]];
+    let (mut cx, mut cy) = (0.0, 0.0);
+    for q in 17..27 {
+        cx += dst[2 * q];
+        cy += dst[2 * q + 1];
+    }
+    let c = [cx / 10.0, cy / 10.0];
+    let rel = |q: [f64; 2]| [q[0] - c[0], q[1] - c[1]];
+    let mut brow: Vec<(f64, f64)> = (17..27)
+        .map(|q| (dot(rel(p(dst, q)), e), dot(rel(p(dst, q)), up)))
+        .collect();
+    brow.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let (bu, bv): (Vec<f64>, Vec<f64>) = brow.into_iter().unzip();
+    let (u_lo, u_hi) = (bu[0], bu[9]);
+    let side = k.side * d;
+    let left = (u_lo - side)
+        .max(dot(rel(p(src, 0)), e))
+        .max(dot(rel(p(dst, 0)), e));
+    let right = (u_hi + side)
+        .min(dot(rel(p(src, 16)), e))
+        .min(dot(rel(p(dst, 16)), e));
+    let (left, right) = (left.min(u_lo), right.max(u_hi));
+    let step = d / k.texels;
+    let f = feather_px.max(1.0);
+    let bv_max = bv.iter().fold(f64::NEG_INFINITY, |m, &x| m.max(x));
+    let bv_min = bv.iter().fold(f64::INFINITY, |m, &x| m.min(x));
+    let v_top = bv_max + k.rise * d + step;
+    let v_bot = bv_min - 2.0 * f - step;
+    let u0 = left - step;
+    let nu = ((right + step - u0) / step).ceil() as usize + 1;
+    let nv = ((v_top - v_bot) / step).ceil() as usize + 1;
+    let u: Vec<f64> = (0..nu).map(|j| u0 + step * j as f64).collect();
+    let v: Vec<f64> = (0..nv).map(|j| v_top - step * j as f64).collect();
+    let blend = ForeheadBlend {
+        bu,
+        bv,
+        u_lo,
+        u_hi,
+        left,
+        right,
+        d,
+        feather: f,
+        min_rise: k.min_rise,
+        rise: k.rise,
+    };
+    let (texture, any) = blend.texture(&u, &v, skin);
+    if !any {
+        return None;
+    }
+    let at = |cu: f64, cv: f64| [c[0] + cu * e[0] + cv * up[0], c[1] + cu * e[1] + cv * up[1]];
+    let (ul, vl) = (u[nu - 1], v[nv - 1]);
+    Some(BlendLayer {
+        texture,
+        nu,
+        nv,
+        corners: [at(u[0], v[0]), at(ul, v[0]), at(ul, vl), at(u[0], vl)],
+    })
+}
+
 /// The forehead band's mesh (`pyengine.avatar.transfer.forehead_layer`, the numpy
 /// reference): `src`, `dst` the source's and the avatar's landmarks (68 points, x, y),
 /// `lift` and `band` (× the source's outer-eye-corner distance `d`). Returns the band's
@@ -239,6 +333,41 @@ mod tests {
         assert_eq!(&vs[26..28], &[170.0, 104.0 - 20.0]);
         assert_eq!(&vs[24..26], &[162.0, 104.0 - 15.0]);
         assert_eq!(&vs[24..], &vd[24..]);
+    }
+
+    /// A level face: the layer's quad spans the brows plus a side margin, from above the
+    /// arc to below the feather, and is opaque skin on the brow line's middle.
+    #[test]
+    fn blend_layer_on_a_level_face() {
+        let mut pts = vec![0.0; 136];
+        for k in 0..68 {
+            pts[2 * k] = 100.0 + k as f64; // every point somewhere; the ones that matter below
+            pts[2 * k + 1] = 200.0;
+        }
+        for k in 17..27 {
+            pts[2 * k] = 150.0 + 10.0 * (k - 17) as f64; // brows 150..240 at y = 100
+            pts[2 * k + 1] = 100.0;
+        }
+        (pts[0], pts[1], pts[32], pts[33]) = (100.0, 150.0, 290.0, 150.0); // temples
+        (pts[72], pts[73], pts[90], pts[91]) = (145.0, 130.0, 245.0, 130.0); // d = 100
+        let k = BlendConstants {
+            texels: 40.0,
+            side: 0.15,
+            min_rise: 0.06,
+            rise: 0.5,
+        };
+        let b = blend_layer(&pts, &pts, 4.0, [200.0, 100.0, 50.0], k).unwrap();
+        // the span: brows ±15 (side) = 135..255, one step (2.5) beyond: u from -62.5 to 62.5
+        assert_eq!(b.nu, 51);
+        assert!((b.corners[0][0] - (195.0 - 62.5)).abs() < 1e-9);
+        assert!((b.corners[1][0] - (195.0 + 62.5)).abs() < 1e-9);
+        // the top row one step above the arc (50 above the brows), y grows down the image
+        assert!((b.corners[0][1] - (100.0 - 52.5)).abs() < 1e-9);
+        // the brow line's row (v = 0: 21 rows down) in the middle column is the skin, opaque
+        let px = &b.texture[4 * (21 * b.nu + 25)..4 * (21 * b.nu + 25) + 4];
+        assert_eq!(px, &[200, 100, 50, 255]);
+        // nothing in the corners
+        assert_eq!(&b.texture[..4], &[0, 0, 0, 0]);
     }
 
     #[test]

@@ -1630,6 +1630,20 @@ def forehead_blend_layer(
     when the blend is empty. ``native``: the alpha and texture in one Rust call
     (``pyengine._native.forehead_blend_texture``) when the module has it, else numpy's
     :func:`_forehead_alpha_uv` (the reference, held to it by ``tests/test_transfer_host.py``)."""
+    whole = _native_blend() if native and occlusion is None else None
+    src_pts = np.asarray(source_points, dtype=np.float64)
+    dst_pts = np.asarray(target_points, dtype=np.float64)
+    if whole is not None and src_pts.shape == dst_pts.shape == (68, 2):  # the frame, grid and texture in Rust
+        s3 = np.asarray(skin_rgb, dtype=np.float32).reshape(3)
+        out = whole(np.ascontiguousarray(src_pts), np.ascontiguousarray(dst_pts), float(feather_px),
+                    (float(s3[0]), float(s3[1]), float(s3[2])),
+                    (float(FOREHEAD_TEXELS), FOREHEAD_SIDE, FOREHEAD_MIN_RISE, FOREHEAD_RISE))  # fmt: skip
+        if out is None:
+            return None
+        tex, corners = out
+        nv, nu = tex.shape[:2]
+        src = np.array([[0, 0], [nu - 1, 0], [nu - 1, nv - 1], [0, nv - 1]], dtype=np.float32)
+        return Layer(texture=tex, src=src, dst=corners.astype(np.float32), triangles=_QUAD, color=color)
     g = _forehead_geometry(source_points, target_points)
     step = g.d / FOREHEAD_TEXELS
     f = max(float(feather_px), 1.0)
@@ -1683,6 +1697,15 @@ def _native_band():
     except ImportError:
         return None
     return getattr(_native, "forehead_band", None)
+
+
+def _native_blend():
+    """``pyengine._native.forehead_blend``, or None without it."""
+    try:
+        from .. import _native
+    except ImportError:
+        return None
+    return getattr(_native, "forehead_blend", None)
 
 
 def _native_forehead():
