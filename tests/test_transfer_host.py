@@ -159,3 +159,28 @@ def test_native_target_points_errors(subject_models, alice_performance):
         fn(np.ones((68, 2)) + np.arange(136).reshape(68, 2), mean, lin, off, n, tris, ref, part + 10, 5, 8)
     with pytest.raises(ValueError, match="lin"):
         fn(np.ones((68, 2)), mean, lin[:10], off, n, tris, ref, part, 5, 8)
+
+
+needs_band = pytest.mark.skipif(not hasattr(native, "forehead_band"), reason="no native forehead band")
+
+
+@needs_band
+def test_native_forehead_band_matches_the_numpy_reference(subject_models, alice_performance):
+    av = Avatar(subject_models["alice"], {c: subject_models["ogre"] for c in
+                ("face", "right_eye", "left_eye", "nose", "mouth")})  # fmt: skip
+    n = 0
+    for k, (rgb, pts) in enumerate(alice_performance[:3]):
+        rgba = np.dstack([rgb, np.full(rgb.shape[:2], 255, np.uint8)])
+        tp = av.target_points(pts)
+        for q_src, q_dst in zip(_poses(pts, 6, 10 + k), _poses(tp, 6, 10 + k)):
+            for fr in (rgb, rgba):
+                ref = T.forehead_layer(fr, q_src, q_dst.astype(np.float32), native=False)
+                got = T.forehead_layer(fr, q_src, q_dst.astype(np.float32), native=True)
+                np.testing.assert_array_equal(got.triangles, ref.triangles)
+                np.testing.assert_allclose(got.src, ref.src, atol=1e-4)  # float32 of the same float64 values
+                np.testing.assert_allclose(got.dst, ref.dst, atol=1e-4)
+                np.testing.assert_array_equal(got.texture, ref.texture)  # the same crop
+                n += 1
+    assert n == 36
+    with pytest.raises(ValueError, match="src"):
+        native.forehead_band(np.zeros((67, 2)), np.zeros((68, 2)), 0.06, 0.1)
