@@ -48,6 +48,7 @@ from functools import lru_cache
 
 import numpy as np
 
+from ..native import native_function
 from .landmarks import canonical_template
 from .warp import rasterize
 
@@ -507,11 +508,7 @@ _GEOM: dict[int, tuple] = {}
 
 def native_available() -> bool:
     """Whether the Rust extension has the occlusion pass (``pyengine._native.OcclusionPass``)."""
-    try:
-        from .. import _native
-    except ImportError:
-        return False
-    return hasattr(_native, "OcclusionPass")
+    return native_function("OcclusionPass") is not None
 
 
 def _geometry(level) -> _Geometry:

@@ -40,6 +40,7 @@ import numpy as np
 from ..aam.landmarks import INNER_COMPONENTS, canonical_template
 from ..aam.warp import rasterize
 from ..errors import ColourReferenceError, InputFileError
+from ..native import native_function
 from ..options import COLOR_METHODS
 
 METHODS = COLOR_METHODS  # one list of the colour methods: pyengine.options
@@ -451,16 +452,7 @@ def identity_matrix() -> np.ndarray:
     return m
 
 
-def _native_pca_matrix():
-    """``pyengine._native.pca_matrix`` (Eq. 16 in Rust), or None without the native module."""
-    try:
-        from .. import _native
-    except ImportError:
-        return None
-    return getattr(_native, "pca_matrix", None)
-
-
-_NATIVE_PCA = _native_pca_matrix()
+_NATIVE_PCA = native_function("pca_matrix")  # Eq. 16 in Rust, or None without the native module
 
 
 def pca_matrix_native(src: ColourDistribution, ref: ColourDistribution, max_gain: float | None = 3.0):

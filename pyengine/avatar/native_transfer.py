@@ -19,14 +19,11 @@ from __future__ import annotations
 import numpy as np
 
 from ..aam.landmarks import COMPONENT_NAMES, N_POINTS
+from ..native import native_function
 
 
 def available() -> bool:
-    try:
-        from .. import _native
-    except ImportError:
-        return False
-    return hasattr(_native, "CloneSynth")
+    return native_function("CloneSynth") is not None
 
 
 def _probe_rows(list_map, n: int) -> tuple[np.ndarray, np.ndarray]:

@@ -25,7 +25,7 @@ from __future__ import annotations
 
 from collections import OrderedDict
 from dataclasses import dataclass, field, replace
-from functools import lru_cache
+from functools import lru_cache, partial
 
 import numpy as np
 
@@ -33,6 +33,7 @@ from ..aam.landmarks import COMPONENT_NAMES, COMPONENTS, INNER_COMPONENTS, canon
 from ..aam.model import ComponentModel, Model, component_triangles, similarity_fit
 from ..aam.warp import Raster, rasterize, sample
 from ..errors import AvatarSpecError
+from ..native import native_function
 from ..options import COLOR_FACES, MODES
 from . import colour, native_transfer
 from .render import Layer, composite_reference, premultiply
@@ -787,11 +788,7 @@ class Avatar:
         orientations, each point's part)`` for :meth:`target_points`, or None without it."""
         hit = self.__dict__.get("_shape_native")
         if hit is None or hit[0] is not self.source or hit[1] is not self._triangles:
-            try:
-                from .. import _native
-            except ImportError:
-                _native = None
-            fn = getattr(_native, "target_points", None)
+            fn = native_function("target_points")
             fast = None
             if fn is not None:
                 tris = np.ascontiguousarray(self._triangles, dtype=np.int32)
@@ -1690,28 +1687,7 @@ def forehead_blend_layer(
 _QUAD = _readonly(np.array([[0, 1, 2], [0, 2, 3]], dtype=np.int32))
 
 
-def _native_band():
-    """``pyengine._native.forehead_band``, or None without it."""
-    try:
-        from .. import _native
-    except ImportError:
-        return None
-    return getattr(_native, "forehead_band", None)
-
-
-def _native_blend():
-    """``pyengine._native.forehead_blend``, or None without it."""
-    try:
-        from .. import _native
-    except ImportError:
-        return None
-    return getattr(_native, "forehead_blend", None)
-
-
-def _native_forehead():
-    """``pyengine._native.forehead_blend_texture``, or None without it."""
-    try:
-        from .. import _native
-    except ImportError:
-        return None
-    return getattr(_native, "forehead_blend_texture", None)
+# the forehead's Rust calls, or None without them
+_native_band = partial(native_function, "forehead_band")
+_native_blend = partial(native_function, "forehead_blend")
+_native_forehead = partial(native_function, "forehead_blend_texture")
