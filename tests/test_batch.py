@@ -288,8 +288,30 @@ def test_cli_batch_reports_failed_jobs(assets, local_ray, tmp_path, capsys):
     assert len(_frames(tmp_path / "ok.mp4")[0]) == 20 and not (tmp_path / "bad.mp4").exists()
 
 
+def _parent(pid: int) -> int:
+    """``pid``'s parent (0 when it is gone)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return int(f.read().rsplit(")", 1)[1].split()[1])
+    except (OSError, ValueError, IndexError):
+        return 0
+
+
+def _ours(pid: int) -> bool:
+    """``pid`` descends from this test process (its Ray session's raylet started it): a Ray
+    worker of another test run on the same machine is never touched."""
+    me = os.getpid()
+    for _ in range(64):
+        pid = _parent(pid)
+        if pid == me:
+            return True
+        if pid <= 1:
+            return False
+    return False
+
+
 def _segment_task_pids():
-    """Ray workers running a segment task now (Ray sets the process title)."""
+    """This test's Ray workers running a segment task now (Ray sets the process title)."""
     out = []
     for d in os.listdir("/proc"):
         if not d.isdigit():
@@ -299,7 +321,7 @@ def _segment_task_pids():
                 cmd = f.read().replace(b"\0", b" ").decode(errors="replace")
         except OSError:
             continue
-        if cmd.startswith("ray::_ray_segment_task"):
+        if cmd.startswith("ray::_ray_segment_task") and _ours(int(d)):
             out.append(int(d))
     return out
 
