@@ -19,7 +19,7 @@ the level images before and one read after (:meth:`CLKernels.fit_levels`), so
 the per-command cost of PoCL (tens of µs each) is paid a few times per batch,
 not per iteration; on a CPU whose native float vectors are 16 wide the kernel takes 16
 pixels a vector and reads the bilinear corners with AVX-512's gather instruction, and its
-launches release the GIL, :func:`pyengine.aam.opencl.gil_free_launcher`):
+launches, its upload and its read release the GIL, :func:`pyengine.aam.opencl.gil_free_launcher`):
 
 * the position of every reference pixel under the face's parameters,
   ``x(c) = x0 + J c`` (level coordinates), a bilinear sample of the level
@@ -604,6 +604,9 @@ class CLKernels:
         # fit_level's launches through ctypes (the GIL released while PoCL runs the kernel inside the
         # call; None: through pyopencl)
         self.launch = gil_free_launcher()
+        # device writes and reads through ctypes too (clEnqueueWriteBuffer / clEnqueueReadBuffer, the GIL
+        # released; None: through pyopencl's enqueue_copy, which holds the GIL while PoCL copies)
+        self.transfer = gil_free_launcher()
         self._keep: list = []
         self._last_args: dict = {}
         self._arg_refs: dict = {}
@@ -627,11 +630,19 @@ class CLKernels:
         if host.dtype not in (np.float32, np.int32):
             raise TypeError(f"expected float32/int32, got {host.dtype}")
         self._keep.append(host)
-        self.cl.enqueue_copy(self.queue, buf, host, is_blocking=False)
+        if self.transfer is not None:  # ctypes: the GIL released (pyopencl's copy waits for it holding the GIL)
+            self.transfer.write(self.queue, buf, host)
+        else:
+            self.cl.enqueue_copy(self.queue, buf, host, is_blocking=False)
 
     def read(self, buf, shape, dtype=np.float32) -> np.ndarray:
+        """Blocking read of ``shape`` ``dtype`` values from the start of ``buf`` (every command
+        queued before it done: the host arrays of earlier writes are released)."""
         out = np.empty(shape, dtype=dtype)
-        self.cl.enqueue_copy(self.queue, out, buf, is_blocking=True)
+        if self.transfer is not None:
+            self.transfer.read(self.queue, out, buf)
+        else:
+            self.cl.enqueue_copy(self.queue, out, buf, is_blocking=True)
         self._keep.clear()
         return out
 
@@ -745,6 +756,9 @@ class CLKernels:
         ``levels[i]``; ``c`` (F, K) the first level's start. See :func:`fit_level_ref`.
         """
         n, F = len(levels), len(c)
+        if self._keep:  # a write not yet followed by a blocking read (an earlier call failed midway):
+            self.queue.finish()  # let it finish before its staging array is filled again
+            self._keep.clear()
         kmax = max(dev.K for dev, _, _ in levels)
         st_w = 1 + kmax
         sizes = np.array([[im.size for im in pf] for pf in images], dtype=np.int64)  # (F, n)

@@ -240,7 +240,8 @@ def _opencl_library() -> str | None:
 
 
 class GilFreeLauncher:
-    """``clEnqueueNDRangeKernel`` called through :mod:`ctypes`, which releases the GIL for the call.
+    """``clEnqueueNDRangeKernel`` (and ``clEnqueueWriteBuffer`` / ``clEnqueueReadBuffer``:
+    :meth:`write`, :meth:`read`) called through :mod:`ctypes`, which releases the GIL for the call.
 
     pyopencl's ``enqueue_nd_range_kernel`` holds the GIL for the whole OpenCL call, and PoCL's
     CPU device runs a kernel inside that call: a one-face fit held the GIL for its whole kernel
@@ -261,6 +262,14 @@ class GilFreeLauncher:
                        ctypes.c_void_p, ctypes.c_void_p]  # fmt: skip
         self._fn = fn
         self._sizes: dict = {}
+        # clEnqueueWriteBuffer / clEnqueueReadBuffer(queue, mem, blocking, offset, size, ptr, 0, NULL, NULL)
+        rw = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_uint32, ctypes.c_size_t, ctypes.c_size_t, ctypes.c_void_p,
+              ctypes.c_uint32, ctypes.c_void_p, ctypes.c_void_p]  # fmt: skip
+        self._write = lib.clEnqueueWriteBuffer
+        self._read = lib.clEnqueueReadBuffer
+        for f in (self._write, self._read):
+            f.restype = ctypes.c_int32
+            f.argtypes = rw
 
     def __call__(self, queue, kernel, gsize: int, lsize: int) -> None:
         """Launch ``kernel`` (its arguments set) on ``queue`` over ``gsize`` work-items in groups of ``lsize``."""
@@ -270,6 +279,34 @@ class GilFreeLauncher:
         err = self._fn(queue.int_ptr, kernel.int_ptr, 1, None, s[0], s[1], 0, None, None)
         if err != 0:
             raise RuntimeError(f"clEnqueueNDRangeKernel failed with OpenCL error {err}")
+
+    def write(self, queue, buf, host, blocking: bool = False) -> None:
+        """``clEnqueueWriteBuffer`` of the C-contiguous array ``host`` into the start of ``buf``, no
+        event. Non-blocking: ``host`` must stay alive and unchanged until the queue has run the copy
+        (the caller's next blocking read on the in-order queue, or ``clFinish``): the OpenCL spec's
+        rule for a non-blocking write's ``ptr``. pyopencl's ``enqueue_copy`` returns a "nanny" event
+        whose destructor waits for the copy with the GIL held: that wait was ~1 ms of GIL a 480p frame
+        (the lead's py-spy profile)."""
+        if not host.flags.c_contiguous:
+            raise ValueError("a device write needs a C-contiguous array")
+        if host.nbytes > buf.size:
+            raise ValueError(f"write of {host.nbytes} bytes into a buffer of {buf.size}")
+        err = self._write(queue.int_ptr, buf.int_ptr, int(bool(blocking)), 0, host.nbytes, host.ctypes.data, 0,
+                          None, None)  # fmt: skip
+        if err != 0:
+            raise RuntimeError(f"clEnqueueWriteBuffer failed with OpenCL error {err}")
+
+    def read(self, queue, host, buf) -> None:
+        """Blocking ``clEnqueueReadBuffer`` of the start of ``buf`` into the C-contiguous writable
+        array ``host`` (``host.nbytes`` bytes), the GIL released while it waits (for the copy and
+        every command queued before it)."""
+        if not (host.flags.c_contiguous and host.flags.writeable):
+            raise ValueError("a device read needs a writable C-contiguous array")
+        if host.nbytes > buf.size:
+            raise ValueError(f"read of {host.nbytes} bytes from a buffer of {buf.size}")
+        err = self._read(queue.int_ptr, buf.int_ptr, 1, 0, host.nbytes, host.ctypes.data, 0, None, None)
+        if err != 0:
+            raise RuntimeError(f"clEnqueueReadBuffer failed with OpenCL error {err}")
 
 
 def gil_free_launcher() -> GilFreeLauncher | None:

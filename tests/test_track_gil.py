@@ -1,0 +1,137 @@
+"""The tracking stage's GIL (issues 14 and 12): the OpenCL fit's device writes and reads through
+ctypes (:meth:`pyengine.aam.opencl.GilFreeLauncher.write` / ``read``, the GIL released) against
+pyopencl's ``enqueue_copy`` (the reference path, ``PYENGINE_GIL_FREE_LAUNCH=0``)."""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+
+from pyengine.aam import fit, opencl
+
+from .test_fit import held_out, perturb, trained
+
+HAVE_CL = bool(opencl.list_devices())
+needs_cl = pytest.mark.skipif(not HAVE_CL, reason="no OpenCL platform")
+
+
+@pytest.fixture(scope="module")
+def cl_kernels():
+    ctx, queue = opencl.get_context(required=True)
+    kern = fit.CLKernels(ctx, queue)
+    if kern.transfer is None:
+        pytest.skip("no OpenCL library loadable through ctypes")
+    return kern
+
+
+@pytest.fixture(scope="module")
+def setup():
+    model = trained()
+    imgs, truths = held_out()
+    return model, imgs, truths
+
+
+def _reference_path(fitter: fit.Fitter) -> fit.Fitter:
+    """``fitter``'s model on a fresh kernel set that launches, writes and reads through pyopencl."""
+    kern = fit.CLKernels(fitter.kernels.ctx, fitter.kernels.queue)
+    kern.launch = kern.transfer = None
+    fitter.kernels = kern
+    return fitter
+
+
+@needs_cl
+def test_ctypes_write_then_read_round_trips_every_byte(cl_kernels):
+    """Random float32 and int32 arrays written by clEnqueueWriteBuffer come back unchanged by
+    clEnqueueReadBuffer and by pyopencl's own read (the two paths see the same buffer)."""
+    kern = cl_kernels
+    rng = np.random.default_rng(5)
+    for host in (rng.standard_normal(100_003).astype(np.float32), rng.integers(-(2**31), 2**31 - 1, 4099, np.int32)):
+        buf = kern.empty(host.nbytes + 64)  # larger than the data: only the start is written and read
+        kern.write(buf, host.copy())
+        back = kern.read(buf, host.shape, host.dtype)
+        assert np.array_equal(back, host)
+        other = np.empty_like(host)
+        kern.cl.enqueue_copy(kern.queue, other, buf, is_blocking=True)
+        assert np.array_equal(other, host)
+        assert kern._keep == []  # the blocking read released the written arrays
+
+
+@needs_cl
+def test_ctypes_transfers_refuse_arrays_that_do_not_fit_or_are_not_contiguous(cl_kernels):
+    kern = cl_kernels
+    buf = kern.empty(64)
+    with pytest.raises(ValueError, match="buffer of 64"):
+        kern.transfer.write(kern.queue, buf, np.zeros(17, np.float32))
+    with pytest.raises(ValueError, match="C-contiguous"):
+        kern.transfer.write(kern.queue, buf, np.zeros((4, 4), np.float32)[:, ::2])
+    with pytest.raises(ValueError, match="buffer of 64"):
+        kern.transfer.read(kern.queue, np.zeros(17, np.float32), buf)
+    ro = np.zeros(4, np.float32)
+    ro.flags.writeable = False
+    with pytest.raises(ValueError, match="writable"):
+        kern.transfer.read(kern.queue, ro, buf)
+
+
+@needs_cl
+def test_the_switch_turns_ctypes_writes_reads_and_launches_off(monkeypatch):
+    monkeypatch.setattr(opencl, "_launcher_state", [])
+    monkeypatch.setenv("PYENGINE_GIL_FREE_LAUNCH", "0")
+    ctx, queue = opencl.get_context(required=True)
+    kern = fit.CLKernels(ctx, queue)
+    assert kern.launch is None and kern.transfer is None
+
+
+@needs_cl
+@pytest.mark.parametrize("robust", [None, "tukey"])
+def test_fits_through_ctypes_and_through_pyopencl_are_identical(setup, robust):
+    """The same kernels on the same uploaded bytes: bit-identical fits one by one and in a batch,
+    least squares and robust (whose residual is read back from the device too)."""
+    model, imgs, truths = setup
+    fast = fit.Fitter(model, backend="opencl", robust=robust)
+    assert fast.kernels.transfer is not None and fast.kernels.launch is not None
+    ref = _reference_path(fit.Fitter(model, backend="opencl", robust=robust))
+    rng = np.random.default_rng(17)
+    inits = [perturb(model, s, rng, 0.08, 8.0, 0.06) for s in truths]
+    pairs = [(fast.fit(i, s), ref.fit(i, s)) for i, s in zip(imgs, inits)]
+    pairs += list(zip(fast.fit_batch(imgs, inits), ref.fit_batch(imgs, inits)))
+    for a, b in pairs:
+        assert np.array_equal(a.shape, b.shape) and np.array_equal(a.params, b.params)
+        assert a.quality == b.quality and a.iterations == b.iterations and a.stop == b.stop
+        assert np.array_equal(a.appearance, b.appearance)
+        assert (a.residual is None) == (b.residual is None) == (robust is None)
+        if robust is not None:
+            assert np.array_equal(a.residual, b.residual) and a.robust_scale == b.robust_scale
+
+
+@needs_cl
+def test_other_threads_run_while_a_ctypes_write_and_read_copy(cl_kernels):
+    """A 64 MB blocking write and read through ctypes: another Python thread keeps counting while
+    PoCL copies (pyopencl's enqueue_copy holds the GIL until its copy is done)."""
+    kern = cl_kernels
+    host = np.arange(16 << 20, dtype=np.float32)
+    buf = kern.empty(host.nbytes)
+    back = np.empty_like(host)
+    count, started, done = [0], threading.Event(), threading.Event()
+
+    def counter():
+        started.set()
+        while not done.is_set():
+            count[0] += 1
+
+    th = threading.Thread(target=counter)
+    th.start()
+    started.wait()
+    inside = []
+    try:
+        for _ in range(3):
+            before = count[0]
+            kern.transfer.write(kern.queue, buf, host, blocking=True)
+            kern.transfer.read(kern.queue, back, buf)
+            inside.append(count[0] - before)
+    finally:
+        done.set()
+        th.join()
+    assert np.array_equal(back, host)
+    assert sum(inside) > 0
