@@ -573,14 +573,37 @@ def frame_to_rgb(frame: av.VideoFrame) -> np.ndarray:
 
 
 def frame_to_rgba(frame: av.VideoFrame) -> np.ndarray:
-    """(H, W, 4) uint8 RGBA (opaque) of a decoded frame: the layout the
-    compositor draws into, so the pipeline never copies a frame."""
-    return frame.to_ndarray(format="rgba")
+    """(H, W, 4) uint8 RGBA (opaque), C-contiguous and writable, of a decoded
+    frame: the layout the compositor draws into in place.
+
+    The frame is converted once (swscale, which runs without the GIL) into a
+    new RGBA frame, and the array is a view of that frame's plane, not a copy.
+    A copy is made only where a view cannot serve: the plane's rows are padded
+    (``line_size`` > 4 W, e.g. 854 pixels wide: FFmpeg aligns rows, and the
+    compositor needs C-contiguous rows), or ``frame`` is already RGBA (no
+    conversion happens, and its buffer is the decoder's or the caller's).
+    """
+    rgba = frame.reformat(format="rgba")
+    view = rgba.to_ndarray()  # the plane itself (PyAV's view without padding)
+    if rgba is frame or not view.flags.c_contiguous:
+        return np.array(view, order="C", copy=True)
+    return view
 
 
 def rgba_to_frame(rgba: np.ndarray, like: av.VideoFrame) -> av.VideoFrame:
-    """A new frame from an (H, W, 4) RGBA array carrying ``like``'s timestamps."""
-    out = av.VideoFrame.from_ndarray(np.ascontiguousarray(rgba), format="rgba")
+    """A frame of the (H, W, 4) RGBA array carrying ``like``'s timestamps.
+
+    The frame wraps the array's memory (no copy; the frame keeps the array
+    alive), so the array must not be written to while the frame is in use:
+    the pipeline hands it to the encoder (which converts it to the codec's
+    pixel format) and drops its own reference. Its other properties are a new
+    frame's (as ``av.VideoFrame.from_ndarray``'s): ``like``'s picture type,
+    colour tags and side data are not carried, so the encoder makes the same
+    choices (frame types, RGB -> YUV matrix) as for any RGBA frame.
+    """
+    if rgba.strides[1:] != (4, 1):  # rows not packed: cannot be wrapped
+        rgba = np.ascontiguousarray(rgba)
+    out = av.VideoFrame.from_numpy_buffer(rgba, format="rgba")
     out.pts = like.pts
     out.time_base = like.time_base
     return out

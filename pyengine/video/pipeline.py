@@ -6,9 +6,11 @@ input frame yields exactly one output frame with the same
 ``pts``; packets of the other streams (audio, subtitles) are remuxed in their
 demux order without re-encoding.
 
-Frames travel as ``(H, W, 4)`` uint8 RGBA arrays (decoded straight to RGBA,
-encoded straight from it: the compositor draws into the very array the
-decoder made, no frame is copied). The per-frame work is a *processor*
+Frames travel as ``(H, W, 4)`` uint8 RGBA arrays: a view of the plane of
+the decoded frame's one RGBA conversion (:func:`~pyengine.video.io.frame_to_rgba`),
+which the compositor draws into in place and the encoder gets wrapped, not
+copied (:func:`~pyengine.video.io.rgba_to_frame`); each frame has its own
+buffer, and nothing here keeps it once the frame is encoded. The per-frame work is a *processor*
 whose ``steps`` are ``(name, fn)`` pairs, each run in its own thread between
 decode and encode: ``fn(rgba, index, state) -> state``. The first step gets
 ``state=None``; a step that returns ``None`` means "no face here": the later
