@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .aam import identity
 from .aam.model import Model, load_model
 from .aam.occlusion import OcclusionTracker, to_frame
 from .aam.track import Tracker, record
@@ -106,6 +107,11 @@ class Engine:
         self.people: list[Person] = [
             self._person(src, av, subject_dir, backend, device) for src, av in pairs
         ]
+        # dlib's detector and predictor (the descriptor model where identity is checked) load here,
+        # with the models, once per process: not inside the run, on a stream's first frames
+        for p in self.people:
+            if p.tracker.finder is not None:
+                identity.preload(descriptor=p.tracker.descriptor is not None)
         self.source = self.people[0].source
         self.avatar = self.people[0].avatar
         self.tracker = self.people[0].tracker

@@ -49,6 +49,7 @@ def test_bench_stream_reports_its_figures(work, checkout_cwd, capsys):
     assert out["fps_codec_only"] > 0 and out["fps_end_to_end"] > 0
     assert out["ratio_to_ceiling"] == round(out["fps_end_to_end"] / out["fps_codec_only"], 4)
     assert set(out["stages_ms"]) == {"decode", "track", "transfer", "composite", "encode"}
+    assert out["setup_s"] > 0  # the engine's setup (models, dlib), measured outside the fps clock
     assert out["long"]["frames"] == 20 and out["peak_rss_mb"] > 0
     # the synthetic performance keeps the face in view: every frame is tracked, in both videos
     assert out["frames_tracked"] == out["frames"] == 10

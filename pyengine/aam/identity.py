@@ -49,8 +49,6 @@ FIND_MAX_SIDE = 480
 #: Faces smaller than this (box side, pixels of the downscaled copy) need the upsampled second pass.
 SMALL_BOX = 48
 
-_local = threading.local()
-
 
 def _model_file(name: str) -> str:
     """A model file inside ``face-recognition-models`` (without importing the package, whose
@@ -89,26 +87,49 @@ def available() -> bool:
     return _AVAILABLE
 
 
-def _get(name: str, make):
-    """One instance of each dlib object per thread (dlib's objects are not re-entrant)."""
-    d = getattr(_local, "objects", None)
-    if d is None:
-        d = _local.objects = {}
-    if name not in d:
-        d[name] = make()
-    return d[name]
+class _Shared:
+    """One dlib object for the whole process, made on first use (or by :func:`preload`) under a lock,
+    and a lock held around every call into it.
+
+    dlib's Python calls hold the GIL for their whole run, so two threads never run one object at
+    once anyway; the lock makes that independent of dlib's bindings (a detector keeps its image
+    pyramid in the object: not re-entrant). Loading the 68-point predictor takes ~1 s: once per
+    process, not once per thread (the pipeline's track step and a live stream's first frame used to
+    pay it inside the run)."""
+
+    def __init__(self, make):
+        self._make = make
+        self._obj = None
+        self._made = threading.Lock()
+        self.lock = threading.Lock()
+
+    def get(self):
+        if self._obj is None:
+            with self._made:
+                if self._obj is None:
+                    self._obj = self._make()
+        return self._obj
+
+    def __call__(self, method: str, *args):
+        obj = self.get()
+        with self.lock:
+            return getattr(obj, method)(*args)
 
 
-def _hog():
-    return _get("hog", lambda: _dlib().get_frontal_face_detector())
+_HOG = _Shared(lambda: _dlib().get_frontal_face_detector())
+_SP68 = _Shared(lambda: _dlib().shape_predictor(_model_file("shape_predictor_68_face_landmarks.dat")))
+_REC = _Shared(lambda: _dlib().face_recognition_model_v1(_model_file(DESCRIPTOR_MODEL + ".dat")))
 
 
-def _predictor():
-    return _get("sp68", lambda: _dlib().shape_predictor(_model_file("shape_predictor_68_face_landmarks.dat")))
-
-
-def _recogniser():
-    return _get("rec", lambda: _dlib().face_recognition_model_v1(_model_file(DESCRIPTOR_MODEL + ".dat")))
+def preload(descriptor: bool = False) -> None:
+    """Load dlib's face detector and 68-point predictor now (and the descriptor model with
+    ``descriptor``), once per process: an :class:`~pyengine.engine.Engine` calls this where it loads
+    its models, so no stream pays the loading on its first frame. Raises
+    :class:`~pyengine.errors.MissingExtraError` without dlib or its models."""
+    _HOG.get()
+    _SP68.get()
+    if descriptor:
+        _REC.get()
 
 
 def grey_u8(image: np.ndarray) -> np.ndarray:
@@ -137,10 +158,9 @@ def find_boxes(grey: np.ndarray, max_side: int = FIND_MAX_SIDE) -> tuple[np.ndar
     small = grey
     if f < 1:
         small = cv2.resize(grey, (max(1, round(w * f)), max(1, round(h * f))), interpolation=cv2.INTER_AREA)
-    det = _hog()
-    rects, scores, _ = det.run(small, 0, -0.2)
+    rects, scores, _ = _HOG("run", small, 0, -0.2)
     if len(rects) == 0:
-        rects, scores, _ = det.run(small, 1, -0.2)
+        rects, scores, _ = _HOG("run", small, 1, -0.2)
     if len(rects) == 0:
         return np.zeros((0, 4)), np.zeros(0)
     boxes = np.array([[r.left(), r.top(), r.width(), r.height()] for r in rects], dtype=np.float64) / f
@@ -155,7 +175,7 @@ def landmarks(image: np.ndarray, box) -> np.ndarray:
     dlib = _dlib()
     x, y, w, h = (float(v) for v in box)
     rect = dlib.rectangle(int(round(x)), int(round(y)), int(round(x + w)), int(round(y + h)))
-    s = _predictor()(np.ascontiguousarray(image), rect)
+    s = _SP68("__call__", np.ascontiguousarray(image), rect)
     return np.array([[s.part(i).x, s.part(i).y] for i in range(s.num_parts)], dtype=np.float64)
 
 
@@ -169,7 +189,7 @@ def descriptor(rgb: np.ndarray, shape: np.ndarray) -> np.ndarray:
     pts = [dlib.point(int(round(px)), int(round(py))) for px, py in s]
     det = dlib.full_object_detection(rect, pts)
     img = np.ascontiguousarray(np.asarray(rgb)[..., :3], dtype=np.uint8)
-    return np.asarray(_recogniser().compute_face_descriptor(img, det), dtype=np.float64)
+    return np.asarray(_REC("compute_face_descriptor", img, det), dtype=np.float64)
 
 
 def distance(a, b) -> float:

@@ -578,12 +578,17 @@ def _stream_child(spec: dict) -> dict:
     :class:`~pyengine.aam.track.FitBatcher`: their fits run as one batch."""
     n = int(spec.get("streams", 1))
     if n <= 1:
-        d = _stream_run(spec, _stream_processor(spec), spec["output"])
+        t0 = time.perf_counter()
+        proc = _stream_processor(spec)  # the engine's setup (models, dlib, OpenCL): outside the fps clock, reported
+        setup = time.perf_counter() - t0
+        d = _stream_run(spec, proc, spec["output"])
+        d["setup_s"] = round(setup, 4)
         d["peak_rss_mb"] = _peak_rss_mb()
         return d
     import threading
 
     batcher = None
+    t_setup = time.perf_counter()
     if spec.get("batch"):
         from ..aam.model import load_model
         from ..aam.track import FitBatcher
@@ -592,6 +597,7 @@ def _stream_child(spec: dict) -> dict:
         procs = [_stream_processor(spec, source, batcher) for _ in range(n)]
     else:
         procs = [_stream_processor(spec) for _ in range(n)]
+    setup = time.perf_counter() - t_setup
     results: list = [None] * n
     errors: list = []
 
@@ -616,7 +622,7 @@ def _stream_child(spec: dict) -> dict:
     frames = sum(r["frames_out"] for r in results)
     out = {
         "streams": n, "frames_out": frames, "wall_s": round(wall, 4), "fps": round(frames / wall, 3),
-        "fps_per_stream": [r["fps"] for r in results], "peak_rss_mb": _peak_rss_mb(),
+        "fps_per_stream": [r["fps"] for r in results], "peak_rss_mb": _peak_rss_mb(), "setup_s": round(setup, 4),
         "frames_tracked": sum(r.get("frames_tracked") or 0 for r in results),
     }  # fmt: skip
     if batcher is not None:
@@ -775,6 +781,7 @@ def _stream_entry(codec: dict, e2e: dict) -> dict:
         "fps_codec_only": codec["fps"],
         "fps_end_to_end": e2e["fps"],
         "ratio_to_ceiling": round(e2e["fps"] / codec["fps"], 4) if codec["fps"] else None,
+        "setup_s": e2e.get("setup_s"),
         "peak_rss_mb": e2e["peak_rss_mb"],
         "peak_rss_mb_codec_only": codec["peak_rss_mb"],
         "stages_ms": {k: v["ms_per_frame"] for k, v in e2e["stages_ms"].items()},
