@@ -9,7 +9,8 @@ import threading
 import numpy as np
 import pytest
 
-from pyengine.aam import fit, opencl
+from pyengine.aam import fit, opencl, track
+from pyengine.aam.model import from_level, to_level
 
 from .test_fit import held_out, perturb, trained
 
@@ -135,3 +136,37 @@ def test_other_threads_run_while_a_ctypes_write_and_read_copy(cl_kernels):
         th.join()
     assert np.array_equal(back, host)
     assert sum(inside) > 0
+
+
+# ---- Tracker._project: the detector's landmarks on the person's shape model (issue 12)
+
+
+def _posed(tracker, p: np.ndarray, scale: float, shift) -> np.ndarray:
+    """Image-pixel landmarks of the fine level's mean shape plus the modes ``p`` (level pixels at the
+    reference's scale), scaled by ``scale`` about the level origin and shifted: in the model's span."""
+    lv = tracker.fitter.levels[0]
+    s = lv.s0 + (lv.basis[:, 4:] @ p).reshape(68, 2)
+    return from_level(scale * s + np.asarray(shift, dtype=np.float64), lv.image_scale)
+
+
+@pytest.mark.parametrize("scale", [0.6, 1.0, 2.5])
+def test_projection_keeps_the_modes_of_a_shape_within_max_sigma_at_any_face_scale(tracking_model, scale):
+    """A detector shape 2 sd out along the first two modes (inside ±max_sigma = 3 sd) on a face
+    drawn at 0.6x, 1x and 2.5x the reference size comes back as itself: the modes of ``c`` grow
+    with the face (level pixels), so their bound must too (without the pose's scale, the 2.5x face's
+    modes read 5 sd and were flattened to 3)."""
+    tr = track.Tracker(tracking_model, backend="numpy")
+    sd = np.asarray(tr.fitter.levels[0].shape_sd, dtype=np.float64)
+    p = np.zeros_like(sd)
+    p[:2] = 2.0 * sd[:2] * np.array([1.0, -1.0])
+    shape = _posed(tr, p, scale, (7.0, -4.0))
+    out = tr._project(shape)
+    eye = np.linalg.norm(shape[45] - shape[36])
+    assert np.abs(out - shape).max() < 1e-6 * eye
+    # and a shape 5 sd out is clipped to 3 sd at every scale: its first mode, taken back at the
+    # reference's scale, reads max_sigma sd
+    p[0] = 5.0 * sd[0]
+    out = tr._project(_posed(tr, p, scale, (7.0, -4.0)))
+    c = tr.fitter.project(0, to_level(out, tr.fitter.levels[0].image_scale))
+    assert c[4] / (scale * sd[0]) == pytest.approx(tr.max_sigma, rel=1e-6)
+    assert c[5] / (scale * sd[1]) == pytest.approx(-2.0, rel=1e-6)

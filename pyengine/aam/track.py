@@ -456,11 +456,9 @@ class Tracker:
         k = 0 is the mean shape in the fit's pose); None when even that folds."""
         from .model import from_level, to_level
 
-        lv, ld = self.fitter.levels[0], self.fitter.data[0]
+        lv = self.fitter.levels[0]
         c = np.array(self.fitter.project(0, to_level(shape, lv.image_scale)), dtype=np.float64)
-        raw = c[:4] @ np.asarray(ld.sim, dtype=np.float64).T  # a - 1, b, tx, ty
-        scale = float(np.hypot(1.0 + raw[0], raw[1]))
-        sd = scale * np.asarray(lv.shape_sd, dtype=np.float64)
+        sd = self._mode_sd(c)
         for k in (self.max_sigma, 2.0, 1.0, 0.0):
             ck = c.copy()
             if sd.size:
@@ -470,14 +468,22 @@ class Tracker:
                 return out
         return None
 
+    def _mode_sd(self, c: np.ndarray) -> np.ndarray:
+        """The training set's standard deviation of each shape mode in the units of the fine level's
+        parameters ``c``: the modes of ``c`` are in level pixels of the posed shape, so ``shape_sd``
+        (of shapes at the reference's scale) times the similarity's scale ``|1 + a, b|``."""
+        lv, ld = self.fitter.levels[0], self.fitter.data[0]
+        raw = c[:4] @ np.asarray(ld.sim, dtype=np.float64).T  # a - 1, b, tx, ty
+        return float(np.hypot(1.0 + raw[0], raw[1])) * np.asarray(lv.shape_sd, dtype=np.float64)
+
     def _project(self, shape: np.ndarray) -> np.ndarray:
         """``shape`` (image pixels) projected on the fine level's shape model (similarity + modes,
-        each mode clipped to ±max_sigma)."""
+        each mode clipped to ±max_sigma standard deviations, :meth:`_mode_sd`: at the pose's scale)."""
         from .model import from_level, to_level
 
         lv = self.fitter.levels[0]
         c = np.array(self.fitter.project(0, to_level(shape, lv.image_scale)), dtype=np.float64)
-        sd = np.asarray(self.model.levels[0].shape_sd, dtype=np.float64)
+        sd = self._mode_sd(c)
         if sd.size:
             c[4:] = np.clip(c[4:], -self.max_sigma * sd, self.max_sigma * sd)
         return from_level(self.fitter.shape_of(0, c), lv.image_scale)
