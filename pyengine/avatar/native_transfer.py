@@ -27,17 +27,35 @@ def available() -> bool:
 
 
 def _probe_rows(list_map, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """The first ``n`` rows of a CSR position map (three barycentric weights
-    per row) as (n, 3) landmark indices and weights."""
+    """The first ``n`` rows of a CSR position map (at most three barycentric weights per row,
+    fewer where a weight of exactly 0 was dropped; the missing ones index 0 with weight 0) as
+    (n, 3) landmark indices and weights. Vectorised: the grid maps have ~70 000 rows, most with
+    fewer than three entries (a loop over them cost ~0.4 s once per process, on the first frame)."""
+    csr = list_map.tocsr()
+    indptr = np.asarray(csr.indptr[: n + 1], dtype=np.int64)
+    counts = np.diff(indptr)
+    if counts.size and counts.max() > 3:
+        raise ValueError(f"a position map row has {int(counts.max())} entries, expected at most 3")
+    verts = np.zeros((n, 3), dtype=np.int32)
+    weights = np.zeros((n, 3), dtype=np.float32)
+    end = int(indptr[-1]) if n else 0
+    if np.all(counts == 3):
+        verts[:] = csr.indices[:end].reshape(n, 3)
+        weights[:] = csr.data[:end].reshape(n, 3)
+        return verts, weights
+    rows = np.repeat(np.arange(n), counts)  # each stored entry's row, and its place in that row
+    col = np.arange(end) - np.repeat(indptr[:-1], counts)
+    verts[rows, col] = csr.indices[:end]
+    weights[rows, col] = csr.data[:end]
+    return verts, weights
+
+
+def _probe_rows_reference(list_map, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_probe_rows` row by row (the reference it is held to, ``tests/test_transfer_gil.py``)."""
     csr = list_map.tocsr()
     verts = np.zeros((n, 3), dtype=np.int32)
     weights = np.zeros((n, 3), dtype=np.float32)
-    counts = np.diff(csr.indptr)[:n]
-    if np.all(counts == 3):
-        verts[:] = csr.indices[: 3 * n].reshape(n, 3)
-        weights[:] = csr.data[: 3 * n].reshape(n, 3)
-        return verts, weights
-    for j in range(n):  # rows with fewer entries (a weight of exactly 0 dropped)
+    for j in range(n):
         a, b = csr.indptr[j], csr.indptr[j + 1]
         verts[j, : b - a] = csr.indices[a:b]
         weights[j, : b - a] = csr.data[a:b]

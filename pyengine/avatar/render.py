@@ -71,8 +71,10 @@ def check_layer(layer: Layer) -> None:
     tri = layer.triangles
     if tri.ndim != 2 or tri.shape[1] != 3:
         raise ValueError(f"layer triangles must be (T, 3), got {tri.shape}")
-    if tri.size and (tri.min() < 0 or tri.max() >= n):
-        raise ValueError("layer triangle index out of range")
+    if tri.size:
+        lo, hi = _index_range(tri)
+        if lo < 0 or hi >= n:
+            raise ValueError("layer triangle index out of range")
     if layer.color is not None and layer.color.shape != (3, 4):
         raise ValueError(f"layer colour matrix must be (3, 4), got {layer.color.shape}")
     if layer.keep is not None and (layer.keep.dtype != np.uint8 or layer.keep.shape != t.shape[:2]):
@@ -180,3 +182,20 @@ def composite_reference(frame: np.ndarray, layers: list[Layer]) -> None:
             d = frame[ys, xs].astype(np.float64)
             out = s + d * (1.0 - s[:, 3:4] / 255.0)
             frame[ys, xs] = np.clip(np.rint(out), 0, 255).astype(np.uint8)
+
+
+_RANGES: dict = {}
+
+
+def _index_range(tri: np.ndarray) -> tuple[int, int]:
+    """``(tri.min(), tri.max())``, remembered for the read-only meshes every frame's layers share
+    (the canonical grid's, the band's, the quad): two reductions less per layer and frame. A
+    writeable array or a view is looked at every time (it could change)."""
+    if tri.flags.writeable or tri.base is not None:  # (a view: its base could be written through)
+        return int(tri.min()), int(tri.max())
+    hit = _RANGES.get(id(tri))
+    if hit is None or hit[0] is not tri:
+        if len(_RANGES) > 64:
+            _RANGES.clear()
+        hit = _RANGES[id(tri)] = (tri, int(tri.min()), int(tri.max()))
+    return hit[1], hit[2]

@@ -23,6 +23,7 @@ subject directory, or are paths to model files.
 
 from __future__ import annotations
 
+import math
 from collections import OrderedDict
 from dataclasses import dataclass, field, replace
 from functools import lru_cache, partial
@@ -766,19 +767,21 @@ class Avatar:
         """:meth:`transfer_shape`'s ``target_points`` alone (the streaming path): the motion by
         :meth:`_motion_map` (one product instead of a dozen small ones per frame), then the same
         unfolding and pose. Held to :meth:`transfer_shape` by ``tests/test_transfer_speed_parity.py``."""
-        pts = np.asarray(image_points, dtype=np.float64)
-        if pts.shape != (68, 2) or not np.all(np.isfinite(pts)):
+        pts = np.ascontiguousarray(image_points, dtype=np.float64)
+        if pts.shape != (68, 2):
             raise ValueError(f"expected finite (68, 2) image landmarks, got {pts.shape}")
         lin, off = self._motion_map()
         neutral = self.layout.neutral
         fast = self._native_shape() if self.native_shape else None
         if fast is not None:  # the same steps in one Rust call (held to these by tests/test_transfer_host.py)
             fn, mean, tris, ref, part = fast
-            try:
-                return fn(np.ascontiguousarray(pts), mean, lin, off, np.ascontiguousarray(neutral, dtype=np.float64),
-                          tris, ref, part, len(INNER_COMPONENTS) + 1, _UNFOLD_STEPS)  # fmt: skip
+            neutral64 = self._shape_native[4]
+            try:  # (Rust checks the landmarks are finite: a ValueError, and numpy's path below says so)
+                return fn(pts, mean, lin, off, neutral64, tris, ref, part, len(INNER_COMPONENTS) + 1, _UNFOLD_STEPS)
             except ValueError:  # a degenerate shape: numpy's path says so (TrainingError)
                 pass
+        if not np.all(np.isfinite(pts)):
+            raise ValueError(f"expected finite (68, 2) image landmarks, got {pts.shape}")
         m, t = aligning_similarity(pts, self.source)
         motion = (lin @ (pts @ m.T + t).ravel() + off).reshape(-1, 2)
         return to_image(unfold(neutral, neutral + motion, self._triangles, _UNFOLD_STEPS), m, t)
@@ -787,7 +790,7 @@ class Avatar:
         """``(pyengine._native.target_points, the source's mean shape, the fold check's template
         orientations, each point's part)`` for :meth:`target_points`, or None without it."""
         hit = self.__dict__.get("_shape_native")
-        if hit is None or hit[0] is not self.source or hit[1] is not self._triangles:
+        if hit is None or hit[0] is not self.source or hit[1] is not self._triangles or hit[2] is not self.layout:
             fn = native_function("target_points")
             fast = None
             if fn is not None:
@@ -796,8 +799,9 @@ class Avatar:
                 mean = np.ascontiguousarray(self.source.mean_shape, dtype=np.float64)
                 part = np.ascontiguousarray(_parts_of_points(), dtype=np.int64)
                 fast = (fn, mean, tris, ref, part)
-            hit = self._shape_native = (self.source, self._triangles, fast)
-        return hit[2]
+            neutral = np.ascontiguousarray(self.layout.neutral, dtype=np.float64)
+            hit = self._shape_native = (self.source, self._triangles, self.layout, fast, neutral)
+        return hit[3]
 
     # -------------------------------------------------------------- texture
     def source_textures(self, frame_rgb: np.ndarray, image_points: np.ndarray) -> dict[str, np.ndarray]:
@@ -1334,16 +1338,21 @@ def missing_texture_layer(
     """Inner mouth and eye openings copied from the source frame (DESIGN
     §5.8): a crop of the frame around the source's openings, warped from the
     source shape to the target shape."""
-    rgb = np.asarray(frame_rgb)[..., :3]
-    h, w = rgb.shape[:2]
+    frame = np.asarray(frame_rgb)
+    h, w = frame.shape[:2]
     used = _used_vertices(triangles)
     pts = np.asarray(source_points, dtype=np.float64)
-    lim = np.array([w - 1, h - 1])
     p = pts[used]
-    lo = np.clip(np.floor(p.min(axis=0)) - margin, 0, lim).astype(int)
-    hi = np.clip(np.ceil(p.max(axis=0)) + margin, 0, lim).astype(int)
-    tex = _opaque_crop(np.asarray(frame_rgb)[lo[1] : hi[1] + 1, lo[0] : hi[0] + 1])
+    (x0, y0), (x1, y1) = p.min(axis=0).tolist(), p.max(axis=0).tolist()
+    lo = np.array([_clip_int(math.floor(x0) - margin, w - 1), _clip_int(math.floor(y0) - margin, h - 1)])
+    hi = (_clip_int(math.ceil(x1) + margin, w - 1), _clip_int(math.ceil(y1) + margin, h - 1))
+    tex = _opaque_crop(frame[lo[1] : hi[1] + 1, lo[0] : hi[0] + 1])
     return Layer(texture=tex, src=(pts - lo).astype(np.float32), dst=target_points, triangles=triangles)
+
+
+def _clip_int(v: float, hi: int) -> int:
+    """``int(np.clip(v, 0, hi))`` of one value without numpy (a frame crop's bound)."""
+    return int(min(max(v, 0), hi))
 
 
 _USED: dict = {}
@@ -1454,12 +1463,12 @@ def _band_keep(occlusion, shape, src_tex, verts_dst, tris, source_points, e, up,
 
     th, tw = shape
     ids = np.full((th, tw), -1, np.int32)
-    aff = np.zeros((len(tris), 2, 3))
-    for k, t in enumerate(tris):
-        cv2.fillConvexPoly(ids, np.rint(src_tex[t]).astype(np.int32), int(k))
-        a = np.vstack([src_tex[t].T.astype(np.float64), np.ones(3)])
-        if abs(np.linalg.det(a)) > 1e-9:
-            aff[k] = np.asarray(verts_dst[t], dtype=np.float64).T @ np.linalg.inv(a)
+    tris = np.asarray(tris)
+    st = np.asarray(src_tex)
+    polys = np.rint(st).astype(np.int32)[tris]  # (T, 3, 2)
+    for k in range(len(tris)):
+        cv2.fillConvexPoly(ids, polys[k], k)
+    aff = _triangle_affines(st, verts_dst, tris)
     out = ids < 0  # texels no triangle covers (the crop's margin): their nearest triangle's affine
     if out.any() and not out.all():
         _, lab = cv2.distanceTransformWithLabels(out.astype(np.uint8), cv2.DIST_L2, 3, labelType=cv2.DIST_LABEL_PIXEL)
@@ -1486,6 +1495,30 @@ def _band_keep(occlusion, shape, src_tex, verts_dst, tris, source_points, e, up,
     occ = np.maximum(occ, col).astype(np.float32)
     occ = cv2.resize(occ, (tw, th), interpolation=cv2.INTER_LINEAR)
     return np.ascontiguousarray(np.rint(255.0 * (1.0 - np.clip(occ, 0.0, 1.0))).astype(np.uint8))
+
+
+def _triangle_affines(src, dst, tris) -> np.ndarray:
+    """Each triangle's affine map ``src → dst`` ((T, 2, 3) float64: ``dst = A [x, y, 1]ᵀ``), all
+    at once (one batched determinant, inverse and product instead of three numpy calls per
+    triangle); zero for a triangle whose ``src`` is degenerate (``|det| <= 1e-9``)."""
+    tris = np.asarray(tris)
+    a = np.ones((len(tris), 3, 3))
+    a[:, :2, :] = np.asarray(src, dtype=np.float64)[tris].transpose(0, 2, 1)
+    ok = np.abs(np.linalg.det(a)) > 1e-9
+    a[~ok] = np.eye(3)
+    out = np.asarray(dst, dtype=np.float64)[tris].transpose(0, 2, 1) @ np.linalg.inv(a)
+    out[~ok] = 0.0
+    return out
+
+
+def _triangle_affines_reference(src, dst, tris) -> np.ndarray:
+    """:func:`_triangle_affines` one triangle at a time (its reference, ``tests/test_transfer_gil.py``)."""
+    aff = np.zeros((len(tris), 2, 3))
+    for k, t in enumerate(tris):
+        a = np.vstack([np.asarray(src)[t].T.astype(np.float64), np.ones(3)])
+        if abs(np.linalg.det(a)) > 1e-9:
+            aff[k] = np.asarray(dst[t], dtype=np.float64).T @ np.linalg.inv(a)
+    return aff
 
 
 @lru_cache(maxsize=4)
