@@ -142,3 +142,44 @@ def test_target_points_errors_unchanged(subject_models):
             av.target_points(bad)
         with pytest.raises(ValueError, match="finite"):
             av.target_points(np.zeros((67, 2)))
+
+
+def test_channel_medians_in_one_call_match_separate_calls(subject_models, alice_performance):
+    """The gain's two medians and the forehead blend's wide one in one native call (per-group
+    ``wide``) equal three separate calls, and numpy's ``np.median`` (float64: the wide one)."""
+    if NT.channel_medians([]) is None:
+        pytest.skip("the native extension is not built")
+    rng = np.random.default_rng(5)
+    face = T._part("face")
+    box = rng.uniform(-20, 270, (face.h * face.w, 4)).astype(np.float32)
+    skin = rng.uniform(0, 255, (301, 3)).astype(np.float32)
+    rows_a, rows_b = face.gain_index, face.upper_index
+    one = NT.channel_medians([(box, rows_a), (skin, None), (box, rows_b)], wide=[False, False, True])
+    sep = [NT.channel_medians([(box, rows_a)])[0], NT.channel_medians([(skin, None)])[0],
+           NT.channel_medians([(box, rows_b)], wide=True)[0]]  # fmt: skip
+    for a, b in zip(one, sep):
+        np.testing.assert_array_equal(a, b)
+    ref = np.median(np.maximum(box[rows_b, :3].astype(np.float64), 0.0), axis=0)
+    np.testing.assert_allclose(one[2], ref, rtol=0, atol=1e-4)
+    with pytest.raises(ValueError, match="wide flags"):
+        NT.channel_medians([(box, rows_a)], wide=[True, False])
+
+
+def test_layers_alike_with_and_without_the_native_colour(subject_models, alice_performance):
+    """The streaming layers' colour matrices and forehead blend with the stats in Rust (one
+    medians call) against numpy's path, over a few frames (the filter in time included)."""
+    if NT.channel_medians([]) is None:
+        pytest.skip("the native extension is not built")
+    models = {c: subject_models["ogre"] for c in ("face", "nose")}
+    models.update({c: subject_models["goblin"] for c in ("right_eye", "left_eye", "mouth")})
+    fast, ref = Avatar(subject_models["alice"], models), Avatar(subject_models["alice"], models)
+    ref.native_colour = False
+    for rgb, pts in alice_performance[:5]:
+        a, b = fast.layers(rgb, pts), ref.layers(rgb, pts)
+        assert len(a) == len(b)
+        for la, lb in zip(a, b):
+            assert (la.color is None) == (lb.color is None)
+            if la.color is not None:
+                np.testing.assert_allclose(la.color, lb.color, atol=2e-3)
+            assert la.texture.shape == lb.texture.shape
+            assert int(np.abs(la.texture.astype(int) - lb.texture.astype(int)).max()) <= 1

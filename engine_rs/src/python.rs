@@ -1317,12 +1317,8 @@ fn forehead_band<'py>(
             )));
         }
     }
-    let (vs, vd, e, d) = crate::transfer_forehead::band_vertices(
-        slice(&src, "src")?,
-        slice(&dst, "dst")?,
-        lift,
-        band,
-    );
+    let (ss, ds) = (slice(&src, "src")?, slice(&dst, "dst")?);
+    let (vs, vd, e, d) = py.detach(|| crate::transfer_forehead::band_vertices(ss, ds, lift, band));
     let (n_s, n_d) = (vs.len() / 2, vd.len() / 2);
     Ok((
         PyArray::from_vec(py, vs).reshape([n_s, 2])?.into_any(),
@@ -1362,13 +1358,10 @@ fn forehead_blend<'py>(
         min_rise,
         rise,
     };
-    let out = crate::transfer_forehead::blend_layer(
-        slice(&src, "src")?,
-        slice(&dst, "dst")?,
-        feather_px,
-        [skin.0, skin.1, skin.2],
-        k,
-    );
+    let (ss, ds) = (slice(&src, "src")?, slice(&dst, "dst")?);
+    let out = py.detach(|| {
+        crate::transfer_forehead::blend_layer(ss, ds, feather_px, [skin.0, skin.1, skin.2], k)
+    });
     match out {
         None => Ok(None),
         Some(b) => {
@@ -1451,8 +1444,8 @@ fn target_points<'py>(
         n_parts,
         steps,
     };
-    let out = map
-        .target_points(pts)
+    let out = py
+        .detach(|| map.target_points(pts))
         .ok_or_else(|| value_error("points: degenerate shape (all landmarks coincide)".into()))?;
     Ok(PyArray::from_vec(py, out).reshape([n, 2])?.into_any())
 }

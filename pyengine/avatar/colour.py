@@ -30,6 +30,7 @@ layer's alpha is a feathered silhouette (:func:`silhouette_alpha`).
 from __future__ import annotations
 
 import json
+import math
 import os
 from dataclasses import dataclass
 from functools import lru_cache
@@ -394,7 +395,7 @@ def light_gains(
     if band < 1.0:
         raise ValueError(f"the white-balance band is a factor >= 1, got {band}")
     y_src, y_ref = (float(LUMA @ np.asarray(d.mean, dtype=np.float64)) for d in (src, ref))
-    lum = float(np.clip(y_ref / max(y_src, 1.0), 1.0 / max_gain, max_gain))
+    lum = min(max(y_ref / max(y_src, 1.0), 1.0 / max_gain), max_gain)
     w = np.log(np.maximum(g, 1e-6) / lum)
     big, b = float(np.abs(w).max()), float(np.log(band))
     s = 1.0 if big <= b else (b / big) ** 2
@@ -527,9 +528,10 @@ class ColourFilter:
         if prev is None or self.smoothing == 0.0:
             out = d
         else:
-            step = float(np.linalg.norm(d.mean - prev.mean))
-            a = 1.0 - self.smoothing * np.exp(-((step / self.snap) ** 2))
-            out = ColourDistribution(mean=prev.mean + a * (d.mean - prev.mean), cov=prev.cov + a * (d.cov - prev.cov))
+            diff = np.asarray(d.mean, dtype=np.float64) - prev.mean
+            step = math.sqrt(float(diff @ diff))  # |m − μ| (np.linalg.norm's sum, without its overhead)
+            a = 1.0 - self.smoothing * math.exp(-((step / self.snap) ** 2))
+            out = ColourDistribution(mean=prev.mean + a * diff, cov=prev.cov + a * (d.cov - prev.cov))
         self._state[key] = out
         return out
 

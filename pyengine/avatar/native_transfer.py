@@ -135,43 +135,47 @@ def inside_outline_native(part):
     return _INSIDE[key]
 
 
-def robust_distributions(boxes: dict, groups: list) -> list | None:
-    """:func:`pyengine.avatar.colour.robust_distributions` in Rust (``pyengine._native``, the
-    GIL released) of ``groups``, each ``(box name, rows, weights or None)``: the rows of
-    ``boxes[name]`` ((n, 4) float32, RGB clipped below at 0), gathered in Rust. None without
-    the native module or when a box is not float32 (the caller then takes the numpy path)."""
-    try:
-        from .. import _native
-    except ImportError:
-        return None
-    if not hasattr(_native, "robust_distributions"):
-        return None
-    from .colour import ColourDistribution
-
+def robust_plan(groups: list) -> tuple[list, list]:
+    """What :func:`robust_distributions` hands Rust for ``groups`` that do not change from frame to
+    frame (the boxes' names in order, and each group's box index, rows int64 and weights float64
+    or None): made once per avatar and colour plan, not per frame."""
     names = list(dict.fromkeys(b for b, _, _ in groups))
-    arrays = [boxes[b] for b in names]
-    if any(a.dtype != np.float32 or a.ndim != 2 or not a.flags.c_contiguous for a in arrays):
-        return None
     index = {b: k for k, b in enumerate(names)}
     spec = [
         (index[b], np.asarray(rows, dtype=np.int64), None if w is None else np.asarray(w, dtype=np.float64))
         for b, rows, w in groups
     ]
-    means, covs = _native.robust_distributions(arrays, spec)
+    return names, spec
+
+
+def robust_distributions(boxes: dict, groups: list, plan: tuple | None = None) -> list | None:
+    """:func:`pyengine.avatar.colour.robust_distributions` in Rust (``pyengine._native``, the
+    GIL released) of ``groups``, each ``(box name, rows, weights or None)``: the rows of
+    ``boxes[name]`` ((n, 4) float32, RGB clipped below at 0), gathered in Rust. ``plan``: the
+    groups' :func:`robust_plan`, made beforehand. None without the native module or when a box
+    is not float32 (the caller then takes the numpy path)."""
+    fn = native_function("robust_distributions")
+    if fn is None:
+        return None
+    from .colour import ColourDistribution
+
+    names, spec = robust_plan(groups) if plan is None else plan
+    arrays = [boxes[b] for b in names]
+    if any(a.dtype != np.float32 or a.ndim != 2 or not a.flags.c_contiguous for a in arrays):
+        return None
+    means, covs = fn(arrays, spec)
     return [ColourDistribution(mean=m, cov=c) for m, c in zip(means, covs)]
 
 
-def channel_medians(groups: list, wide: bool = False) -> list | None:
+def channel_medians(groups: list, wide=False) -> list | None:
     """Per-channel medians (RGB, clipped below at 0) of each ``(values, rows or None)`` in
     ``groups`` (``values`` (n, C) float32, RGB first) in Rust (``pyengine._native``, the GIL
-    released): numpy's ``np.median`` of those pixels, the two middle values averaged in float32
-    (``wide``: in float64, as ``np.median`` does on a float64 copy). None without the native
-    module or when a ``values`` is not float32 (the caller then takes the numpy path)."""
-    try:
-        from .. import _native
-    except ImportError:
-        return None
-    if not hasattr(_native, "channel_middles"):
+    released), all in one call: numpy's ``np.median`` of those pixels, the two middle values
+    averaged in float32 (``wide``: in float64, as ``np.median`` does on a float64 copy; one
+    flag for all groups or one per group). None without the native module or when a
+    ``values`` is not float32 (the caller then takes the numpy path)."""
+    fn = native_function("channel_middles")
+    if fn is None:
         return None
     spec = []
     for values, rows in groups:
@@ -179,10 +183,13 @@ def channel_medians(groups: list, wide: bool = False) -> list | None:
         if v.dtype != np.float32 or v.ndim != 2 or not v.flags.c_contiguous:
             return None
         spec.append((v, None if rows is None else np.asarray(rows, dtype=np.int64)))
-    mid = _native.channel_middles(spec)
+    mid = fn(spec)
     lo, hi = mid[..., 0], mid[..., 1]
-    if wide:
-        med = (lo.astype(np.float64) + hi.astype(np.float64)) / 2.0
-    else:
-        med = ((lo + hi) / np.float32(2.0)).astype(np.float64)
-    return list(med)
+    wides = [bool(wide)] * len(spec) if isinstance(wide, bool) else [bool(w) for w in wide]
+    if len(wides) != len(spec):
+        raise ValueError(f"channel_medians: {len(wides)} wide flags for {len(spec)} groups")
+    narrow = ((lo + hi) / np.float32(2.0)).astype(np.float64)
+    if any(wides):
+        both = (lo.astype(np.float64) + hi.astype(np.float64)) / 2.0
+        return [both[k] if w else narrow[k] for k, w in enumerate(wides)]
+    return list(narrow)

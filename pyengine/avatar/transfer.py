@@ -986,7 +986,8 @@ class Avatar:
                 a4 = part.alpha4[self._alpha_key(c, mode, blend)]
                 texture = cv2.multiply(s.reshape(part.h, part.w * 4), a4, dtype=cv2.CV_8U)
             textures[c] = texture.reshape(part.h, part.w, 4)
-        matrices = self._fast_colour(boxes, samples.pop("source_skin", None), mode, method, temporal)
+        matrices, fmed = self._fast_colour(boxes, samples.pop("source_skin", None), mode, method, temporal,
+                                           forehead=self.forehead_blend)  # fmt: skip
         dst = sh["target_points"].astype(np.float32)
         if occlusion is not None or inside:  # what covers the face stays in front; the avatar stays inside
             keep = frame_keep(keep, occlusion, pts, sh["target_points"], inside)
@@ -1007,10 +1008,8 @@ class Avatar:
             layers[-1].keep = crop_keep(occlusion, layers[-1], pts)
         if self.forehead_blend:
             part = _part("face")
-            med = native_transfer.channel_medians([(boxes["face"], part.upper_index)], wide=True) \
-                if self.native_colour else None  # fmt: skip
-            if med is not None:  # _forehead_skin in Rust
-                skin = np.clip(med[0], 0.0, 255.0)
+            if fmed is not None:  # _forehead_skin in Rust (in _fast_colour's call)
+                skin = np.minimum(np.maximum(fmed, 0.0), 255.0)
             else:
                 skin = self._forehead_skin(np.take(boxes["face"], part.upper_index, axis=0)[:, :3])
             fl = forehead_blend_layer(pts, sh["target_points"], skin, matrices.get("face"),
@@ -1082,17 +1081,27 @@ class Avatar:
         return out
 
     def _fast_colour(
-        self, boxes: dict, source_skin, mode: str, method: str, temporal: bool = False
-    ) -> dict[str, np.ndarray | None]:
+        self, boxes: dict, source_skin, mode: str, method: str, temporal: bool = False, forehead: bool = False
+    ):
         """:meth:`_colour_matrices` on the fast path's box textures: each
         foreign component's border pixels weighted by W_c, the bare-face
         skin's every ``_SKIN_STRIDE``-th pixel (every 3rd with a user
         reference; the local rings: all their pixels), the source's skin on
         the face's probe pixels. ``temporal``: the distributions go through
-        the avatar's :class:`~pyengine.avatar.colour.ColourFilter` first."""
+        the avatar's :class:`~pyengine.avatar.colour.ColourFilter` first.
+
+        Returns ``(matrices, the forehead blend's skin median or None)``; ``forehead``: that
+        median (``_forehead_skin``'s, float64) taken in the same native call as the gain's
+        (None without it or the native module: the caller takes the numpy path)."""
         foreign, to_source = self._colour_plan(mode, method)
+        face = _part("face")
+        nat = self.native_colour and native_function("channel_middles") is not None
+        fmed = None
         if self.reference is None and not foreign and not to_source:
-            return dict.fromkeys(COMPONENT_NAMES)  # nothing to correct
+            if forehead and nat:
+                fmed = native_transfer.channel_medians([(boxes["face"], face.upper_index)], wide=True)[0]
+            out = dict.fromkeys(COMPONENT_NAMES)  # nothing to correct
+            return out, fmed
 
         def pixels(c, index):
             v = np.take(boxes[c], index, axis=0)  # (much faster than fancy indexing)
@@ -1100,33 +1109,50 @@ class Avatar:
                 np.maximum(v, 0.0, out=v)  # the texture's clip at 0 (255 is applied already)
             return v[:, :3]
 
-        face = _part("face")
-        groups = {}  # key -> (box, its rows, their weights)
-        if foreign or self.reference is not None:
-            groups["skin"] = ("face", face.stat_index if self.reference is None else face.skin_index, None)
-        for c in foreign:
-            part = _part(c)
-            groups[c] = (c, part.border_index, part.border_weights)
-            ring = face.ring_index[c]
-            if self.reference is None and self.skin == "local" and len(ring) >= 50:
-                groups[("ring", c)] = ("face", ring, None)
-        native = native_transfer.robust_distributions if self.native_colour else None
-        found = native(boxes, list(groups.values())) if native is not None else None
+        groups, plan = self._stat_groups(foreign)
+        found = native_transfer.robust_distributions(boxes, None, plan) if self.native_colour else None
         if found is None:  # the numpy reference (colour.robust_distributions)
             found = colour.robust_distributions([(pixels(b, idx), w) for b, idx, w in groups.values()])
         dists = dict(zip(groups, found))
+        want = [(boxes["face"], face.gain_index), (source_skin, None)] if to_source else []
+        if forehead:
+            want.append((boxes["face"], face.upper_index))
+        # in Rust, the GIL released, all in one call (numpy's np.median, exactly)
+        med = native_transfer.channel_medians(want, wide=[False] * (len(want) - forehead) + [True] * forehead) \
+            if nat and want else None  # fmt: skip
+        if forehead and med is not None:
+            fmed = med[-1]
         if to_source:  # the gain needs robust centres only: per-channel medians
-            med = None
-            if self.native_colour:  # in Rust, the GIL released (numpy's np.median, exactly)
-                med = native_transfer.channel_medians([(boxes["face"], face.gain_index), (source_skin, None)])
             if med is not None:
-                dists["skin_gain"], dists["source"] = (colour.ColourDistribution(m, np.zeros((3, 3))) for m in med)
+                dists["skin_gain"], dists["source"] = (colour.ColourDistribution(m, np.zeros((3, 3))) for m in med[:2])
             else:
                 dists["skin_gain"] = colour.median_distribution(pixels("face", face.gain_index))
                 dists["source"] = colour.median_distribution(source_skin)
         if temporal:
             dists = {k: self.colour_filter((mode, method, k), d) for k, d in dists.items()}
-        return self._matrices(dists, foreign, to_source, method)
+        out = self._matrices(dists, foreign, to_source, method)
+        return out, fmed
+
+    def _stat_groups(self, foreign: list[str]) -> tuple[dict, tuple]:
+        """:meth:`_fast_colour`'s robust-statistics groups (key -> (box, its rows, their
+        weights)) for ``foreign`` and their :func:`native_transfer.robust_plan`, made once per
+        plan (they depend on the avatar's settings only)."""
+        key = (tuple(foreign), self.reference is None, self.skin)
+        cache = self.__dict__.setdefault("_stat_plans", {})
+        hit = cache.get(key)
+        if hit is None:
+            face = _part("face")
+            groups = {}
+            if foreign or self.reference is not None:
+                groups["skin"] = ("face", face.stat_index if self.reference is None else face.skin_index, None)
+            for c in foreign:
+                part = _part(c)
+                groups[c] = (c, part.border_index, part.border_weights)
+                ring = face.ring_index[c]
+                if self.reference is None and self.skin == "local" and len(ring) >= 50:
+                    groups[("ring", c)] = ("face", ring, None)
+            hit = cache[key] = (groups, native_transfer.robust_plan(list(groups.values())))
+        return hit
 
     def _colour_matrices(self, tex: dict, mode: str, method: str, source_tex: dict | None = None) -> dict:
         """Eq. 16 per layer (reference path; :meth:`_matrices` says which).
