@@ -183,3 +183,29 @@ def test_layers_alike_with_and_without_the_native_colour(subject_models, alice_p
                 np.testing.assert_allclose(la.color, lb.color, atol=2e-3)
             assert la.texture.shape == lb.texture.shape
             assert int(np.abs(la.texture.astype(int) - lb.texture.astype(int)).max()) <= 1
+
+
+def test_layer_on_mesh_keeps_the_contract():
+    """``Layer.on_mesh`` gives the checked constructor's layer for valid arrays (the same
+    objects, no copies) and falls back to it otherwise: conversions done, errors raised."""
+    part = T._part("mouth")
+    tex = np.zeros((part.h, part.w, 4), np.uint8)
+    dst = np.ascontiguousarray(part.src * 2.0, dtype=np.float32)
+    col = np.eye(3, 4, dtype=np.float32)
+    keep = np.full((part.h, part.w), 255, np.uint8)
+    a = R.Layer.on_mesh(tex, part.src, dst, part.triangles, col, keep)
+    b = R.Layer(texture=tex, src=part.src, dst=dst, triangles=part.triangles, color=col, keep=keep)
+    for f in ("texture", "src", "dst", "triangles", "color", "keep"):
+        assert getattr(a, f) is getattr(b, f)
+    R.check_layer(a)
+    c = R.Layer.on_mesh(tex, part.src, dst.astype(np.float64), part.triangles, col.astype(np.float64))
+    assert c.dst.dtype == np.float32 and c.color.dtype == np.float32  # converted by the checked path
+    with pytest.raises(ValueError, match="keep"):
+        R.Layer.on_mesh(tex, part.src, dst, part.triangles, keep=keep[:-1])
+    with pytest.raises(ValueError, match="src/dst"):
+        R.Layer.on_mesh(tex, part.src, dst[:-1], part.triangles)
+    bad = part.triangles.copy()
+    bad[0, 0] = len(part.src)
+    bad.setflags(write=False)
+    with pytest.raises(ValueError, match="out of range"):
+        R.Layer.on_mesh(tex, part.src, dst, bad)

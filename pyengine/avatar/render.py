@@ -59,6 +59,37 @@ class Layer:
             self.keep = np.ascontiguousarray(k)
         check_layer(self)
 
+    @classmethod
+    def on_mesh(cls, texture, src, dst, triangles, color=None, keep=None) -> Layer:
+        """A layer built without :meth:`__post_init__`'s conversions and checks where they
+        cannot fail (the streaming transfer's layers, ~9 a frame): ``src`` and ``triangles``
+        a read-only mesh checked together once (:func:`_mesh_checked`), the per-frame arrays
+        already of the contract's types and shapes. Anything else goes through the checked
+        constructor, so the contract holds either way."""
+        if not (
+            isinstance(texture, np.ndarray)
+            and texture.dtype == np.uint8
+            and texture.ndim == 3
+            and texture.shape[2] == 4
+            and texture.flags.c_contiguous
+            and isinstance(dst, np.ndarray)
+            and dst.dtype == np.float32
+            and dst.flags.c_contiguous
+            and dst.shape == np.shape(src)
+            and (color is None or (isinstance(color, np.ndarray) and color.dtype == np.float32
+                                   and color.shape == (3, 4) and color.flags.c_contiguous))
+            and (keep is None or (isinstance(keep, np.ndarray) and keep.dtype == np.uint8
+                                  and keep.shape == texture.shape[:2] and keep.flags.c_contiguous))
+            and texture.shape[0] >= 1
+            and texture.shape[1] >= 1
+            and _mesh_checked(src, triangles)
+        ):  # fmt: skip
+            return cls(texture=texture, src=src, dst=dst, triangles=triangles, color=color, keep=keep)
+        layer = object.__new__(cls)
+        layer.texture, layer.src, layer.dst, layer.triangles, layer.color, layer.keep = (
+            texture, src, dst, triangles, color, keep)  # fmt: skip
+        return layer
+
 
 def check_layer(layer: Layer) -> None:
     """Raise ValueError when a layer breaks the contract (shapes, dtypes, indices)."""
@@ -199,3 +230,30 @@ def _index_range(tri: np.ndarray) -> tuple[int, int]:
             _RANGES.clear()
         hit = _RANGES[id(tri)] = (tri, int(tri.min()), int(tri.max()))
     return hit[1], hit[2]
+
+
+_MESHES: dict = {}
+
+
+def _mesh_checked(src, triangles) -> bool:
+    """Whether ``src`` ((n, 2) float32) and ``triangles`` ((T, 3) int32, indices in 0..n) are a
+    valid, read-only mesh (arrays owning their data, C-contiguous), remembered per pair."""
+    if not (isinstance(src, np.ndarray) and isinstance(triangles, np.ndarray)):
+        return False
+    key = (id(src), id(triangles))
+    hit = _MESHES.get(key)
+    if hit is not None and hit[0] is src and hit[1] is triangles:
+        return True
+    for a in (src, triangles):
+        if a.flags.writeable or a.base is not None or not a.flags.c_contiguous:
+            return False
+    if src.dtype != np.float32 or src.ndim != 2 or src.shape[1] != 2:
+        return False
+    if triangles.dtype != np.int32 or triangles.ndim != 2 or triangles.shape[1] != 3:
+        return False
+    if triangles.size and (int(triangles.min()) < 0 or int(triangles.max()) >= len(src)):
+        return False
+    if len(_MESHES) > 64:
+        _MESHES.clear()
+    _MESHES[key] = (src, triangles)
+    return True

@@ -300,7 +300,7 @@ def _grid() -> _Grid:
             points=t.points.astype(np.float32),
             rasters=rasters,
             triangles=tris,
-            hole_triangles=hole_tris,
+            hole_triangles=_readonly(hole_tris),  # (read-only: the layers' checks remember it)
             masks=masks,
             alpha=alpha,
             alpha_foreign=alpha_foreign,
@@ -993,7 +993,7 @@ class Avatar:
             keep = frame_keep(keep, occlusion, pts, sh["target_points"], inside)
         g = _grid()
         layers = [
-            Layer(
+            Layer.on_mesh(  # (the contract's checks once per mesh: the parts' read-only src and triangles)
                 texture=textures[c],
                 src=_part(c).src,
                 dst=dst,
@@ -1387,6 +1387,14 @@ _USED: dict = {}
 def _used_vertices(triangles) -> np.ndarray:
     """``np.unique(triangles)``, remembered for the few meshes used every frame."""
     tri = np.asarray(triangles)
+    if not tri.flags.writeable and tri.base is None:  # a shared read-only mesh: by identity
+        hit = _USED.get(id(tri))
+        if hit is not None and hit[0] is tri:
+            return hit[1]
+        if len(_USED) > 32:
+            _USED.clear()
+        hit = _USED[id(tri)] = (tri, np.unique(tri))
+        return hit[1]
     key = (tri.shape, tri.dtype.str, tri.tobytes())
     hit = _USED.get(key)
     if hit is None:
