@@ -170,3 +170,27 @@ def test_projection_keeps_the_modes_of_a_shape_within_max_sigma_at_any_face_scal
     c = tr.fitter.project(0, to_level(out, tr.fitter.levels[0].image_scale))
     assert c[4] / (scale * sd[0]) == pytest.approx(tr.max_sigma, rel=1e-6)
     assert c[5] / (scale * sd[1]) == pytest.approx(-2.0, rel=1e-6)
+
+
+# ---- the fit's grey conversion (fit._grey): the same float32 values into the same transform
+
+
+def test_the_fits_grey_of_uint8_crops_is_the_rec601_transform_of_their_float32_rgb():
+    """RGBA crops (strided views of a frame, as the fitter takes them), RGB crops and RGBA's alpha
+    ignored: ``_grey`` is bit for bit ``cv2.transform`` of the contiguous float32 RGB with the
+    Rec. 601 weights (the definition it had), and within float32 rounding of ``model.to_grey``."""
+    import cv2
+
+    from pyengine.aam.model import to_grey
+
+    rng = np.random.default_rng(11)
+    frame = rng.integers(0, 256, (121, 157, 4), dtype=np.uint8)
+    for a in (frame, frame[7:99, 13:140], frame[::2, 1::3], frame[5:60, 3:90, :3], frame[..., :3].copy()):
+        want = cv2.transform(np.ascontiguousarray(a[..., :3], dtype=np.float32), fit._GREY).reshape(a.shape[:2])
+        got = fit._grey(a)
+        assert got.dtype == np.float32 and got.shape == a.shape[:2]
+        assert np.array_equal(got.view(np.uint32), want.view(np.uint32))
+        np.testing.assert_allclose(got, to_grey(a[..., :3]), atol=1e-3)
+    other = frame.copy()
+    other[..., 3] = 255 - other[..., 3]  # the alpha does not count
+    assert np.array_equal(fit._grey(other), fit._grey(frame))

@@ -69,6 +69,7 @@ from __future__ import annotations
 import threading
 import time
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -629,10 +630,20 @@ def _layout(g: np.ndarray, scale: float) -> np.ndarray:
     n = CUT_GRID
     if h < n or w < n:  # a tiny frame: every cell gets the mean of all
         return np.full((n, n), float(np.mean(g)) / (255.0 * scale))
-    rows, cols = [i * h // n for i in range(n)], [j * w // n for j in range(n)]
+    rows, cols, counts = _layout_cells(h, w)
     sums = np.add.reduceat(np.add.reduceat(g, rows, axis=0, dtype=np.float64), cols, axis=1)
-    counts = np.outer(np.diff(rows + [h]), np.diff(cols + [w]))
     return sums / counts / (255.0 * scale)
+
+
+@lru_cache(maxsize=8)
+def _layout_cells(h: int, w: int) -> tuple[list[int], list[int], np.ndarray]:
+    """The first rows and columns of the ``CUT_GRID`` × ``CUT_GRID`` cells of an ``h`` × ``w``
+    thumbnail and each cell's pixel count (once per frame size, not per frame)."""
+    n = CUT_GRID
+    rows, cols = [i * h // n for i in range(n)], [j * w // n for j in range(n)]
+    counts = np.outer(np.diff(rows + [h]), np.diff(cols + [w]))
+    counts.flags.writeable = False
+    return rows, cols, counts
 
 
 def cut_signature(image) -> np.ndarray:
