@@ -194,3 +194,45 @@ def test_the_fits_grey_of_uint8_crops_is_the_rec601_transform_of_their_float32_r
     other = frame.copy()
     other[..., 3] = 255 - other[..., 3]  # the alpha does not count
     assert np.array_equal(fit._grey(other), fit._grey(frame))
+
+
+# ---- the occlusion mask's setup made when the tracker is made (not on the stream's first frame)
+
+
+@pytest.mark.parametrize("native", [True, False])
+def test_an_occlusion_tracker_prepared_at_construction_gives_the_masks_of_one_prepared_on_first_use(
+    tracking_model, native
+):
+    """OcclusionTracker(model) builds its fine level's pass (Rust) or geometry (numpy) at once;
+    the masks frame by frame on a hand scene are those of a tracker whose pass is made lazily by
+    its first update (the old behaviour), and the level's geometry is already cached."""
+    from pyengine.aam import occlusion
+    from pyengine.aam.track import Tracker
+    from pyengine.engine import OCCLUSION_ROBUST
+    from pyengine.tools import bench_look, synth
+
+    from .conftest import TRACK_SIZE
+
+    if native and not occlusion.native_available():
+        pytest.skip("the Rust extension lacks OcclusionPass")
+    lv = tracking_model.levels[0]
+    occlusion._GEOM.pop(id(lv), None)
+    prepared = occlusion.OcclusionTracker(tracking_model, native=native)
+    assert id(lv) in occlusion._GEOM
+    assert (prepared._pass is not None and prepared._pass[0] is lv) == native
+    lazy = occlusion.OcclusionTracker(tracking_model, native=native)
+    lazy._pass = None  # as before: made by the first update
+    rng = np.random.default_rng(0)
+    tr = Tracker(tracking_model, robust=OCCLUSION_ROBUST)
+    masked, n = 0, 8
+    for i, (f, p) in enumerate(synth.performance("alice", n_frames=n, seed=1, size=TRACK_SIZE)):
+        m, col = bench_look._hand(TRACK_SIZE, p, i / (n - 1), rng)
+        img = bench_look._paste(f, m, col, rng)
+        r = tr.step(img)
+        fr = r.fit if r.tracked else None
+        a, b = prepared.update(fr, lv, img), lazy.update(fr, lv, img)
+        assert (a is None) == (b is None), f"frame {i}"
+        if a is not None:
+            masked += 1
+            assert np.array_equal(a.mask, b.mask) and a.fraction == b.fraction, f"frame {i}"
+    assert masked >= n // 2

@@ -155,6 +155,22 @@ class OcclusionTracker:
         self.native = native_available() if native is None else bool(native)
         self._pass: tuple | None = None  # (level, its colour model or None, its _native.OcclusionPass)
         self.reset()
+        levels = getattr(model, "levels", None)
+        if levels:  # the fine level's work made now (setup), not on the stream's first tracked frame
+            self.prepare(levels[0])
+
+    def prepare(self, level) -> None:
+        """Make what :meth:`update` needs for ``level`` (the fine :class:`FitLevel`) before the first
+        frame: the level's geometry (its warp matrices; scipy.sparse imported), the model's colour
+        model and, with ``native``, the registered Rust pass. Otherwise the first tracked frame
+        does it (~0.2 s holding the GIL on the engine's track thread). Cached: a second tracker of the
+        same model and level costs nothing."""
+        if self.native:
+            self._native_pass(level)
+        else:
+            _geometry(level)
+            if self.model is not None:
+                colour_model(self.model, level)
 
     def reset(self) -> None:
         self._prev: np.ndarray | None = None  # the last mask (float32, the reference frame)
