@@ -960,7 +960,7 @@ class Avatar:
             if native is not None:
                 textures[c], boxes[c], t, lam[c] = synth[c]
                 if c == "face":
-                    samples["source_skin"] = t.reshape(-1, 3)[part.probe_skin]
+                    samples["source_skin"] = (t.reshape(-1, 3), part.probe_skin)  # (gathered where used)
                 continue
             if mode == "clone":
                 b = self._clone(c)
@@ -969,7 +969,7 @@ class Avatar:
                 s = cv2.remap(crop, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
                 t = s.reshape(-1)[: 3 * len(part.probe)]
                 if c == "face":
-                    samples["source_skin"] = t.reshape(-1, 3)[part.probe_skin]
+                    samples["source_skin"] = (t.reshape(-1, 3), part.probe_skin)  # (gathered where used)
                 lam[c] = b.project.apply(t) - b.offset  # λ_I = A_Iᵀ (t − ā_I)
                 coef = np.append(b.texture_map @ lam[c], 1.0)  # Eq. 15, and 1 for the mean row
                 x = b.rebuild.combine(coef, np.empty(b.rebuild.n, dtype=np.float32))  # Eq. 14 on the box
@@ -1088,7 +1088,8 @@ class Avatar:
         skin's every ``_SKIN_STRIDE``-th pixel (every 3rd with a user
         reference; the local rings: all their pixels), the source's skin on
         the face's probe pixels. ``temporal``: the distributions go through
-        the avatar's :class:`~pyengine.avatar.colour.ColourFilter` first.
+        the avatar's :class:`~pyengine.avatar.colour.ColourFilter` first. ``source_skin``: the
+        face's probe samples and the rows of them on the source's skin (gathered in Rust).
 
         Returns ``(matrices, the forehead blend's skin median or None)``; ``forehead``: that
         median (``_forehead_skin``'s, float64) taken in the same native call as the gain's
@@ -1114,7 +1115,7 @@ class Avatar:
         if found is None:  # the numpy reference (colour.robust_distributions)
             found = colour.robust_distributions([(pixels(b, idx), w) for b, idx, w in groups.values()])
         dists = dict(zip(groups, found))
-        want = [(boxes["face"], face.gain_index), (source_skin, None)] if to_source else []
+        want = [(boxes["face"], face.gain_index), source_skin] if to_source else []
         if forehead:
             want.append((boxes["face"], face.upper_index))
         # in Rust, the GIL released, all in one call (numpy's np.median, exactly)
@@ -1127,7 +1128,7 @@ class Avatar:
                 dists["skin_gain"], dists["source"] = (colour.ColourDistribution(m, np.zeros((3, 3))) for m in med[:2])
             else:
                 dists["skin_gain"] = colour.median_distribution(pixels("face", face.gain_index))
-                dists["source"] = colour.median_distribution(source_skin)
+                dists["source"] = colour.median_distribution(np.take(source_skin[0], source_skin[1], axis=0))
         if temporal:
             dists = {k: self.colour_filter((mode, method, k), d) for k, d in dists.items()}
         out = self._matrices(dists, foreign, to_source, method)
