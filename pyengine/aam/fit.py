@@ -254,6 +254,7 @@ def warp_error_ref(images, face_of, params, x0, J, A0) -> np.ndarray:
 
 
 STOPS = ("max_iters", "tolerance", "stalled", "diverged")  # the kernel's stop codes, in order
+_STOP_NAMES = np.array(STOPS, dtype=object)  # a kernel's stop code -> its name (one fancy index)
 
 
 def compose_ref(ld: LevelData, c: np.ndarray, dc: np.ndarray, composition: str = "similarity") -> np.ndarray:
@@ -837,7 +838,7 @@ class CLKernels:
             res = LevelResult(
                 o[:, :K].copy(),
                 o[:, K + q + 1].astype(np.int64),
-                np.array([STOPS[i] for i in o[:, K + q + 2].astype(np.int64)], dtype=object),
+                _STOP_NAMES[o[:, K + q + 2].astype(np.int64)],
                 o[:, K + q + 3] != 0,
                 o[:, K + q + 4] != 0,
             )
@@ -845,7 +846,8 @@ class CLKernels:
                 res.qe, res.ee = o[:, K : K + q].copy(), o[:, K + q].copy()
                 if dev.robust is not None:  # σ, and the residual r left in the scratch buffer
                     res.sigma = o[:, K + q + 5].copy()
-                    r = self.read(scratch, (F, 3, dev.PP))
+                    # (only each face's first row is read back: a one-face fit reads 1/3 of the buffer)
+                    r = self.read(scratch, (1, 1, dev.PP)) if F == 1 else self.read(scratch, (F, 3, dev.PP))
                     res.residual = r[:, 0, : dev.P].astype(np.float64)
             results.append(res)
         return results
