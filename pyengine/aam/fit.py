@@ -1146,11 +1146,11 @@ def _grey(img: np.ndarray) -> np.ndarray:
         import cv2
 
         # the RGB channels as a contiguous float32 image, then the weighted sum: for RGBA (the
-        # pipeline's frames) cv2 drops the alpha first (uint8, GIL released) and the cast runs on
-        # contiguous memory (numpy's cast of the strided 3-of-4 channels was ~0.35 ms of a 480p fit);
-        # the same float32 values go into the same transform either way
-        rgb = cv2.cvtColor(a, cv2.COLOR_RGBA2RGB) if a.shape[2] == 4 else np.ascontiguousarray(a[..., :3])
-        g = cv2.transform(rgb.astype(np.float32), _GREY)
+        # pipeline's frames) cv2 drops the alpha first (uint8, GIL released) so that the cast runs on
+        # contiguous pixels (numpy's cast of the strided 3-of-4 channels was ~0.35 ms of a 480p fit;
+        # RGB crops cast fast as they are); the same float32 values go into the same transform
+        rgb = cv2.cvtColor(a, cv2.COLOR_RGBA2RGB) if a.shape[2] == 4 else a[..., :3]
+        g = cv2.transform(np.ascontiguousarray(rgb, dtype=np.float32), _GREY)
         return g.reshape(a.shape[:2])
     return to_grey(a).astype(np.float32)
 
