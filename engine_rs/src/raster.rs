@@ -54,8 +54,10 @@ impl<'a> Tex<'a> {
         // NaN clamps to NaN and casts to 0: still in bounds
         let x = x.clamp(0.0, self.xmax);
         let y = y.clamp(0.0, self.ymax);
-        let x0 = (x as usize).min(self.x0max);
-        let y0 = (y as usize).min(self.y0max);
+        // (via i32: the value is clamped to [0, max] or NaN, which both casts map to the same
+        // integer, and f32 -> i32 is one instruction where f32 -> usize is a branchy sequence)
+        let x0 = (x as i32 as usize).min(self.x0max);
+        let y0 = (y as i32 as usize).min(self.y0max);
         ((y0 * self.w + x0) * 4, x - x0 as f32, y - y0 as f32)
     }
 
@@ -170,15 +172,14 @@ fn shade_row_sse2<const COLOR: bool>(
                 _mm_setr_ps(m[3], m[7], m[11], 1.0),
             ]
         });
-        for (k, px) in row.chunks_exact_mut(4).enumerate() {
-            let kf = k as f32;
-            let (i, fx, fy) = tex.footprint(u0 + du * kf, v0 + dv * kf);
+        // one pixel's shading from its footprint (`return` leaves the pixel as it is)
+        let shade = |px: &mut [u8], i: usize, fx: f32, fy: f32| {
             let t = _mm_loadl_epi64(base.add(i) as *const __m128i);
             let b = _mm_loadl_epi64(base.add(i + tex.dy) as *const __m128i);
             if _mm_cvtsi128_si64(_mm_or_si128(t, b)) == 0 {
                 // four transparent black texels: the sample is 0 whatever the colour matrix
                 // and keep mask do, and source-over of 0 leaves the pixel as it is
-                continue;
+                return;
             }
             let t = _mm_unpacklo_epi8(t, zero);
             let b = _mm_unpacklo_epi8(b, zero);
@@ -214,6 +215,49 @@ fn shade_row_sse2<const COLOR: bool>(
             let o = _mm_cvttps_epi32(o);
             let o = _mm_packus_epi16(_mm_packs_epi32(o, zero), zero);
             (px.as_mut_ptr() as *mut u32).write_unaligned(_mm_cvtsi128_si32(o) as u32);
+        };
+        // the footprints of four pixels at a time: the same arithmetic as `Tex::footprint`, lane
+        // by lane (u = u0 + du·k, clamped with NaN kept, truncated, the corner clamped, the
+        // fractions), so the results are bit-identical to the portable kernel's
+        let (xmax, ymax) = (_mm_set1_ps(tex.xmax), _mm_set1_ps(tex.ymax));
+        let (x0max, y0max) = (_mm_set1_ps(tex.x0max as f32), _mm_set1_ps(tex.y0max as f32));
+        let (u0v, v0v, duv, dvv) = (
+            _mm_set1_ps(u0),
+            _mm_set1_ps(v0),
+            _mm_set1_ps(du),
+            _mm_set1_ps(dv),
+        );
+        let zerof = _mm_setzero_ps();
+        let corner = |c: __m128, cmax: __m128, c0max: __m128| {
+            // clamp(c, 0, max) keeping NaN (max/min return their second operand on NaN)
+            let c = _mm_min_ps(cmax, _mm_max_ps(zerof, c));
+            // `c as i32 as usize` (NaN -> 0), then `.min(c0max)`, as floats (exact: small integers)
+            let t = _mm_and_ps(_mm_cvtepi32_ps(_mm_cvttps_epi32(c)), _mm_cmpord_ps(c, c));
+            let t = _mm_min_ps(t, c0max);
+            (_mm_sub_ps(c, t), _mm_cvttps_epi32(t))
+        };
+        let mut quads = row.chunks_exact_mut(16);
+        let mut k = 0usize;
+        for quad in &mut quads {
+            let kf = _mm_add_ps(_mm_set1_ps(k as f32), _mm_setr_ps(0.0, 1.0, 2.0, 3.0));
+            let (fxv, x0v) = corner(_mm_add_ps(u0v, _mm_mul_ps(duv, kf)), xmax, x0max);
+            let (fyv, y0v) = corner(_mm_add_ps(v0v, _mm_mul_ps(dvv, kf)), ymax, y0max);
+            let (mut fx, mut fy, mut x0, mut y0) = ([0f32; 4], [0f32; 4], [0i32; 4], [0i32; 4]);
+            _mm_storeu_ps(fx.as_mut_ptr(), fxv);
+            _mm_storeu_ps(fy.as_mut_ptr(), fyv);
+            _mm_storeu_si128(x0.as_mut_ptr() as *mut __m128i, x0v);
+            _mm_storeu_si128(y0.as_mut_ptr() as *mut __m128i, y0v);
+            for (l, px) in quad.chunks_exact_mut(4).enumerate() {
+                let i = (y0[l] as usize * tex.w + x0[l] as usize) * 4;
+                shade(px, i, fx[l], fy[l]);
+            }
+            k += 4;
+        }
+        for px in quads.into_remainder().chunks_exact_mut(4) {
+            let kf = k as f32;
+            let (i, fx, fy) = tex.footprint(u0 + du * kf, v0 + dv * kf);
+            shade(px, i, fx, fy);
+            k += 1;
         }
     }
 }
