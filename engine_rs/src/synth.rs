@@ -80,8 +80,10 @@ fn bilinear(img: &Image<'_>, x: f64, y: f64, out: &mut [f32]) {
     } else {
         y.clamp(0.0, (h - 1) as f64)
     };
-    let x0 = (x as usize).min(w.saturating_sub(2));
-    let y0 = (y as usize).min(h.saturating_sub(2));
+    // (via i32: x, y are clamped to the frame, NaN mapped to 0 above, and f64 -> i32 is one
+    // instruction where f64 -> usize is a branchy sequence; frames are far below 2^31 pixels)
+    let x0 = (x as i32 as usize).min(w.saturating_sub(2));
+    let y0 = (y as i32 as usize).min(h.saturating_sub(2));
     let (fx, fy) = ((x - x0 as f64) as f32, (y - y0 as f64) as f32);
     let i = (y0 * w + x0) * ch;
     let dx = if w > 1 { ch } else { 0 };
