@@ -91,7 +91,8 @@ def test_fits_through_ctypes_and_through_pyopencl_are_identical(setup, robust):
     least squares and robust (whose residual is read back from the device too)."""
     model, imgs, truths = setup
     fast = fit.Fitter(model, backend="opencl", robust=robust)
-    assert fast.kernels.transfer is not None and fast.kernels.launch is not None
+    if fast.kernels.transfer is None or fast.kernels.launch is None:
+        pytest.skip("no ctypes path (PYENGINE_GIL_FREE_LAUNCH=0 or no OpenCL library loadable through ctypes)")
     ref = _reference_path(fit.Fitter(model, backend="opencl", robust=robust))
     rng = np.random.default_rng(17)
     inits = [perturb(model, s, rng, 0.08, 8.0, 0.06) for s in truths]
