@@ -39,27 +39,34 @@ def _pair(model, **kw):
     return occlusion.OcclusionTracker(model, native=True, **kw), occlusion.OcclusionTracker(model, native=False, **kw)
 
 
-def test_tracked_scene_with_a_hand_gives_the_same_masks(tracking_model):
-    """bench look's hand scene (a palm and fingers sliding over the lower face), tracked with the
-    robust fit: every frame's mask, with the colour cue and the memory in time, is the
-    reference's; the frame masks and keep grids downstream are then the same too."""
+def tracked_hand_scene(model, n: int, rng):
+    """bench look's hand scene (a palm and fingers sliding over the lower face) of ``n`` frames,
+    tracked with the engine's robust fit: ``(frame index, image, TrackResult)`` per frame."""
     from pyengine.aam.track import Tracker
-    from pyengine.avatar.transfer import _part, frame_keep
     from pyengine.engine import OCCLUSION_ROBUST
     from pyengine.tools import bench_look, synth
 
     from .conftest import TRACK_SIZE
 
+    tr = Tracker(model, robust=OCCLUSION_ROBUST)
+    for i, (f, p) in enumerate(synth.performance("alice", n_frames=n, seed=1, size=TRACK_SIZE)):
+        m, col = bench_look._hand(TRACK_SIZE, p, i / (n - 1), rng)
+        img = bench_look._paste(f, m, col, rng)
+        yield i, img, tr.step(img)
+
+
+def test_tracked_scene_with_a_hand_gives_the_same_masks(tracking_model):
+    """bench look's hand scene (a palm and fingers sliding over the lower face), tracked with the
+    robust fit: every frame's mask, with the colour cue and the memory in time, is the
+    reference's; the frame masks and keep grids downstream are then the same too."""
+    from pyengine.avatar.transfer import _part, frame_keep
+
     rng = np.random.default_rng(0)
-    tr = Tracker(tracking_model, robust=OCCLUSION_ROBUST)
     lv = tracking_model.levels[0]
     nat, ref = _pair(tracking_model)
     masked = 0
     n = 12
-    for i, (f, p) in enumerate(synth.performance("alice", n_frames=n, seed=1, size=TRACK_SIZE)):
-        m, col = bench_look._hand(TRACK_SIZE, p, i / (n - 1), rng)
-        img = bench_look._paste(f, m, col, rng)
-        r = tr.step(img)
+    for i, img, r in tracked_hand_scene(tracking_model, n, rng):
         fr = r.fit if r.tracked else None
         a, b = nat.update(fr, lv, img), ref.update(fr, lv, img)
         _same(a, b, f"frame {i}")

@@ -208,11 +208,8 @@ def test_an_occlusion_tracker_prepared_at_construction_gives_the_masks_of_one_pr
     the masks frame by frame on a hand scene are those of a tracker whose pass is made lazily by
     its first update (the old behaviour), and the level's geometry is already cached."""
     from pyengine.aam import occlusion
-    from pyengine.aam.track import Tracker
-    from pyengine.engine import OCCLUSION_ROBUST
-    from pyengine.tools import bench_look, synth
 
-    from .conftest import TRACK_SIZE
+    from .test_occl_native import tracked_hand_scene
 
     if native and not occlusion.native_available():
         pytest.skip("the Rust extension lacks OcclusionPass")
@@ -224,12 +221,8 @@ def test_an_occlusion_tracker_prepared_at_construction_gives_the_masks_of_one_pr
     lazy = occlusion.OcclusionTracker(tracking_model, native=native)
     lazy._pass = None  # as before: made by the first update
     rng = np.random.default_rng(0)
-    tr = Tracker(tracking_model, robust=OCCLUSION_ROBUST)
     masked, n = 0, 8
-    for i, (f, p) in enumerate(synth.performance("alice", n_frames=n, seed=1, size=TRACK_SIZE)):
-        m, col = bench_look._hand(TRACK_SIZE, p, i / (n - 1), rng)
-        img = bench_look._paste(f, m, col, rng)
-        r = tr.step(img)
+    for i, img, r in tracked_hand_scene(tracking_model, n, rng):
         fr = r.fit if r.tracked else None
         a, b = prepared.update(fr, lv, img), lazy.update(fr, lv, img)
         assert (a is None) == (b is None), f"frame {i}"
