@@ -215,6 +215,23 @@ def composite_reference(frame: np.ndarray, layers: list[Layer]) -> None:
             frame[ys, xs] = np.clip(np.rint(out), 0, 255).astype(np.uint8)
 
 
+def remembered(cache: dict, arrays: tuple, make, limit: int = 64):
+    """``make()`` for ``arrays`` remembered by their identities, where every one of them is
+    read-only and owns its data (nothing can change it: the meshes every frame's layers share);
+    ``None`` (nothing made) otherwise. ``cache`` is the caller's dict, cleared past ``limit``."""
+    if not all(isinstance(a, np.ndarray) and not a.flags.writeable and a.base is None for a in arrays):
+        return None
+    key = tuple(id(a) for a in arrays)
+    hit = cache.get(key)
+    if hit is not None and all(x is a for x, a in zip(hit[0], arrays)):
+        return hit[1]
+    if len(cache) > limit:
+        cache.clear()
+    value = make()
+    cache[key] = (arrays, value)
+    return value
+
+
 _RANGES: dict = {}
 
 
@@ -222,14 +239,8 @@ def _index_range(tri: np.ndarray) -> tuple[int, int]:
     """``(tri.min(), tri.max())``, remembered for the read-only meshes every frame's layers share
     (the canonical grid's, the band's, the quad): two reductions less per layer and frame. A
     writeable array or a view is looked at every time (it could change)."""
-    if tri.flags.writeable or tri.base is not None:  # (a view: its base could be written through)
-        return int(tri.min()), int(tri.max())
-    hit = _RANGES.get(id(tri))
-    if hit is None or hit[0] is not tri:
-        if len(_RANGES) > 64:
-            _RANGES.clear()
-        hit = _RANGES[id(tri)] = (tri, int(tri.min()), int(tri.max()))
-    return hit[1], hit[2]
+    hit = remembered(_RANGES, (tri,), lambda: (int(tri.min()), int(tri.max())))
+    return (int(tri.min()), int(tri.max())) if hit is None else hit
 
 
 _MESHES: dict = {}
@@ -238,22 +249,14 @@ _MESHES: dict = {}
 def _mesh_checked(src, triangles) -> bool:
     """Whether ``src`` ((n, 2) float32) and ``triangles`` ((T, 3) int32, indices in 0..n) are a
     valid, read-only mesh (arrays owning their data, C-contiguous), remembered per pair."""
-    if not (isinstance(src, np.ndarray) and isinstance(triangles, np.ndarray)):
-        return False
-    key = (id(src), id(triangles))
-    hit = _MESHES.get(key)
-    if hit is not None and hit[0] is src and hit[1] is triangles:
-        return True
-    for a in (src, triangles):
-        if a.flags.writeable or a.base is not None or not a.flags.c_contiguous:
+
+    def check() -> bool:
+        if not (src.flags.c_contiguous and triangles.flags.c_contiguous):
             return False
-    if src.dtype != np.float32 or src.ndim != 2 or src.shape[1] != 2:
-        return False
-    if triangles.dtype != np.int32 or triangles.ndim != 2 or triangles.shape[1] != 3:
-        return False
-    if triangles.size and (int(triangles.min()) < 0 or int(triangles.max()) >= len(src)):
-        return False
-    if len(_MESHES) > 64:
-        _MESHES.clear()
-    _MESHES[key] = (src, triangles)
-    return True
+        if src.dtype != np.float32 or src.ndim != 2 or src.shape[1] != 2:
+            return False
+        if triangles.dtype != np.int32 or triangles.ndim != 2 or triangles.shape[1] != 3:
+            return False
+        return not triangles.size or (int(triangles.min()) >= 0 and int(triangles.max()) < len(src))
+
+    return bool(remembered(_MESHES, (src, triangles), check))

@@ -37,7 +37,7 @@ from ..errors import AvatarSpecError
 from ..native import native_function
 from ..options import COLOR_FACES, MODES
 from . import colour, native_transfer
-from .render import Layer, composite_reference, premultiply
+from .render import Layer, composite_reference, premultiply, remembered
 from .spec import SOURCE, load_avatar_models, parse_avatar_spec, spec_label
 
 # --------------------------------------------------------------------------
@@ -1388,14 +1388,9 @@ _USED: dict = {}
 def _used_vertices(triangles) -> np.ndarray:
     """``np.unique(triangles)``, remembered for the few meshes used every frame."""
     tri = np.asarray(triangles)
-    if not tri.flags.writeable and tri.base is None:  # a shared read-only mesh: by identity
-        hit = _USED.get(id(tri))
-        if hit is not None and hit[0] is tri:
-            return hit[1]
-        if len(_USED) > 32:
-            _USED.clear()
-        hit = _USED[id(tri)] = (tri, np.unique(tri))
-        return hit[1]
+    hit = remembered(_USED, (tri,), lambda: np.unique(tri), limit=32)  # a shared read-only mesh: by identity
+    if hit is not None:
+        return hit
     key = (tri.shape, tri.dtype.str, tri.tobytes())
     hit = _USED.get(key)
     if hit is None:
