@@ -158,13 +158,16 @@ class CloneSynth:
     """Clone-mode texture synthesis of an avatar's components (Eq. 14–15),
     the matrices registered once (``pyengine.avatar.native_transfer``)."""
 
-    def __init__(self, components: Sequence[tuple], n_points: int) -> None:
+    def __init__(self, components: Sequence[tuple], n_points: int, quantize: bool = True) -> None:
         """``components``: per component ``(box_h, box_w, vertices (Np, 3)
         int32, weights (Np, 3) float32, project (k_i, 3 Np) float32, offset
         (k_i,) float64, texture_map (k_o, k_i) float64, rows (Nr,) int32 (the
         box pixels with a texture, increasing), rebuild (k_o + 1, 3 Nr)
         float32 (their RGB), alpha_hard, alpha_blend (box_h * box_w * 4,)
-        float32)``."""
+        float32)``. ``quantize`` (default): the eigentexture rows of ``rebuild``
+        are kept as int16 with a float32 scale per row (each value within half a
+        step, max |row| / 65534, of the float32 one; the mean row and the
+        projector stay float32), half the per-frame stream of those rows."""
 
     def run(
         self, frame: NDArray[np.uint8], points: NDArray[np.float64], blend: bool

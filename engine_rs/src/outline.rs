@@ -246,17 +246,21 @@ pub fn blur(cells: &mut Cells, kernel: &[f32]) {
     let r = kernel.len() / 2;
     let src = &cells.values;
     let mut tmp = vec![0f32; nx * ny];
+    // x: tap by tap over the whole row (vectorised), which adds each output's terms in the same
+    // order as a loop over its inputs from the left (input j + t - r for taps t = 0, 1, ...)
     for i in 0..ny {
         let row = &src[i * nx..(i + 1) * nx];
         let out = &mut tmp[i * nx..(i + 1) * nx];
-        for (j, o) in out.iter_mut().enumerate() {
-            let lo = j.saturating_sub(r);
-            let hi = (j + r + 1).min(nx);
-            let mut s = 0f32;
-            for (jj, &v) in row.iter().enumerate().take(hi).skip(lo) {
-                s += kernel[jj + r - j] * v;
+        for (t, &k) in kernel.iter().enumerate() {
+            // outputs j with 0 <= j + t - r < nx
+            let (j0, j1) = (r.saturating_sub(t), (nx + r).saturating_sub(t).min(nx));
+            if j0 >= j1 {
+                continue;
             }
-            *o = s;
+            let inp = &row[j0 + t - r..j1 + t - r];
+            for (o, &v) in out[j0..j1].iter_mut().zip(inp) {
+                *o += k * v;
+            }
         }
     }
     let out = &mut cells.values;
@@ -368,6 +372,53 @@ mod tests {
                 + t * (-0.284496736 + t * (1.421413741 + t * (-1.453152027 + t * 1.061405429))));
         let erf = 1.0 - poly * (-z * z).exp();
         0.5 * (1.0 + if x < 0.0 { -erf } else { erf })
+    }
+
+    /// The x pass tap by tap adds each output's terms in the order of a loop over its
+    /// inputs: bit-identical to that loop (the pass as first written), any width.
+    #[test]
+    fn blur_rows_match_a_loop_over_the_inputs() {
+        for (nx, ny, s) in [
+            (37usize, 5usize, 3.0f64),
+            (5, 4, 3.0),
+            (1, 3, 1.0),
+            (120, 2, 0.4),
+        ] {
+            let values: Vec<f32> = (0..nx * ny)
+                .map(|k| ((k * 7919 % 113) as f32) / 113.0)
+                .collect();
+            let kernel = gaussian_kernel(s);
+            let r = kernel.len() / 2;
+            let mut cells = Cells {
+                x0: 0.0,
+                y0: 0.0,
+                c: 1.0,
+                nx,
+                ny,
+                values: values.clone(),
+            };
+            blur(&mut cells, &kernel);
+            // the reference: x by a loop over each output's inputs, then y as `blur` does
+            let mut tmp = vec![0f32; nx * ny];
+            for i in 0..ny {
+                for j in 0..nx {
+                    let mut acc = 0f32;
+                    for jj in j.saturating_sub(r)..(j + r + 1).min(nx) {
+                        acc += kernel[jj + r - j] * values[i * nx + jj];
+                    }
+                    tmp[i * nx + j] = acc;
+                }
+            }
+            let mut want = vec![0f32; nx * ny];
+            for i in 0..ny {
+                for ii in i.saturating_sub(r)..(i + r + 1).min(ny) {
+                    for j in 0..nx {
+                        want[i * nx + j] += kernel[ii + r - i] * tmp[ii * nx + j];
+                    }
+                }
+            }
+            assert_eq!(cells.values, want, "{nx} x {ny}");
+        }
     }
 
     #[test]

@@ -496,9 +496,12 @@ impl CloneSynth {
     /// (k_i,) float64, texture_map (k_o, k_i) float64, rows (Nr,) int32 (the
     /// box pixels with a texture), rebuild (k_o + 1, 3 Nr) float32 (their
     /// RGB), alpha_hard and alpha_blend (box_h * box_w * 4,) float32)`;
-    /// `n_points`: landmarks per shape (68).
+    /// `n_points`: landmarks per shape (68); `quantize` (default): keep the
+    /// eigentexture rows of `rebuild` as int16 with a scale per row
+    /// (`engine_rs::synth::CloneComponent::pack`), else the float32 matrices.
     #[new]
-    fn new(components: &Bound<'_, PyAny>, n_points: usize) -> PyResult<Self> {
+    #[pyo3(signature = (components, n_points, quantize = true))]
+    fn new(components: &Bound<'_, PyAny>, n_points: usize, quantize: bool) -> PyResult<Self> {
         let seq = components
             .cast::<PySequence>()
             .map_err(|_| value_error("components: expected a sequence of tuples".into()))?;
@@ -589,10 +592,11 @@ impl CloneSynth {
                 rows: rows.iter().map(|&r| r as u32).collect(),
                 rebuild,
                 alpha: [hard, blend],
+                packed: None,
             };
             comp.validate(n_points)
                 .map_err(|e| value_error(format!("component {ci}: {e}")))?;
-            comps.push(comp);
+            comps.push(if quantize { comp.pack() } else { comp });
         }
         Ok(CloneSynth { comps, n_points })
     }
@@ -671,7 +675,8 @@ impl CloneSynth {
         self.comps
             .iter()
             .map(|c| {
-                4 * (c.project.len() + c.rebuild.len() + c.alpha[0].len() + c.alpha[1].len())
+                c.matrix_bytes()
+                    + 4 * (c.alpha[0].len() + c.alpha[1].len())
                     + 8 * (c.offset.len() + c.texture_map.len())
                     + 16 * c.probe_vertices.len()
                     + 4 * c.rows.len()

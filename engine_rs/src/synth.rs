@@ -18,6 +18,18 @@
 //!
 //! The matrices are registered once ([`CloneComponent`]); [`CloneComponent::run`]
 //! allocates only its outputs.
+//!
+//! [`CloneComponent::pack`] stores the eigentexture rows of `rebuild` (not
+//! its mean row) as int16 with one scale per row
+//! (`q = round(v / s)`, `s = max |v| / 32767`), the mean row as float32: the
+//! per-frame stream through memory is half the float32 one (issue 14: at
+//! 1080p the synthesis is mostly that stream), and each value is within
+//! `s / 2` of the float32 one (relative to the row's largest value 1.5e-5,
+//! ~30× finer than float16's 2⁻¹¹); the scale goes into the row's
+//! coefficient, so the inner loop is one int16 → float32 conversion, a
+//! multiply and an add, which the compiler vectorises. The projector stays
+//! float32: λ_I sums tens of thousands of its products, where int16 steps
+//! added up to 0.2 % of λ.
 
 /// An RGB(A) uint8 image, row-major, `channels` 3 or 4 (only RGB is read).
 #[derive(Clone, Copy, Debug)]
@@ -48,6 +60,63 @@ pub struct CloneComponent {
     pub rebuild: Vec<f32>,
     /// `[hard edges, blended]`, each `box_h · box_w · 4`.
     pub alpha: [Vec<f32>; 2],
+    /// `rebuild` packed by [`CloneComponent::pack`] (then `rebuild` is empty), or `None`: the
+    /// float32 matrix above is used as it is.
+    pub packed: Option<Packed>,
+}
+
+/// int16 rows with one float32 scale each (see the module docs).
+#[derive(Clone, Debug, Default)]
+pub struct QuantRows {
+    pub values: Vec<i16>,
+    pub scale: Vec<f32>,
+    pub cols: usize,
+}
+
+impl QuantRows {
+    /// `data`: `rows` rows of `cols` values, row-major.
+    pub fn new(data: &[f32], cols: usize) -> QuantRows {
+        let rows = data.len().checked_div(cols).unwrap_or(0);
+        let mut values = Vec::with_capacity(rows * cols);
+        let mut scale = Vec::with_capacity(rows);
+        for row in data.chunks_exact(cols.max(1)).take(rows) {
+            let peak = row.iter().fold(0f32, |m, v| m.max(v.abs()));
+            let s = if peak > 0.0 && peak.is_finite() {
+                peak / 32767.0
+            } else {
+                1.0
+            };
+            let inv = 1.0 / s as f64;
+            values.extend(
+                row.iter()
+                    .map(|&v| (v as f64 * inv).round().clamp(-32767.0, 32767.0) as i16),
+            );
+            scale.push(s);
+        }
+        QuantRows {
+            values,
+            scale,
+            cols,
+        }
+    }
+
+    pub fn row(&self, k: usize) -> &[i16] {
+        &self.values[k * self.cols..(k + 1) * self.cols]
+    }
+
+    /// The value row `k`, column `j` stands for.
+    pub fn get(&self, k: usize, j: usize) -> f32 {
+        self.values[k * self.cols + j] as f32 * self.scale[k]
+    }
+}
+
+/// A component's per-frame matrices as [`CloneComponent::pack`] stores them.
+#[derive(Clone, Debug, Default)]
+pub struct Packed {
+    /// `rebuild`'s first `k_o` rows (the eigentextures).
+    pub modes: QuantRows,
+    /// `rebuild`'s last row (the mean), float32.
+    pub mean: Vec<f32>,
 }
 
 /// What [`CloneComponent::run`] returns.
@@ -101,6 +170,28 @@ fn bilinear(img: &Image<'_>, x: f64, y: f64, out: &mut [f32]) {
         let bot = p10 + (p11 - p10) * fx;
         *o = top + (bot - top) * fy;
     }
+}
+
+/// `Σ row · t` with 8 partial sums in float32 blocks of 256, added in float64.
+#[inline(always)]
+fn dot_blocks(row: &[f32], t: &[f32]) -> f64 {
+    let mut acc = 0f64;
+    for (rc, tc) in row.chunks(256).zip(t.chunks(256)) {
+        let mut part = [0f32; 8];
+        let mut ri = rc.chunks_exact(8);
+        let mut ti = tc.chunks_exact(8);
+        for (r8, t8) in (&mut ri).zip(&mut ti) {
+            for l in 0..8 {
+                part[l] += r8[l] * t8[l];
+            }
+        }
+        let mut s: f64 = part.iter().map(|&p| p as f64).sum();
+        for (r, t) in ri.remainder().iter().zip(ti.remainder()) {
+            s += (*r as f64) * (*t as f64);
+        }
+        acc += s;
+    }
+    acc
 }
 
 /// OpenCV's `saturate_cast<uchar>(float)`: round half to even, saturate.
@@ -180,6 +271,28 @@ impl CloneComponent {
         Ok(())
     }
 
+    /// Pack `rebuild`'s eigentexture rows as int16 (see the module docs); call after
+    /// [`CloneComponent::validate`]. The float32 `rebuild` is dropped.
+    pub fn pack(mut self) -> CloneComponent {
+        let m = 3 * self.rows.len();
+        let ko = self.k_out();
+        let packed = Packed {
+            modes: QuantRows::new(&self.rebuild[..ko * m], m),
+            mean: self.rebuild[ko * m..].to_vec(),
+        };
+        self.rebuild = Vec::new();
+        self.packed = Some(packed);
+        self
+    }
+
+    /// Bytes of the registered matrices (the float32 ones or the packed ones).
+    pub fn matrix_bytes(&self) -> usize {
+        let packed = self.packed.as_ref().map_or(0, |p| {
+            2 * p.modes.values.len() + 4 * (p.modes.scale.len() + p.mean.len())
+        });
+        4 * (self.project.len() + self.rebuild.len()) + packed
+    }
+
     /// One frame: `points` are the frame's landmarks (`x, y` pairs, frame
     /// pixels); `blend` picks the blended alpha (Eq. 17) or the hard one.
     pub fn run(&self, frame: &Image<'_>, points: &[f64], blend: bool) -> CloneOutput {
@@ -203,27 +316,7 @@ impl CloneComponent {
         // λ_I = P t − o
         let m = 3 * np;
         let lambda: Vec<f64> = (0..self.k_in())
-            .map(|i| {
-                let row = &self.project[i * m..(i + 1) * m];
-                // 8 partial sums in f32 blocks of 256, added in f64
-                let mut acc = 0f64;
-                for (rc, tc) in row.chunks(256).zip(samples.chunks(256)) {
-                    let mut part = [0f32; 8];
-                    let mut ri = rc.chunks_exact(8);
-                    let mut ti = tc.chunks_exact(8);
-                    for (r8, t8) in (&mut ri).zip(&mut ti) {
-                        for l in 0..8 {
-                            part[l] += r8[l] * t8[l];
-                        }
-                    }
-                    let mut s: f64 = part.iter().map(|&p| p as f64).sum();
-                    for (r, t) in ri.remainder().iter().zip(ti.remainder()) {
-                        s += (*r as f64) * (*t as f64);
-                    }
-                    acc += s;
-                }
-                acc - self.offset[i]
-            })
+            .map(|i| dot_blocks(&self.project[i * m..(i + 1) * m], &samples) - self.offset[i])
             .collect();
         // Eq. 15 and the mean row's 1
         let (ki, ko) = (self.k_in(), self.k_out());
@@ -241,10 +334,26 @@ impl CloneComponent {
         while start < m {
             let end = (start + BLOCK).min(m);
             let yb = &mut y[start..end];
-            for (o, &c) in coef.iter().enumerate() {
-                let rb = &self.rebuild[o * m + start..o * m + end];
-                for (yv, r) in yb.iter_mut().zip(rb) {
-                    *yv += c * r;
+            match &self.packed {
+                Some(p) => {
+                    for (o, &c) in coef[..ko].iter().enumerate() {
+                        let c = c * p.modes.scale[o];
+                        let rb = &p.modes.row(o)[start..end];
+                        for (yv, &q) in yb.iter_mut().zip(rb) {
+                            *yv += c * q as f32;
+                        }
+                    }
+                    for (yv, r) in yb.iter_mut().zip(&p.mean[start..end]) {
+                        *yv += r;
+                    }
+                }
+                None => {
+                    for (o, &c) in coef.iter().enumerate() {
+                        let rb = &self.rebuild[o * m + start..o * m + end];
+                        for (yv, r) in yb.iter_mut().zip(rb) {
+                            *yv += c * r;
+                        }
+                    }
                 }
             }
             start = end;
@@ -309,6 +418,7 @@ mod tests {
                 vec![1.0; 8],
                 vec![0.5, 0.5, 0.5, 128.0 / 255.0, 1.0, 1.0, 1.0, 1.0],
             ],
+            packed: None,
         };
         comp.validate(3).unwrap();
         let out = comp.run(&img, &pts, true);
@@ -340,6 +450,139 @@ mod tests {
         // the second pixel's red saturates at 255 (100 c + 250 > 255)
         assert_eq!(out.box_values[4], 255.0);
         assert_eq!(out.texture[4], 255);
+    }
+
+    /// A component with random matrices of a realistic spread.
+    fn random_component(seed: u64) -> (CloneComponent, Vec<u8>, Vec<f64>) {
+        let mut state = seed;
+        let mut rnd = move || {
+            // xorshift64*: uniform in [0, 1)
+            state ^= state >> 12;
+            state ^= state << 25;
+            state ^= state >> 27;
+            (state.wrapping_mul(0x2545_f491_4f6c_dd1d) >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let (w, h) = (40usize, 30usize);
+        let frame: Vec<u8> = (0..w * h * 3).map(|_| (rnd() * 255.0) as u8).collect();
+        let pts: Vec<f64> = (0..6)
+            .map(|k| {
+                if k % 2 == 0 {
+                    5.0 + 30.0 * rnd()
+                } else {
+                    5.0 + 20.0 * rnd()
+                }
+            })
+            .collect();
+        let np = 50;
+        let (bh, bw) = (6usize, 7usize);
+        let rows: Vec<u32> = (0..(bh * bw) as u32).filter(|r| r % 5 != 0).collect();
+        let (ki, ko) = (4, 5);
+        let m = 3 * rows.len();
+        let mut rebuild: Vec<f32> = (0..ko * m).map(|_| (rnd() as f32 - 0.5) * 0.2).collect();
+        rebuild.extend((0..m).map(|_| 40.0 + 180.0 * rnd() as f32));
+        let comp = CloneComponent {
+            box_h: bh,
+            box_w: bw,
+            probe_vertices: (0..np).map(|_| [0, 1, 2]).collect(),
+            probe_weights: (0..np)
+                .map(|_| {
+                    let (a, b) = (rnd() as f32 * 0.5, rnd() as f32 * 0.5);
+                    [a, b, 1.0 - a - b]
+                })
+                .collect(),
+            project: (0..ki * 3 * np)
+                .map(|_| (rnd() as f32 - 0.5) * 0.1)
+                .collect(),
+            offset: (0..ki).map(|_| rnd() * 10.0).collect(),
+            texture_map: (0..ko * ki).map(|_| (rnd() - 0.5) * 40.0).collect(),
+            rows,
+            rebuild,
+            alpha: [
+                (0..bh * bw * 4).map(|_| rnd() as f32).collect(),
+                (0..bh * bw * 4).map(|_| rnd() as f32).collect(),
+            ],
+            packed: None,
+        };
+        comp.validate(3).unwrap();
+        (comp, frame, pts)
+    }
+
+    #[test]
+    fn quant_rows_are_within_half_a_step() {
+        let data: Vec<f32> = (0..300)
+            .map(|k| ((k * 37 % 101) as f32 - 50.0) * 0.013)
+            .collect();
+        let q = QuantRows::new(&data, 100);
+        assert_eq!(q.scale.len(), 3);
+        for k in 0..3 {
+            let row = &data[k * 100..(k + 1) * 100];
+            let peak = row.iter().fold(0f32, |a, v| a.max(v.abs()));
+            assert!((q.scale[k] - peak / 32767.0).abs() <= 1e-12);
+            assert!(q.row(k).iter().any(|v| v.unsigned_abs() == 32767));
+            for (j, &v) in row.iter().enumerate() {
+                // (half a step, and float32 rounding of the product)
+                assert!(
+                    (q.get(k, j) - v).abs() <= 0.5 * q.scale[k] + 2e-7 * v.abs(),
+                    "{k} {j}"
+                );
+            }
+        }
+        // a row of zeros stays zeros
+        let z = QuantRows::new(&[0.0; 8], 4);
+        assert!(z.values.iter().all(|&v| v == 0));
+    }
+
+    /// The packed matrices give Eq. 14–15 within the bound their steps allow.
+    #[test]
+    fn packed_matches_float32_within_its_steps() {
+        for seed in 1..6u64 {
+            let (comp, frame, pts) = random_component(seed);
+            let img = Image {
+                data: &frame,
+                width: 40,
+                height: 30,
+                channels: 3,
+            };
+            let a = comp.run(&img, &pts, true);
+            let packed = comp.clone().pack();
+            assert!(packed.rebuild.is_empty() && packed.project == comp.project);
+            assert!(packed.matrix_bytes() < comp.matrix_bytes());
+            let b = packed.run(&img, &pts, true);
+            assert_eq!(a.samples, b.samples);
+            let p = packed.packed.as_ref().unwrap();
+            assert_eq!(a.lambda, b.lambda); // (the projector is not packed)
+                                            // the box: |Δx| <= Σ_o |c_o| · step_o / 2
+            let ko = comp.k_out();
+            let m = 3 * comp.rows.len();
+            let coef: Vec<f64> = (0..ko)
+                .map(|o| {
+                    (0..comp.k_in())
+                        .map(|i| comp.texture_map[o * comp.k_in() + i] * b.lambda[i])
+                        .sum()
+                })
+                .collect();
+            for (j, &r) in comp.rows.iter().enumerate() {
+                for ch in 0..3 {
+                    let col = 3 * j + ch;
+                    let exact: f64 = (0..ko)
+                        .map(|o| coef[o] * comp.rebuild[o * m + col] as f64)
+                        .sum::<f64>()
+                        + comp.rebuild[ko * m + col] as f64;
+                    let bound: f64 = (0..ko)
+                        .map(|o| coef[o].abs() * p.modes.scale[o] as f64 / 2.0)
+                        .sum::<f64>()
+                        + 1e-3;
+                    let got = b.box_values[4 * r as usize + ch] as f64;
+                    assert!(
+                        (got - exact.min(255.0)).abs() <= bound,
+                        "seed {seed} px {r}"
+                    );
+                }
+            }
+            for (ta, tb) in a.texture.iter().zip(&b.texture) {
+                assert!(ta.abs_diff(*tb) <= 1);
+            }
+        }
     }
 
     #[test]

@@ -62,12 +62,23 @@ def _probe_rows_reference(list_map, n: int) -> tuple[np.ndarray, np.ndarray]:
     return verts, weights
 
 
-def clone_synth(avatar):
+def clone_synth(avatar, quantize: bool = True):
     """The native synthesis of ``avatar``'s five components (in
-    ``COMPONENT_NAMES`` order), or None without the native module."""
+    ``COMPONENT_NAMES`` order), or None without the native module.
+    ``quantize`` (default): the eigentexture rows are kept as int16 with a scale
+    per row (``engine_rs::synth::CloneComponent::pack``; ``tests/test_hd_synth.py``
+    holds them to the float32 ones within their steps), else float32."""
     if not available():
         return None
     from .. import _native
+
+    return _native.CloneSynth(clone_components(avatar), N_POINTS, quantize)
+
+
+def clone_components(avatar) -> list[tuple]:
+    """:func:`clone_synth`'s registration tuples, one per component (``COMPONENT_NAMES`` order):
+    ``(h, w, vertices, weights, project, offset, texture_map, rows, rebuild, alpha_hard,
+    alpha_blend)``, the float32 matrices as the fast path has them."""
     from .transfer import _part
 
     comps = []
@@ -101,7 +112,7 @@ def clone_synth(avatar):
                 np.ascontiguousarray(part.alpha4[blended[c]].reshape(-1), dtype=np.float32),
             )
         )
-    return _native.CloneSynth(comps, N_POINTS)
+    return comps
 
 
 def run(synth, frame_rgb: np.ndarray, image_points: np.ndarray, blend: bool) -> dict:
