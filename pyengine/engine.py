@@ -146,7 +146,7 @@ class Engine:
     # ---- the pipeline steps (one thread each in `run`)
     @property
     def steps(self) -> list:
-        return [("track", self._track), ("transfer", self._transfer), ("composite", self._composite)]
+        return [("track", self._track), ("transfer", self._synthesis), ("composite", self._assemble_and_composite)]
 
     def _track(self, rgba, index, state):
         """Every person's shape in this frame: ``[(person index, shape), ...]``, or ``None`` when
@@ -183,13 +183,28 @@ class Engine:
         return found
 
     def _transfer(self, rgba, index, found):
-        layers = []
-        for k, shape, occ in found:
-            layers.extend(self.people[k].avatar.layers(rgba, shape, occlusion=occ, inside=True))
-        return layers
+        """The frame's layers (every person's)."""
+        return self._assembled(self._synthesis(rgba, index, found))
+
+    def _synthesis(self, rgba, index, found):
+        """The pipeline's transfer step: each person's synthesis and Eq. 16 (the avatars'
+        temporal filters stepped, in frame order), and a function per person that assembles their
+        layers (keep masks, forehead and openings' layers), which the composite step calls: at
+        HD the assembly is a third of the transfer's work, and the composite step has room for
+        it (the stages balanced)."""
+        return [self.people[k].avatar.layers(rgba, shape, occlusion=occ, inside=True, defer=True)
+                for k, shape, occ in found]  # fmt: skip
+
+    @staticmethod
+    def _assembled(plans) -> list:
+        return [layer for assemble in plans for layer in assemble()]
 
     def _composite(self, rgba, index, layers):
         return self.render(rgba, layers)
+
+    def _assemble_and_composite(self, rgba, index, plans):
+        """The pipeline's composite step: the layers assembled, then drawn."""
+        return self.render(rgba, self._assembled(plans))
 
     def analyse(self, rgb, index=None):
         """Track the face and transfer it: the layers to draw, or ``None``

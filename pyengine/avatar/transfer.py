@@ -936,13 +936,16 @@ class Avatar:
         return cache[c]
 
     def _fast(self, frame_rgb, image_points, mode: str, method: str, blend: bool, temporal: bool = False,
-              keep=None, inside: bool = False, occlusion=None, full_shape: bool = True) -> dict:  # fmt: skip
+              keep=None, inside: bool = False, occlusion=None, full_shape: bool = True,
+              defer: bool = False) -> dict:  # fmt: skip
         """One frame by the fast path: shape transfer, per component the
         sampled source (clone: the raster pixels, for λ_I only; reshape: the
         box, which is the texture), the premultiplied box texture, then
         Eq. 16's matrices from the same pixels the reference uses.
         ``full_shape`` False: the shape is :meth:`target_points` alone (``work["shape"]``
-        has only ``target_points``)."""
+        has only ``target_points``). ``defer``: ``work["layers"]`` is a function of no
+        arguments that assembles the layers (the keep masks, the forehead layers, the openings'
+        layer: the same ones, from this frame), for a later pipeline step to call."""
         import cv2
 
         pts = np.asarray(image_points, dtype=np.float64)
@@ -988,6 +991,14 @@ class Avatar:
             textures[c] = texture.reshape(part.h, part.w, 4)
         matrices, fmed = self._fast_colour(boxes, samples.pop("source_skin", None), mode, method, temporal,
                                            forehead=self.forehead_blend)  # fmt: skip
+        assemble = partial(self._assemble, frame_rgb, pts, sh, textures, boxes, matrices, fmed, keep, inside,
+                           occlusion)  # fmt: skip
+        layers = assemble if defer else assemble()
+        return {"shape": sh, "samples": samples, "lambda": lam, "matrices": matrices, "layers": layers}
+
+    def _assemble(self, frame_rgb, pts, sh, textures, boxes, matrices, fmed, keep, inside, occlusion) -> list:
+        """:meth:`_fast`'s layers from its textures and matrices (no state of the avatar's changes
+        here: the temporal filters ran before, so this may run in another thread, later)."""
         dst = sh["target_points"].astype(np.float32)
         if occlusion is not None or inside:  # what covers the face stays in front; the avatar stays inside
             keep = frame_keep(keep, occlusion, pts, sh["target_points"], inside)
@@ -1019,7 +1030,7 @@ class Avatar:
                 layers.insert(0, fl)
         if self.forehead:
             layers.insert(0, forehead_layer(frame_rgb, pts, dst, occlusion=occlusion, native=self.native_forehead))
-        return {"shape": sh, "samples": samples, "lambda": lam, "matrices": matrices, "layers": layers}
+        return layers
 
     def _alpha_key(self, c: str, mode: str, blend: bool):
         """Which of a component's alphas (``_Part.alpha4``) its layer takes: ``"foreign"`` (the
@@ -1235,8 +1246,12 @@ class Avatar:
         keep: np.ndarray | None = None,
         inside: bool = False,
         occlusion=None,
+        defer: bool = False,
     ) -> list[Layer]:
         """The frame's layers (what :meth:`analyse` returns in ``layers``, without the bookkeeping).
+        ``defer``: a function of no arguments that returns them, the synthesis and Eq. 16 done
+        (the temporal filters stepped) and the layers' assembly left to the caller's thread
+        (the engine's composite step: the pipeline's stages balanced at HD).
         ``keep``: the occlusion keep mask on the canonical grid (uint8, 255 = draw the avatar;
         :meth:`pyengine.aam.occlusion.Occlusion.keep_grid`), given to the avatar's layers;
         ``inside``: keep an avatar wider than the person inside the person's outline
@@ -1245,7 +1260,7 @@ class Avatar:
         (through the avatar's own mesh, so exactly those pixels stay)."""
         mode, method, blend = self._settings(mode, colour_method, blend)
         work = self._fast(frame_rgb, image_points, mode, method, blend, temporal=True, keep=keep, inside=inside,
-                          occlusion=occlusion, full_shape=False)  # fmt: skip
+                          occlusion=occlusion, full_shape=False, defer=defer)  # fmt: skip
         return work["layers"]
 
     def render(self, frame_rgb: np.ndarray, image_points: np.ndarray, **kw) -> np.ndarray:
