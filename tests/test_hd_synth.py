@@ -14,7 +14,18 @@ from pyengine.aam.landmarks import COMPONENT_NAMES
 from pyengine.avatar import native_transfer
 from pyengine.avatar.transfer import Avatar, _part
 
-pytestmark = pytest.mark.skipif(not native_transfer.available(), reason="the native extension is not built")
+
+def _packs() -> bool:
+    """Whether the built extension packs (``quantize``, issue 14); an older build has no such
+    argument."""
+    if not native_transfer.available():
+        return False
+    from pyengine import _native
+
+    return "quantize" in (_native.CloneSynth.__text_signature__ or "")
+
+
+pytestmark = pytest.mark.skipif(not _packs(), reason="the native extension is not built, or built before quantize")
 
 
 @pytest.fixture(scope="module")

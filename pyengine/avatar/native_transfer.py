@@ -72,7 +72,9 @@ def clone_synth(avatar, quantize: bool = True):
         return None
     from .. import _native
 
-    return _native.CloneSynth(clone_components(avatar), N_POINTS, quantize)
+    comps = clone_components(avatar)
+    # (quantize is the default: an extension built before it takes the float32 matrices as they are)
+    return _native.CloneSynth(comps, N_POINTS) if quantize else _native.CloneSynth(comps, N_POINTS, quantize=False)
 
 
 def clone_components(avatar) -> list[tuple]:
