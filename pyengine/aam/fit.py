@@ -1225,6 +1225,7 @@ class Fitter:
         restarts: bool = False,
         restart_quality: float | None = None,
         near_crop_margin: float = NEAR_CROP_MARGIN,
+        fine_patience: int | None = None,
     ):
         if isinstance(model, FitLevel):
             self.levels = [model]
@@ -1266,6 +1267,8 @@ class Fitter:
         # frame's fit): a smaller crop
         self.near_crop_margin = float(near_crop_margin)
         self.patience = int(patience)
+        # the fine level's own patience (None: ``patience``; the tracker's: pyengine.aam.track.FINE_PATIENCE)
+        self.fine_patience = self.patience if fine_patience is None else int(fine_patience)
         self.similarity_first = bool(similarity_first)
         # restarts (the basin, issue 12): a face whose first fit scores above the model's calibrated
         # residual threshold (the one the tracker rejects fits by) is fitted again from RESTARTS
@@ -1370,7 +1373,8 @@ class Fitter:
         # at the coarsest level a similarity-only stage first; coarse levels only bring the fine one in
         sim = self.max_iters[li] if (self.similarity_first and li == n - 1 and n > 1) else 0
         tol = self.tol if li == 0 else self.coarse_tol
-        return (sim, self.coarse_tol, self.max_iters[li], tol, self.patience, self.composition, li == 0)
+        patience = self.fine_patience if li == 0 else self.patience
+        return (sim, self.coarse_tol, self.max_iters[li], tol, patience, self.composition, li == 0)
 
     def _fit_batch(self, images, shapes: np.ndarray, near: bool = False) -> list[FitResult]:
         F = len(images)

@@ -116,6 +116,17 @@ MIN_VISIBLE = 0.3
 #: A frame lost within a shot: the next ones start from the last fit kept, for at most this many lost frames
 #: in a row (then the search starts from detections only), accepted on the whole face or its visible part.
 CARRY_LOST = 15
+#: The tracker's fits stop their fine (robust) level after this many iterations in a row that do not
+#: improve its best score, and keep the best (the fitter's ``fine_patience``; the coarse levels keep the
+#: fitter's ``patience``, 3). The fine level starts from the coarse level's fit and on the real clips
+#: nearly always stalls (415 of the woman's 420 fits from the previous frame, 70 of the man's 71), most
+#: of them at the start or after one step: the last non-improving iteration changes nothing there and
+#: costs ~0.17 ms of a ~2 ms fit (fine iterations per fit from the previous frame, the woman's clip:
+#: 5.15 with 3, 4.15 with 2). ``bench track``: every scene's coverage, wrong and re-detections as with
+#: 3, the median errors too but synth_cuts' alice (0.0019 -> 0.00191) and synth_motion_blur (0.00509 ->
+#: 0.00504); 1 saves another iteration but moves synth_occluders 0.00407 -> 0.00416 and
+#: synth_two_subjects' bob 0.00356 -> 0.00362 (docs/BENCHMARKS.md, session 8).
+FINE_PATIENCE = 2
 
 
 @dataclass
@@ -151,6 +162,7 @@ class Tracker:
         max_face_scale: float | None = MAX_FACE_SCALE,
         batcher: FitBatcher | None = None,
         min_visible: float | None = MIN_VISIBLE,
+        fine_patience: int | None = FINE_PATIENCE,
         **fit_options,
     ):
         if not 0.0 <= smoothing < 1.0:
@@ -161,6 +173,8 @@ class Tracker:
         if finder not in FINDERS:
             raise ValueError(f"unknown finder {finder!r} (choose from {', '.join(FINDERS)})")
         self.model = model
+        if fine_patience is not None:  # None: the fitter's own (its ``patience`` on every level)
+            fit_options["fine_patience"] = int(fine_patience)
         self.fitter = get_fitter(model, backend, device, **fit_options)
         if max_quality is None:  # the model's own threshold, calibrated on its training set (model.py)
             robust = fit_options.get("robust") is not None  # the robust fit reports the robust score
