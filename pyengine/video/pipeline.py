@@ -30,6 +30,8 @@ tracker's fit crosses into the first frame written).
 
 from __future__ import annotations
 
+import contextlib
+import functools
 import json
 import os
 import queue
@@ -146,7 +148,53 @@ def _put_within(q: queue.Queue, item, seconds: float) -> bool:
         return False
 
 
-def run(
+#: The interpreter's thread switch interval while a pipeline runs (issue 14): a stage thread that
+#: comes back from a call that released the GIL (a native kernel, PyAV's conversion and codec calls)
+#: waits for it until the thread holding it lets go, at the latest after this interval; CPython's
+#: default of 5 ms left the 1080p pipeline's threads waiting (py-spy: a fifth of the transfer and
+#: composite steps' time and a tenth of the encoder's in that wait) with a core idle, 0.5 ms
+#: brings the 1080p stream ~20 % more frames a second on two cores (docs/BENCHMARKS.md, session
+#: 8), the same at 480p. ``PYENGINE_SWITCH_INTERVAL`` (seconds; 0: leave the interpreter's)
+#: overrides it. Never raised above the interpreter's own setting.
+GIL_SWITCH_S = 0.0005
+
+_switch_lock = threading.Lock()
+_switch_state = {"users": 0, "saved": None}
+
+
+def switch_interval_s() -> float:
+    """The switch interval :func:`run` uses (``PYENGINE_SWITCH_INTERVAL`` or :data:`GIL_SWITCH_S`;
+    0 or less: none, the interpreter's own)."""
+    raw = os.environ.get("PYENGINE_SWITCH_INTERVAL")
+    if raw is None or raw.strip() == "":
+        return GIL_SWITCH_S
+    try:
+        return float(raw)
+    except ValueError:
+        raise PyengineError(f"PYENGINE_SWITCH_INTERVAL={raw!r} is not a number of seconds") from None
+
+
+@contextlib.contextmanager
+def gil_switch_interval(seconds: float):
+    """``sys.setswitchinterval(seconds)`` while any pipeline runs in this process (counted, so
+    runs in several threads at once keep it until the last ends, then the interpreter's own
+    setting is back); ``seconds`` <= 0 or above the current setting changes nothing."""
+    with _switch_lock:
+        if _switch_state["users"] == 0:
+            _switch_state["saved"] = sys.getswitchinterval()
+            if 0 < seconds < _switch_state["saved"]:
+                sys.setswitchinterval(seconds)
+        _switch_state["users"] += 1
+    try:
+        yield
+    finally:
+        with _switch_lock:
+            _switch_state["users"] -= 1
+            if _switch_state["users"] == 0:
+                sys.setswitchinterval(_switch_state["saved"])
+
+
+def _run(
     src,
     dst,
     processor=None,
@@ -168,7 +216,8 @@ def run(
     on_frame: Callable[[int], None] | None = None,
     live: live_mod.LiveConfig | None = None,
 ) -> RunStats:
-    """Stream ``src`` through ``processor`` into ``dst``; returns the stats.
+    """Stream ``src`` through ``processor`` into ``dst``; returns the stats. (Called as
+    :func:`run`, which sets the interpreter's switch interval meanwhile: :data:`GIL_SWITCH_S`.)
 
     On any error (or Ctrl-C) the output is removed (or, with
     ``keep_partial``, finished as a valid file up to the last frame written)
@@ -461,3 +510,11 @@ def run(
     if stats.frames_out != stats.frames_in - stats.frames_warmup - stats.frames_left_out - stats.frames_dropped:
         raise PyengineError(f"internal error: {stats.frames_in} frames in but {stats.frames_out} out", dst)
     return stats
+
+
+@functools.wraps(_run)
+def run(*args, **kw) -> RunStats:
+    # the arguments and what it does: _run's (its signature and docstring are this function's); the
+    # interpreter's switch interval at switch_interval_s() meanwhile
+    with gil_switch_interval(switch_interval_s()):
+        return _run(*args, **kw)
