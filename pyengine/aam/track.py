@@ -77,7 +77,7 @@ from ..errors import MissingExtraError
 from . import detect
 from . import identity as idn
 from .fit import FitResult, get_fitter
-from .landmarks import fold_test_triangles, folded_triangles, normalised_error
+from .landmarks import canonical_template, fold_test_triangles, normalised_error, signed_areas
 
 DEFAULT_MAX_QUALITY = 0.6  # models without a calibrated threshold (hand-built ones)
 DEFAULT_ROBUST_MAX_QUALITY = 0.45  # the same for the robust fit's score
@@ -248,7 +248,7 @@ class Tracker:
         if r.shape_sigmas is not None and r.shape_sigmas.size and np.abs(r.shape_sigmas).max() > self.max_sigma:
             k = int(np.argmax(np.abs(r.shape_sigmas)))
             return f"shape mode {k} at {r.shape_sigmas[k]:+.1f} sd"
-        if folded_triangles(r.shape, fold_test_triangles()).any():
+        if _folded(r.shape):
             return "folded mesh"
         return ""
 
@@ -324,7 +324,7 @@ class Tracker:
             r = self.fit(image, start, near=source == "track")
             last = r
             why = self.failure(r, np.shape(image))
-            if not why and _inside_any(r.shape.mean(axis=0), exclude):
+            if not why and exclude and _inside_any(r.shape.mean(axis=0), exclude):
                 why = "on another tracked person"
             if why.startswith("shape mode"):
                 # beyond ±max_sigma alone: σ from ~16 training images understates the spread of a
@@ -479,7 +479,7 @@ class Tracker:
             if sd.size:
                 ck[4:] = np.clip(c[4:], -k * sd, k * sd)
             out = from_level(self.fitter.shape_of(0, ck), lv.image_scale)
-            if not folded_triangles(out, fold_test_triangles()).any():
+            if not _folded(out):
                 return out
         return None
 
@@ -672,6 +672,23 @@ def cut_layout(image) -> np.ndarray:
     grid over the thumbnail of :func:`cut_signature` (every 8th pixel; cell ``(i, j)`` holds the
     thumbnail's rows ``⌊i h / n⌋ .. ⌊(i + 1) h / n⌋ − 1`` and the same for the columns)."""
     return _layout(*_grey_thumb(image))
+
+
+@lru_cache(maxsize=1)
+def _fold_reference() -> tuple[np.ndarray, np.ndarray]:
+    """:func:`~pyengine.aam.landmarks.fold_test_triangles` and the sign of each one's area on the
+    canonical template (once, not on every fit's test)."""
+    tris = fold_test_triangles()
+    ref = np.sign(signed_areas(canonical_template().points, tris))
+    ref.flags.writeable = False
+    return tris, ref
+
+
+def _folded(shape: np.ndarray) -> bool:
+    """Whether a fold-test triangle of ``shape`` flipped: ``folded_triangles(shape,
+    fold_test_triangles()).any()`` with the template's signs computed once."""
+    tris, ref = _fold_reference()
+    return bool((np.sign(signed_areas(shape, tris)) != ref).any())
 
 
 def _inside_any(point, shapes) -> bool:
