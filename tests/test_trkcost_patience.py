@@ -79,10 +79,13 @@ def test_fine_patience_opencl_matches_numpy():
 
 def test_tracker_fits_with_its_fine_patience(tracking_model):
     frames = list(synth.performance("alice", 4, 0, size=(240, 320)))
-    fast = track.Tracker(tracking_model, backend="numpy")
-    plain = track.Tracker(tracking_model, backend="numpy", fine_patience=None)
+    fast = track.Tracker(tracking_model, backend="numpy", robust="tukey")
+    plain = track.Tracker(tracking_model, backend="numpy", robust="tukey", fine_patience=None)
     assert fast.fitter.fine_patience == track.FINE_PATIENCE < fast.fitter.patience == 3
     assert plain.fitter.fine_patience == plain.fitter.patience == 3
+    # the least-squares fit keeps the fitter's patience on every level
+    ls = track.Tracker(tracking_model, backend="numpy").fitter
+    assert ls.fine_patience == ls.patience == 3
     for img, pts in frames:
         a, b = fast.step(img), plain.step(img)
         assert a.tracked and b.tracked and a.source == b.source

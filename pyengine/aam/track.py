@@ -116,16 +116,18 @@ MIN_VISIBLE = 0.3
 #: A frame lost within a shot: the next ones start from the last fit kept, for at most this many lost frames
 #: in a row (then the search starts from detections only), accepted on the whole face or its visible part.
 CARRY_LOST = 15
-#: The tracker's fits stop their fine (robust) level after this many iterations in a row that do not
-#: improve its best score, and keep the best (the fitter's ``fine_patience``; the coarse levels keep the
-#: fitter's ``patience``, 3). The fine level starts from the coarse level's fit and on the real clips
+#: The tracker's robust fits (the engine's) stop their fine level after this many iterations in a row
+#: that do not improve its best score, and keep the best (the fitter's ``fine_patience``; the coarse
+#: levels keep the fitter's ``patience``, 3). The fine level starts from the coarse level's fit and on the real clips
 #: nearly always stalls (415 of the woman's 420 fits from the previous frame, 70 of the man's 71), most
 #: of them at the start or after one step: the last non-improving iteration changes nothing there and
 #: costs ~0.17 ms of a ~2 ms fit (fine iterations per fit from the previous frame, the woman's clip:
 #: 5.15 with 3, 4.15 with 2). ``bench track``: every scene's coverage, wrong and re-detections as with
 #: 3, the median errors too but synth_cuts' alice (0.0019 -> 0.00191) and synth_motion_blur (0.00509 ->
 #: 0.00504); 1 saves another iteration but moves synth_occluders 0.00407 -> 0.00416 and
-#: synth_two_subjects' bob 0.00356 -> 0.00362 (docs/BENCHMARKS.md, session 8).
+#: synth_two_subjects' bob 0.00356 -> 0.00362 (docs/BENCHMARKS.md, session 8). The least-squares fit
+#: (``pyengine track``'s default, ~1.5 ms a tracked frame) keeps 3: 2 moved its woman's median error
+#: 0.01682 -> 0.01684.
 FINE_PATIENCE = 2
 
 
@@ -173,7 +175,9 @@ class Tracker:
         if finder not in FINDERS:
             raise ValueError(f"unknown finder {finder!r} (choose from {', '.join(FINDERS)})")
         self.model = model
-        if fine_patience is not None:  # None: the fitter's own (its ``patience`` on every level)
+        if fine_patience is not None and fit_options.get("robust") is not None:
+            # the robust fit's fine level (measured there); None, or the least-squares fit: the fitter's own
+            # (its ``patience`` on every level)
             fit_options["fine_patience"] = int(fine_patience)
         self.fitter = get_fitter(model, backend, device, **fit_options)
         if max_quality is None:  # the model's own threshold, calibrated on its training set (model.py)
