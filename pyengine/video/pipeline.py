@@ -152,10 +152,11 @@ def _put_within(q: queue.Queue, item, seconds: float) -> bool:
 #: comes back from a call that released the GIL (a native kernel, PyAV's conversion and codec calls)
 #: waits for it until the thread holding it lets go, at the latest after this interval; CPython's
 #: default of 5 ms left the 1080p pipeline's threads waiting (py-spy: a fifth of the transfer and
-#: composite steps' time and a tenth of the encoder's in that wait) with a core idle, 0.5 ms
-#: brings the 1080p stream ~20 % more frames a second on two cores (docs/BENCHMARKS.md, session
-#: 8), the same at 480p. ``PYENGINE_SWITCH_INTERVAL`` (seconds; 0: leave the interpreter's)
-#: overrides it. Never raised above the interpreter's own setting.
+#: composite steps' time and a tenth of the encoder's in that wait) with a core idle; in
+#: alternated runs on the loaded 2-core machine 0.5–1 ms gave the 1080p stream ~20 % more frames
+#: a second in most pairs and 480p no fewer, though not in every series (docs/BENCHMARKS.md,
+#: session 8: to be confirmed idle). ``PYENGINE_SWITCH_INTERVAL`` (seconds; 0: leave the
+#: interpreter's) overrides it. Never raised above the interpreter's own setting.
 GIL_SWITCH_S = 0.0005
 
 _switch_lock = threading.Lock()
