@@ -203,7 +203,7 @@ def test_clip_annotation_files(clip_annotation):
         pts = read_pts(d / f"{name}.pts")
         np.testing.assert_allclose(pts, s, atol=1e-5)
         assert img.shape == (360, 640, 3)
-        assert (pts >= 0).all() and (pts[:, 0] <= 639).all() and (pts[:, 1] <= 359).all()
+        assert not A.beyond_margin(pts, 640, 360)  # in the frame, or its chin just below (landmarks.BORDER_MARGIN)
         # a face: 60..180 px between the outer eye corners, upright, eyes above the mouth
         assert 60 < normalisation_distance(pts) < 180
         m, _ = similarity_fit(canonical_template().points, pts)

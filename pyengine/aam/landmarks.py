@@ -144,6 +144,29 @@ def normalisation_distance(points: np.ndarray) -> float:
     return float(np.linalg.norm(p[OUTER_EYE_CORNERS[0]] - p[OUTER_EYE_CORNERS[1]]))
 
 
+#: Training landmarks may lie up to this fraction of the outer-eye-corner distance outside the image (a
+#: chin just past its lower edge: those few pixels sample the edge row, :func:`pyengine.aam.warp.bilinear`
+#: clamps); farther out, ``annotate`` does not take the frame and ``train DIR`` refuses the file. (With
+#: none, the woman's clip lost frames 75-142, a hand over the face with the chin 1-7 px below the frame:
+#: no training frame showed that pose, and the fits there failed ``bench track``'s basin, issue 12.)
+BORDER_MARGIN = 0.06
+
+
+def outside_frame(points: np.ndarray, w: int, h: int, edge: float = 0.0) -> float:
+    """How far (pixels) the point farthest outside ``[−edge, w − 1 + edge] × [−edge, h − 1 + edge]``
+    lies outside it (0: all inside); ``edge = 0``: the pixel centres of a ``w`` × ``h`` image, 0.5: its
+    pixels' outer edges."""
+    s = np.asarray(points, dtype=np.float64)
+    lo = -float(edge)
+    return float(max(0.0, lo - s.min(), (s[:, 0] - (w - 1 - lo)).max(), (s[:, 1] - (h - 1 - lo)).max()))
+
+
+def beyond_margin(points: np.ndarray, w: int, h: int, edge: float = 0.0) -> bool:
+    """Whether ``points`` lie farther outside the image than :data:`BORDER_MARGIN` × their
+    outer-eye-corner distance (:func:`outside_frame`)."""
+    return outside_frame(points, w, h, edge) > BORDER_MARGIN * normalisation_distance(points)
+
+
 def normalised_error(fitted: np.ndarray, truth: np.ndarray) -> float:
     """Mean point-to-point error divided by the outer-eye-corner distance."""
     d = np.linalg.norm(np.asarray(fitted) - np.asarray(truth), axis=1).mean()

@@ -73,7 +73,16 @@ import numpy as np
 
 from ..errors import InputFileError, ModelFileError, TrainingError
 from ..progress import Progress
-from .landmarks import COMPONENT_NAMES, COMPONENTS, N_POINTS, canonical_template, read_landmarks, signed_areas
+from .landmarks import (
+    BORDER_MARGIN,
+    COMPONENT_NAMES,
+    COMPONENTS,
+    N_POINTS,
+    beyond_margin,
+    canonical_template,
+    read_landmarks,
+    signed_areas,
+)
 from .warp import rasterize, sample
 
 FORMAT_NAME = "pyengine-aam"
@@ -82,7 +91,10 @@ FORMAT_NAME = "pyengine-aam"
 #: 3: smaller files (issue 14): the eigentextures as int16 in steps of ``texture_quantum`` (a member per
 #: component, see :func:`texture_quantum`), the mean textures and the fitting levels' ``A0`` and ``A`` in
 #: float32.
-FORMAT_VERSION = 3
+#: 4: the same layout; ``train --from-video`` also trains from frames whose landmarks lie just outside the
+#: frame (:data:`pyengine.aam.landmarks.BORDER_MARGIN`, issue 12's basin): a clip's model changes, so
+#: version 3's are retrained.
+FORMAT_VERSION = 4
 #: The eigentextures' step in the file: grey levels at one standard deviation of the mode (1/32: the
 #: texture moves by at most 1/64 grey level per pixel and standard deviation of a mode, about float16's
 #: error at the largest entries of a face's eigentextures, far below the 8-bit output's step).
@@ -297,12 +309,13 @@ def load_training_set(directory) -> tuple[list[np.ndarray], list[np.ndarray], li
         img = read_image(images[stem])
         pts = read_landmarks(marks[stem])
         h, w = img.shape[:2]
-        bad = (pts[:, 0] < -0.5) | (pts[:, 0] > w - 0.5) | (pts[:, 1] < -0.5) | (pts[:, 1] > h - 0.5)
-        if np.any(bad):
+        if beyond_margin(pts, w, h, edge=0.5):  # a chin just below the image is kept (annotate's frames)
+            bad = (pts[:, 0] < -0.5) | (pts[:, 0] > w - 0.5) | (pts[:, 1] < -0.5) | (pts[:, 1] > h - 0.5)
             k = int(np.nonzero(bad)[0][0])
             raise TrainingError(
-                f"{int(bad.sum())} landmark(s) outside the {w}x{h} image "
-                f"(first: point {k + 1} at x={pts[k, 0] + 1:.1f}, y={pts[k, 1] + 1:.1f}, 1-based)",
+                f"{int(bad.sum())} landmark(s) outside the {w}x{h} image, by more than {BORDER_MARGIN:g} of the "
+                f"outer-eye-corner distance (first: point {k + 1} at x={pts[k, 0] + 1:.1f}, y={pts[k, 1] + 1:.1f}, "
+                "1-based)",
                 marks[stem],
             )
         out_images.append(img)

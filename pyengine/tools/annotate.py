@@ -7,7 +7,8 @@ landmarks on each training face image". This stage removes it:
    (dlib's 68-point shape predictor from ``face-recognition-models``, run on
    dlib's HOG face boxes; ``pip install 'pyengine[annotate]'``) marks the face
    in every frame (every ``step``-th of a long clip). Frames without a face,
-   with a weak detection, or whose landmarks jump away from both temporal
+   with a weak detection, with landmarks more than :data:`~pyengine.aam.landmarks.BORDER_MARGIN` outside
+   the frame, or whose landmarks jump away from both temporal
    neighbours (a detector glitch, typically a hand over the face) are not
    candidates.
 2. **select** -- the candidates' shapes are Procrustes-aligned to the
@@ -43,6 +44,7 @@ import numpy as np
 
 from ..aam.landmarks import (
     PARTS,
+    beyond_margin,
     canonical_template,
     fold_test_triangles,
     folded_triangles,
@@ -506,7 +508,8 @@ def describe_people(scan: Scan) -> str:
 
 
 def _mark_candidates(scan: Scan) -> None:
-    """Candidates: detected, score >= MIN_SCORE, a face big enough, and no isolated jump."""
+    """Candidates: detected, score >= MIN_SCORE, a face big enough, in the frame (up to
+    :data:`~pyengine.aam.landmarks.BORDER_MARGIN`), and no isolated jump."""
     h, w = scan.size
     reasons = {"no face": 0, "weak detection": 0, "face too small": 0, "unstable": 0, "at the border": 0}
     cand = []
@@ -519,7 +522,7 @@ def _mark_candidates(scan: Scan) -> None:
             why = "weak detection"
         elif normalisation_distance(d.shape) < MIN_EYE_DISTANCE:
             why = "face too small"
-        elif np.any(d.shape < 0) or np.any(d.shape[:, 0] > w - 1) or np.any(d.shape[:, 1] > h - 1):
+        elif beyond_margin(d.shape, w, h):
             why = "at the border"
         else:
             jumps = []
@@ -713,27 +716,32 @@ class Refinement:
 
 def refine_shapes(model, images, shapes, backend: str = "auto", device: str | None = None):
     """Fit ``model`` to each image from its shape; return ``(new shapes, Refinement)``: the AAM's
-    landmarks where its residual is lower than the starting shape's (evaluated under the same
-    model, no iteration), the fit did not diverge, fold or leave the image, and it moved less
-    than :data:`MAX_REFINE_MOVE`; else the starting shape."""
+    landmarks (crossed lid and lip pairs opened, :func:`uncross`) where its residual is lower than
+    the starting shape's (evaluated under the same model, no iteration), the fit did not diverge,
+    fold or leave the image (by more than :data:`~pyengine.aam.landmarks.BORDER_MARGIN`), and it moved less than
+    :data:`MAX_REFINE_MOVE`; else the starting shape."""
     from ..aam.fit import Fitter
 
     start = Fitter(model, backend=backend, device=device, max_iters=0).fit_batch(images, shapes)
     fits = Fitter(model, backend=backend, device=device).fit_batch(images, shapes)
     out, rep = [], Refinement([], [], [], [])
     for img, s, r0, r in zip(images, shapes, start, fits):
-        moved = normalised_error(r.shape, s) if np.all(np.isfinite(r.shape)) else float("inf")
+        fitted = np.asarray(r.shape, dtype=np.float64)
+        finite = bool(np.all(np.isfinite(fitted)))
+        if finite:
+            fitted = uncross(fitted)[0]  # the AAM's closed lids and lips touch, never cross (as the detector's)
+        moved = normalised_error(fitted, s) if finite else float("inf")
         h, w = np.shape(img)[:2]
-        inside = bool(np.all(r.shape >= 0) and np.all(r.shape[:, 0] <= w - 1) and np.all(r.shape[:, 1] <= h - 1))
+        inside = finite and not beyond_margin(fitted, w, h)
         keep = (
             inside
             and not r.diverged
             and np.isfinite(r.quality)
             and r.quality < r0.quality
             and moved < MAX_REFINE_MOVE
-            and not folded_triangles(r.shape, fold_test_triangles()).any()
+            and not folded_triangles(fitted, fold_test_triangles()).any()
         )
-        out.append(np.array(r.shape if keep else s, dtype=np.float64))
+        out.append(np.array(fitted if keep else s, dtype=np.float64))
         rep.detector_quality.append(float(r0.quality))
         rep.aam_quality.append(float(r.quality))
         rep.moved.append(float(moved))
