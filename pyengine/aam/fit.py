@@ -566,6 +566,29 @@ def _i32(a) -> np.ndarray:
     return np.ascontiguousarray(a, dtype=np.int32)
 
 
+@dataclass
+class _Stage:
+    """One batch's upload in :class:`CLKernels`' host staging array (:meth:`CLKernels.stage`):
+    per level run (coarse first) and face a header (image offset, w, h, 0), then the face states,
+    then the level images, face by face."""
+
+    host: np.ndarray
+    n: int  # levels
+    F: int  # faces
+    st_w: int
+    st_off: int
+    img_off: int
+    total: int
+    offs: np.ndarray  # (F * n + 1,) image offsets from img_off, face-major
+    hw: np.ndarray  # (F, n, 2) image heights and widths
+
+    def view(self, f: int, i: int) -> np.ndarray:
+        """Face ``f``'s (h, w) float32 image for the ``i``-th level run, in the upload."""
+        o = self.img_off + int(self.offs[f * self.n + i])
+        h, w = int(self.hw[f, i, 0]), int(self.hw[f, i, 1])
+        return self.host[o : o + h * w].reshape(h, w)
+
+
 class CLKernels:
     """The compiled ``kernels/fit.cl`` on one context, with typed wrappers.
 
@@ -756,31 +779,46 @@ class CLKernels:
         the last). ``images[f][i]``: face ``f``'s image for
         ``levels[i]``; ``c`` (F, K) the first level's start. See :func:`fit_level_ref`.
         """
-        n, F = len(levels), len(c)
+        st = self.stage([[im.shape for im in pf] for pf in images], max(dev.K for dev, _, _ in levels))
+        for fi, pf in enumerate(images):
+            for li, im in enumerate(pf):
+                st.view(fi, li)[...] = im
+        return self.fit_staged(levels, st, c, diverged)
+
+    def stage(self, shapes, kmax: int) -> _Stage:
+        """The batch's upload laid out in the reused host staging array for level images of
+        ``shapes[f][i]`` ((h, w) of face ``f``'s image for the ``i``-th level run) and parameter
+        vectors of up to ``kmax`` values: fill :meth:`_Stage.view` (the level images go straight
+        into the upload: no copy), then :meth:`fit_staged`."""
         if self._keep:  # a write not yet followed by a blocking read (an earlier call failed midway):
             self.queue.finish()  # let it finish before its staging array is filled again
             self._keep.clear()
-        kmax = max(dev.K for dev, _, _ in levels)
+        F, n = len(shapes), len(shapes[0])
         st_w = 1 + kmax
-        sizes = np.array([[im.size for im in pf] for pf in images], dtype=np.int64)  # (F, n)
+        hw = np.array(shapes, dtype=np.int64).reshape(F, n, 2)
+        sizes = hw[:, :, 0] * hw[:, :, 1]  # (F, n)
         st_off = n * F * 4
         img_off = st_off + F * st_w
-        total = img_off + int(sizes.sum())
+        offs = np.concatenate([[0], np.cumsum(sizes.ravel())])
+        total = img_off + int(offs[-1])
         if total >= 2**31:
             raise ValueError("too many pixels in one batch for 32-bit offsets")
         host = self._host.get("stage")
         if host is None or host.size < total:
             host = self._host["stage"] = np.empty(max(total, 2 * (host.size if host is not None else 0)), np.float32)
         hdr = host[:st_off].view(np.int32).reshape(n, F, 4)
+        hdr[:, :, 0] = offs[:-1].reshape(F, n).T
+        hdr[:, :, 1] = hw[:, :, 1].T
+        hdr[:, :, 2] = hw[:, :, 0].T
+        hdr[:, :, 3] = 0
+        return _Stage(host, n, F, st_w, st_off, img_off, total, offs, hw)
+
+    def fit_staged(self, levels, st: _Stage, c, diverged) -> list[LevelResult]:
+        """:meth:`fit_levels` of a batch whose level images are in ``st`` (:meth:`stage`)."""
+        n, F, st_w, st_off, img_off, total, host = st.n, st.F, st.st_w, st.st_off, st.img_off, st.total, st.host
         state = host[st_off:img_off].reshape(F, st_w)
         state[:, 0] = np.asarray(diverged, dtype=bool)
         state[:, 1 : 1 + c.shape[1]] = _f32(c)
-        o = 0
-        for fi, pf in enumerate(images):
-            for li, im in enumerate(pf):
-                host[img_off + o : img_off + o + im.size] = im.ravel()
-                hdr[li, fi] = (o, im.shape[1], im.shape[0], 0)
-                o += im.size
         buf = self.buffer("stage", 4 * total)
         self.write(buf, host[:total])
         widths = [dev.K + dev.q + 5 + (dev.robust is not None) for dev, _, _ in levels]
@@ -1163,6 +1201,16 @@ def _at_least_2x2(img: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(img, dtype=np.float32)
 
 
+def _reused(pool: dict, name: str, shape: tuple) -> np.ndarray:
+    """A C-contiguous float32 array of ``shape`` on a buffer of ``pool`` reused between calls (grown
+    as needed): no fresh allocation (and page faults) a frame."""
+    n = math.prod(shape)
+    buf = pool.get(name)
+    if buf is None or buf.size < n:
+        buf = pool[name] = np.empty(max(n, 2 * (buf.size if buf is not None else 0)), np.float32)
+    return buf[:n].reshape(shape)
+
+
 #: The crop margin (× the face size, each side) of a fit from a start near the answer
 #: (``Fitter.fit_batch(near=True)``: the tracker's start from the previous frame's fit; the default
 #: ``crop_margin`` 0.3 leaves room for starts far from the face). On the real clips the tracks are the
@@ -1325,6 +1373,68 @@ class Fitter:
             )
         return out, origins
 
+    def _stage_level_images(self, images, shapes, margin: float | None, order: list[int]):
+        """:meth:`_level_images` for the OpenCL backend, straight into the upload
+        (:meth:`CLKernels.stage`, the levels in ``order``): the crop's float32 RGB into a reused
+        buffer, its grey (the same ``cv2.transform`` as :func:`_grey`) into the upload (into the
+        level image itself where a level is the full-size grey), every other level resized and
+        blurred (:func:`pyengine.aam.model.level_image`'s calls) into its place there. The same
+        values as :meth:`_level_images` then :meth:`CLKernels.fit_levels`' copy; ``None`` (use
+        those) unless every image is uint8 RGB(A) and every level image at least 2x2."""
+        import cv2
+
+        f = self._factor
+        margin = self.crop_margin if margin is None else float(margin)
+        boxes, sizes = [], []
+        for img, s in zip(images, shapes):
+            if not (isinstance(img, np.ndarray) and img.ndim == 3 and img.dtype == np.uint8 and img.shape[2] in (3, 4)):
+                return None
+            x0, y0, x1, y1 = _crop_box(s, img.shape[0], img.shape[1], margin, f)
+            h, w = y1 - y0, x1 - x0
+            hw = []
+            for li in order:
+                sc = self.levels[li].image_scale
+                lh, lw = (h, w) if sc == 1.0 else (max(int(round(h * sc)), 1), max(int(round(w * sc)), 1))
+                if lh < 2 or lw < 2:
+                    return None
+                hw.append((lh, lw))
+            boxes.append((x0, y0, x1, y1))
+            sizes.append(hw)
+        kern = self.kernels
+        st = kern.stage(sizes, max(self.data[li].device.K for li in order))
+        origins = np.array([(b[0], b[1]) for b in boxes], dtype=np.float64).reshape(len(boxes), 2)
+        # the level that is the full-size grey itself (scale 1, no blur): the grey is written there
+        direct = next((i for i, li in enumerate(order) if self.levels[li].image_scale == 1.0
+                       and not self.levels[li].blur_sigma > 0), None)  # fmt: skip
+        for fi, (img, (x0, y0, x1, y1)) in enumerate(zip(images, boxes)):
+            h, w = y1 - y0, x1 - x0
+            crop = img[y0:y1, x0:x1]
+            rgb = _reused(kern._host, "rgb", (h, w, 3))
+            if crop.shape[2] == 4:
+                np.copyto(rgb, cv2.cvtColor(crop, cv2.COLOR_RGBA2RGB))
+            else:
+                np.copyto(rgb, crop)
+            grey = st.view(fi, direct) if direct is not None else _reused(kern._host, "grey", (h, w))
+            g = cv2.transform(rgb, _GREY, dst=grey)
+            if not np.shares_memory(g, grey):  # (cv2 allocated its own output)
+                grey[...] = g.reshape(h, w)
+            for i, li in enumerate(order):
+                if i == direct:
+                    continue
+                lv, dst = self.levels[li], st.view(fi, i)
+                blur = lv.blur_sigma > 0
+                src = grey
+                if lv.image_scale != 1.0:
+                    tmp = _reused(kern._host, "resized", dst.shape) if blur else dst
+                    src = cv2.resize(grey, (dst.shape[1], dst.shape[0]), dst=tmp, interpolation=cv2.INTER_AREA)
+                if blur:
+                    src = cv2.GaussianBlur(src, (0, 0), lv.blur_sigma, dst=dst, borderType=cv2.BORDER_REPLICATE)
+                elif lv.image_scale == 1.0:
+                    src = grey
+                if not np.shares_memory(src, dst):
+                    dst[...] = src
+        return st, origins
+
     # ------------------------------------------------------------------ fitting
     def fit(self, image: np.ndarray, initial_shape: np.ndarray, near: bool = False) -> FitResult:
         return self.fit_batch([image], [initial_shape], near)[0]
@@ -1378,13 +1488,20 @@ class Fitter:
 
     def _fit_batch(self, images, shapes: np.ndarray, near: bool = False) -> list[FitResult]:
         F = len(images)
-        per_face, origins = self._level_images(images, shapes, self.near_crop_margin if near else None)
+        margin = self.near_crop_margin if near else None
         n_levels = len(self.levels)
         top = n_levels - 1
+        order = list(reversed(range(n_levels)))  # coarse to fine
+        staged = None
+        if self.kernels is not None:
+            staged = self._stage_level_images(images, shapes, margin, order)
+        if staged is not None:
+            st, origins = staged
+        else:
+            per_face, origins = self._level_images(images, shapes, margin)
         c = self.project(top, to_level(shapes - origins[:, None, :], self.levels[top].image_scale))
         diverged = ~np.all(np.isfinite(c), axis=1)
         c[diverged] = 0.0  # a non-finite start: nothing to fit (the kernels take finite parameters only)
-        order = list(reversed(range(n_levels)))  # coarse to fine
         if self.kernels is None:
             levels = []
             for li in order:
@@ -1395,7 +1512,10 @@ class Fitter:
                 levels.append(r)
         else:
             plan = [(self.data[li].device, self._level_args(li), self._transfers[li]) for li in order]
-            levels = self.kernels.fit_levels(plan, [[pf[li] for li in order] for pf in per_face], c, diverged)
+            if staged is not None:
+                levels = self.kernels.fit_staged(plan, st, c, diverged)
+            else:
+                levels = self.kernels.fit_levels(plan, [[pf[li] for li in order] for pf in per_face], c, diverged)
         iters = np.stack([r.iterations for r in levels[::-1]], axis=1)  # (F, n_levels), fine first
         r = levels[-1]
         c, diverged = r.c, r.diverged
