@@ -659,15 +659,22 @@ class CLKernels:
         else:
             self.cl.enqueue_copy(self.queue, buf, host, is_blocking=False)
 
-    def read(self, buf, shape, dtype=np.float32) -> np.ndarray:
+    def read(self, buf, shape, dtype=np.float32, blocking: bool = True) -> np.ndarray:
         """Blocking read of ``shape`` ``dtype`` values from the start of ``buf`` (every command
-        queued before it done: the host arrays of earlier writes are released)."""
+        queued before it done: the host arrays of earlier writes are released). ``blocking=False``:
+        the read is only queued; its array holds the values once a later blocking read returned
+        (the queue is in order)."""
         out = np.empty(shape, dtype=dtype)
         if self.transfer is not None:
-            self.transfer.read(self.queue, out, buf)
+            self.transfer.read(self.queue, out, buf, blocking=blocking)
         else:
-            self.cl.enqueue_copy(self.queue, out, buf, is_blocking=True)
-        self._keep.clear()
+            ev = self.cl.enqueue_copy(self.queue, out, buf, is_blocking=blocking)
+            if not blocking:
+                self._keep.append(ev)
+        if blocking:
+            self._keep.clear()
+        else:
+            self._keep.append(out)
         return out
 
     def _run(self, kernel, gsize, lsize, *args):
@@ -868,6 +875,12 @@ class CLKernels:
                 self.launch(self.queue, kernel, F * self.level_ls, self.level_ls)
             else:
                 self.cl.enqueue_nd_range_kernel(self.queue, kernel, (F * self.level_ls,), (self.level_ls,))
+        # the robust final pass's residual r, left in the scratch buffer: its read queued before the
+        # results' (one wait for both; only each face's first row: a one-face fit reads 1/3 of the buffer)
+        resid = {}
+        for li, (dev, args, _) in enumerate(levels):
+            if args[-1] and dev.robust is not None:
+                resid[li] = self.read(scratch, (1, 1, dev.PP) if F == 1 else (F, 3, dev.PP), blocking=False)
         out = self.read(obuf, (int(out_offs[-1]),)).astype(np.float64)
         results = []
         for li, (dev, args, _) in enumerate(levels):
@@ -884,9 +897,7 @@ class CLKernels:
                 res.qe, res.ee = o[:, K : K + q].copy(), o[:, K + q].copy()
                 if dev.robust is not None:  # σ, and the residual r left in the scratch buffer
                     res.sigma = o[:, K + q + 5].copy()
-                    # (only each face's first row is read back: a one-face fit reads 1/3 of the buffer)
-                    r = self.read(scratch, (1, 1, dev.PP)) if F == 1 else self.read(scratch, (F, 3, dev.PP))
-                    res.residual = r[:, 0, : dev.P].astype(np.float64)
+                    res.residual = resid[li][:, 0, : dev.P].astype(np.float64)
             results.append(res)
         return results
 

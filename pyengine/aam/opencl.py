@@ -296,15 +296,17 @@ class GilFreeLauncher:
         if err != 0:
             raise RuntimeError(f"clEnqueueWriteBuffer failed with OpenCL error {err}")
 
-    def read(self, queue, host, buf) -> None:
+    def read(self, queue, host, buf, blocking: bool = True) -> None:
         """Blocking ``clEnqueueReadBuffer`` of the start of ``buf`` into the C-contiguous writable
         array ``host`` (``host.nbytes`` bytes), the GIL released while it waits (for the copy and
-        every command queued before it)."""
+        every command queued before it). ``blocking=False``: only queued (``host`` must stay alive
+        and is filled once a later blocking read on the in-order queue, or ``clFinish``, returned)."""
         if not (host.flags.c_contiguous and host.flags.writeable):
             raise ValueError("a device read needs a writable C-contiguous array")
         if host.nbytes > buf.size:
             raise ValueError(f"read of {host.nbytes} bytes from a buffer of {buf.size}")
-        err = self._read(queue.int_ptr, buf.int_ptr, 1, 0, host.nbytes, host.ctypes.data, 0, None, None)
+        err = self._read(queue.int_ptr, buf.int_ptr, int(bool(blocking)), 0, host.nbytes, host.ctypes.data, 0,
+                         None, None)  # fmt: skip
         if err != 0:
             raise RuntimeError(f"clEnqueueReadBuffer failed with OpenCL error {err}")
 
