@@ -461,6 +461,40 @@ __kernel __attribute__((reqd_work_group_size(LS, 1, 1))) void fit_level(
 
 #define HSUM8(v) ((v).s0 + (v).s1 + (v).s2 + (v).s3 + (v).s4 + (v).s5 + (v).s6 + (v).s7)
 
+// Mout[i] = sum_t Wv[t] T[i * NTP + t] for i < N (the per-triangle weighted sums of H_rho and
+// of the appearance fit's matrix). Each sum runs over t in order; one work-item (a CPU) takes 8
+// entries at a time, 8 independent sums (the same values as one at a time: each entry's own
+// additions in the same order), not one sum's chain of dependent additions
+#if LS == 1
+#define TRI_SUM(N, Wv, T, Mout)                                                  \
+    do {                                                                        \
+        int i_ = 0;                                                             \
+        for (; i_ + 8 <= (N); i_ += 8) {                                        \
+            float s_[8];                                                        \
+            for (int u_ = 0; u_ < 8; ++u_) s_[u_] = 0.0f;                       \
+            for (int t_ = 0; t_ < NTP; ++t_) {                                  \
+                const float w_ = Wv[t_];                                        \
+                for (int u_ = 0; u_ < 8; ++u_) s_[u_] += w_ * T[(i_ + u_) * NTP + t_]; \
+            }                                                                   \
+            for (int u_ = 0; u_ < 8; ++u_) Mout[i_ + u_] = s_[u_];              \
+        }                                                                       \
+        for (; i_ < (N); ++i_) {                                                \
+            float s_ = 0.0f;                                                    \
+            for (int t_ = 0; t_ < NTP; ++t_) s_ += Wv[t_] * T[i_ * NTP + t_];   \
+            Mout[i_] = s_;                                                      \
+        }                                                                       \
+    } while (0)
+#else
+#define TRI_SUM(N, Wv, T, Mout)                                                  \
+    do {                                                                        \
+        for (int i_ = lid; i_ < (N); i_ += LS) {                                \
+            float s_ = 0.0f;                                                    \
+            for (int t_ = 0; t_ < NTP; ++t_) s_ += Wv[t_] * T[i_ * NTP + t_];   \
+            Mout[i_] = s_;                                                      \
+        }                                                                       \
+    } while (0)
+#endif
+
 __kernel __attribute__((reqd_work_group_size(LS, 1, 1))) void fit_level_robust(
     __global float *buf, const int hdr_off, const int st_off, const int st_w, const int img_off,
     __global const float *x0, __global const float *J, __global const float *A0, __global const float *RQ,
@@ -543,11 +577,7 @@ __kernel __attribute__((reqd_work_group_size(LS, 1, 1))) void fit_level_robust(
             }
             REDUCE(RW);
             // lambda_w = (sum_t W_t G_t)^-1 Q^T (w e)
-            for (int idx = lid; idx < NQ * NQ; idx += LS) {
-                float s = 0.0f;
-                for (int t = 0; t < NTP; ++t) s += Wt_l[t] * Gt[idx * NTP + t];
-                M_l[idx] = s;
-            }
+            TRI_SUM(NQ * NQ, Wt_l, Gt, M_l);
             barrier(CLK_LOCAL_MEM_FENCE);
             if (lid == 0) CHOL_SOLVE(M_l, NQ, NQ, tot, lam_l);
             barrier(CLK_LOCAL_MEM_FENCE);
@@ -580,19 +610,35 @@ __kernel __attribute__((reqd_work_group_size(LS, 1, 1))) void fit_level_robust(
             {
                 const float inv = 1.0f / misc[0];
 #if LS == 1
-                int hst[NB + 1];
-                for (int b = 0; b <= NB; ++b) hst[b] = 0;
-#endif
-                for (int p = lid; p < P; p += LS) {
-                    const int b = min((int)(fabs(sr[p]) * inv), NB);
-#if LS == 1
-                    hst[b] += 1;
-#else
-                    atomic_inc(&hist[b]);
-#endif
+                // one work-item: the bins of 8 pixels at a time, counted into 8 sub-histograms (the
+                // counts of neighbouring pixels, mostly into the same few bins, then do not wait on
+                // each other's store); the same counts as one histogram
+                int hst[8][NB + 1];
+                for (int u = 0; u < 8; ++u)
+                    for (int b = 0; b <= NB; ++b) hst[u][b] = 0;
+                const int p8 = P / 8;
+                for (int j = 0; j < p8; ++j) {
+                    const float8 r = LOAD8(sr, j);
+                    const float8 a = (r < 0.0f ? -r : r) * inv;
+                    int8 b = convert_int8(a);
+                    b = b > NB ? (int8)(NB) : b;
+                    hst[0][b.s0] += 1;
+                    hst[1][b.s1] += 1;
+                    hst[2][b.s2] += 1;
+                    hst[3][b.s3] += 1;
+                    hst[4][b.s4] += 1;
+                    hst[5][b.s5] += 1;
+                    hst[6][b.s6] += 1;
+                    hst[7][b.s7] += 1;
                 }
-#if LS == 1
-                for (int b = 0; b <= NB; ++b) red[b] = (float)hst[b];
+                for (int p = 8 * p8; p < P; ++p) hst[0][min((int)(fabs(sr[p]) * inv), NB)] += 1;
+                for (int b = 0; b <= NB; ++b) {
+                    int s = 0;
+                    for (int u = 0; u < 8; ++u) s += hst[u][b];
+                    red[b] = (float)s;
+                }
+#else
+                for (int p = lid; p < P; p += LS) atomic_inc(&hist[min((int)(fabs(sr[p]) * inv), NB)]);
 #endif
             }
             barrier(CLK_LOCAL_MEM_FENCE);
@@ -664,11 +710,7 @@ __kernel __attribute__((reqd_work_group_size(LS, 1, 1))) void fit_level_robust(
                     tot[RW + k] = s;
                 }
                 barrier(CLK_LOCAL_MEM_FENCE);
-                for (int idx = lid; idx < NK * NK; idx += LS) {
-                    float s = 0.0f;
-                    for (int t = 0; t < NTP; ++t) s += Wh_l[t] * Ht[idx * NTP + t];
-                    M_l[idx] = s;
-                }
+                TRI_SUM(NK * NK, Wh_l, Ht, M_l);
                 barrier(CLK_LOCAL_MEM_FENCE);
             }
         }
