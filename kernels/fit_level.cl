@@ -56,6 +56,13 @@
 
 #define GATHER8(im, i) \
     (float8)(im[i.s0], im[i.s1], im[i.s2], im[i.s3], im[i.s4], im[i.s5], im[i.s6], im[i.s7])
+// The 8-lane warps (fit_level_robust, fit_level at VW=8): AVX2's gather instruction where the CPU has it (the same 8
+// loads, so the same values; -DNO_HW_GATHER: the lane-by-lane loads)
+#if defined(__AVX2__) && !defined(NO_HW_GATHER)
+#define GATHER8W(im, i) __builtin_ia32_gatherd_ps256((float8)(0.0f), (im), (i), as_float8((int8)(-1)), 4)
+#else
+#define GATHER8W GATHER8
+#endif
 
 // This work-item's partial sums of [R; Q^T] e and |e|^2 (NS values, into red[r * LS + lid])
 // for the face at parameters c_l, VW reference pixels at a time. (No barriers in helper
@@ -91,7 +98,7 @@ typedef int16 intv;
 typedef float8 floatv;
 typedef int8 intv;
 #define LANES ((int8)(0, 1, 2, 3, 4, 5, 6, 7))
-#define GATHERV GATHER8
+#define GATHERV GATHER8W
 #define CONVERT_INTV convert_int8
 #define CONVERT_FLOATV convert_float8
 #define HSUM4(v) ((v).lo + (v).hi)
@@ -437,10 +444,10 @@ __kernel __attribute__((reqd_work_group_size(LS, 1, 1))) void fit_level(
         fy = ys <= 0.0f ? (float8)(0.0f) : (ys >= hm1 ? (float8)(1.0f) : fy);                 \
         const int8 i00 = iy * w + ix;                                                         \
         const int8 i10 = i00 + w;                                                             \
-        const float8 v00 = GATHER8(im, i00);                                                  \
-        const float8 v01 = GATHER8(im, (i00 + 1));                                            \
-        const float8 v10 = GATHER8(im, i10);                                                  \
-        const float8 v11 = GATHER8(im, (i10 + 1));                                            \
+        const float8 v00 = GATHER8W(im, i00);                                                 \
+        const float8 v01 = GATHER8W(im, (i00 + 1));                                           \
+        const float8 v10 = GATHER8W(im, i10);                                                 \
+        const float8 v11 = GATHER8W(im, (i10 + 1));                                           \
         const float8 top = v00 + (v01 - v00) * fx;                                            \
         const float8 bot = v10 + (v11 - v10) * fx;                                            \
         e_out = top + (bot - top) * fy - LOAD8(A0, j);                                        \
