@@ -12,6 +12,7 @@ from pyengine.aam import fit
 from pyengine.aam import model as M
 
 from .test_fit import held_out, perturb, trained
+from .test_fitcost_stage import assert_same_levels
 from .test_opencl import needs_cl
 
 
@@ -37,12 +38,4 @@ def test_gather_instruction_gives_the_lane_by_lane_fits(robust, vw):
     got = _fits(fc, vw, (), imgs, shapes)
     want = _fits(fc, vw, ("-DNO_HW_GATHER",), imgs, shapes)
     assert sum(int(r.iterations.sum()) for r in got) > 2 * len(imgs)  # the faces did iterate
-    for g, w in zip(got, want):
-        np.testing.assert_array_equal(g.c, w.c)
-        np.testing.assert_array_equal(g.iterations, w.iterations)
-        assert list(g.stop) == list(w.stop)
-    np.testing.assert_array_equal(got[-1].qe, want[-1].qe)
-    np.testing.assert_array_equal(got[-1].ee, want[-1].ee)
-    if robust:
-        np.testing.assert_array_equal(got[-1].sigma, want[-1].sigma)
-        np.testing.assert_array_equal(got[-1].residual, want[-1].residual)
+    assert_same_levels(got, want, robust)

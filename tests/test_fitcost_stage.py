@@ -16,6 +16,20 @@ from .test_fit import held_out, perturb, trained
 from .test_opencl import needs_cl
 
 
+def assert_same_levels(got, want, robust) -> None:
+    """Two runs of the level kernels gave the same fits, bit for bit: every level's parameters,
+    iterations and stops, and the fine level's scores (and, robust, its scale and residual)."""
+    for g, w in zip(got, want):
+        np.testing.assert_array_equal(g.c, w.c)
+        np.testing.assert_array_equal(g.iterations, w.iterations)
+        assert list(g.stop) == list(w.stop)
+    np.testing.assert_array_equal(got[-1].qe, want[-1].qe)
+    np.testing.assert_array_equal(got[-1].ee, want[-1].ee)
+    if robust:
+        np.testing.assert_array_equal(got[-1].sigma, want[-1].sigma)
+        np.testing.assert_array_equal(got[-1].residual, want[-1].residual)
+
+
 def _staged_images(fc: fit.Fitter, images, shapes, margin=None):
     order = list(reversed(range(len(fc.levels))))
     got = fc._stage_level_images(images, shapes, margin, order)
@@ -106,15 +120,7 @@ def test_staged_fit_is_the_reference_fit():
         st, origins2 = fc._stage_level_images(images, shapes, None, order)
         np.testing.assert_array_equal(origins2, origins)
         got = fc.kernels.fit_staged(plan, st, c, div)
-        for g, w in zip(got, want):
-            np.testing.assert_array_equal(g.c, w.c)
-            np.testing.assert_array_equal(g.iterations, w.iterations)
-            assert list(g.stop) == list(w.stop)
-        np.testing.assert_array_equal(got[-1].qe, want[-1].qe)
-        np.testing.assert_array_equal(got[-1].ee, want[-1].ee)
-        if robust:
-            np.testing.assert_array_equal(got[-1].sigma, want[-1].sigma)
-            np.testing.assert_array_equal(got[-1].residual, want[-1].residual)
+        assert_same_levels(got, want, robust)
         # and the public fit is that fit
         res = fc.fit_batch(images, shapes)
         want_shapes = M.from_level(fc.shape_of(0, want[-1].c), fc.levels[0].image_scale) + origins[:, None, :]
