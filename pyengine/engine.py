@@ -199,9 +199,6 @@ class Engine:
     def _assembled(plans) -> list:
         return [layer for assemble in plans for layer in assemble()]
 
-    def _composite(self, rgba, index, layers):
-        return self.render(rgba, layers)
-
     def _assemble_and_composite(self, rgba, index, plans):
         """The pipeline's composite step: the layers assembled, then drawn."""
         return self.render(rgba, self._assembled(plans))
