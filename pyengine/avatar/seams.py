@@ -21,11 +21,22 @@ and, for the inner components, ``light``: the 90th percentile of L* over the
 component minus the median L* over the bare face (:func:`_light`; a pale
 lid inside a component, which the rings do not see),
 
-each computed on the output frame and on the unmodified input frame under
-the same rings: skin meets skin in the input too (brows, lid creases and
-lip lines are part of it), so the input's figures are the yardstick
-(``de`` within +3 of the input's, ``grad`` within 1.3× of it, for a face
-that reads as one). ``b`` is a fraction of the avatar's outer-eye-corner
+each computed on the output frame and on the unmodified input frame: skin
+meets skin in the input too (brows, lid creases and lip lines are part of
+it), so the input's figures are the yardstick (``de`` within +3 of the
+input's, ``grad`` within 1.3× of it, for a face that reads as one).
+
+The yardstick is the same component's rings laid at the person's own
+tracked shape (``de_in_own``, ``grad_in_own``: the person's own mouth, eye
+and silhouette borders, the same border of the unmodified face), not the
+output's rings over the input (``de_in``, ``grad_in``, kept beside it).
+Wherever the avatar's shape is not the person's (person-to-person, a
+synthetic face on a real person) the output's rings fall partly off the
+person's lips and brows, so ``de_in`` reads how far the two shapes differ
+rather than a face: a seamless face (the avatar's own, in the person's
+light) drawn at its own shape fails it, and passes against the person's
+own borders (DESIGN §6, docs/BENCHMARKS.md session 9). Where the shapes
+agree the two are one. ``b`` is a fraction of the avatar's outer-eye-corner
 distance (``band`` = 0.08: ~5 px on a 640×360 talking head), so the rings
 follow the face's size in the frame. The rings of an inner component lie
 where it touches the bare face only (not at its openings, which the
@@ -139,11 +150,19 @@ def _figures(lab_img: np.ndarray, inside, outside, across, normal) -> tuple[floa
     return de, grad
 
 
-def frame_seams(input_rgb: np.ndarray, output_rgb: np.ndarray, target_points: np.ndarray, band: float = BAND) -> dict:
+def frame_seams(input_rgb: np.ndarray, output_rgb: np.ndarray, target_points: np.ndarray, band: float = BAND,
+                input_points: np.ndarray | None = None) -> dict:
     """Per component ``{de_out, de_in, grad_out, grad_in}`` for one frame
     (``input_rgb`` the frame before the transfer, ``output_rgb`` after, the
     avatar drawn at ``target_points``). The silhouette's rings are kept
-    where the face meets the person's own skin (:func:`_skin_side`)."""
+    where the face meets the person's own skin (:func:`_skin_side`).
+
+    ``input_points``: the person's own tracked shape in ``input_rgb``. Then
+    each component also gets ``de_in_own``/``grad_in_own`` (and
+    ``light_in_own``): the same component's rings laid at the person's own
+    shape on the input frame — the person's own mouth, eye and silhouette
+    borders, the unmodified face's yardstick (:func:`summarise`). Without it
+    those are the ``de_in``/``grad_in`` figures (the same geometry)."""
     r = regions(target_points, np.asarray(input_rgb).shape, band)
     x0, y0, x1, y1 = r["box"]
     crop = np.asarray(input_rgb)[y0:y1, x0:x1, :3]
@@ -159,6 +178,12 @@ def frame_seams(input_rgb: np.ndarray, output_rgb: np.ndarray, target_points: np
         if c in r["components"]:
             out[c]["light_out"] = _light(lo, r["components"][c], r["bare"])
             out[c]["light_in"] = _light(li, r["components"][c], r["bare"])
+    own = out if input_points is None else frame_seams(input_rgb, input_rgb, input_points, band)
+    for c, f in out.items():
+        g = own.get(c, {})
+        for k in ("de", "grad", "light"):
+            if f"{k}_in" in f:
+                f[f"{k}_in_own"] = g.get(f"{k}_in", float("nan"))
     return out
 
 
@@ -194,20 +219,34 @@ def _skin_side(crop, bare, inside, outside, across, normal, b: float, cutoff: fl
 
 
 def summarise(per_frame: list[dict]) -> dict:
-    """Means over frames per component, with the targets' verdicts:
-    ``de_excess`` = ΔE_out − ΔE_in (target ≤ :data:`DE_MARGIN`),
-    ``grad_ratio`` = grad_out / grad_in (target ≤ :data:`GRAD_RATIO`)."""
+    """Means over frames per component, with the targets' verdicts.
+
+    Against the person's own borders (the yardstick, module docstring):
+    ``de_excess_own`` = ΔE_out − ΔE_in_own (target ≤ :data:`DE_MARGIN`),
+    ``grad_ratio_own`` = grad_out / grad_in_own (target ≤ :data:`GRAD_RATIO`),
+    both within: ``ok_own_geometry`` = ``ok``. Against the output's rings
+    over the input, as first measured: ``de_excess`` = ΔE_out − ΔE_in,
+    ``grad_ratio`` = grad_out / grad_in, ``ok_output_geometry`` (kept for
+    comparison; no verdict of ``ok``). Frames measured without the person's
+    shape have ``*_in_own`` = ``*_in``, so the two verdicts are one."""
     out = {}
     comps = [c for c in ("face",) + INNER_COMPONENTS if any(c in f for f in per_frame)]
     for c in comps:
         vals = {k: [f[c][k] for f in per_frame if c in f and np.isfinite(f[c][k])] for k in per_frame[0][c]}
-        if not all(vals.values()):
+        if not all(v for k, v in vals.items() if not k.endswith("_own")):
             continue
-        m = {k: float(np.mean(v)) for k, v in vals.items()}
+        m = {k: float(np.mean(v)) if v else float("nan") for k, v in vals.items()}
         m["de_excess"] = m["de_out"] - m["de_in"]
         m["grad_ratio"] = m["grad_out"] / m["grad_in"] if m["grad_in"] > 0 else float("inf")
         if "light_out" in m:  # no target: how much lighter than the skin the component's lightest part is
             m["light_excess"] = m["light_out"] - m["light_in"]
-        m["ok"] = bool(m["de_excess"] <= DE_MARGIN and m["grad_ratio"] <= GRAD_RATIO)
+        m["ok_output_geometry"] = bool(m["de_excess"] <= DE_MARGIN and m["grad_ratio"] <= GRAD_RATIO)
+        if "de_in_own" in m:
+            m["de_excess_own"] = m["de_out"] - m["de_in_own"]
+            m["grad_ratio_own"] = m["grad_out"] / m["grad_in_own"] if m["grad_in_own"] > 0 else float("inf")
+            if "light_in_own" in m:
+                m["light_excess_own"] = m["light_out"] - m["light_in_own"]
+            m["ok_own_geometry"] = bool(m["de_excess_own"] <= DE_MARGIN and m["grad_ratio_own"] <= GRAD_RATIO)
+        m["ok"] = m.get("ok_own_geometry", m["ok_output_geometry"])
         out[c] = {k: (round(v, 3) if isinstance(v, float) else v) for k, v in m.items()}
     return out

@@ -937,7 +937,8 @@ def seams_section(args, work: str, models: str, frames, points, source) -> dict:
     from . import real_people
     from .synth import training_set
 
-    out = {"band": seams.BAND, "targets": {"de_excess_max": seams.DE_MARGIN, "grad_ratio_max": seams.GRAD_RATIO},
+    out = {"band": seams.BAND, "targets": {"de_excess_max": seams.DE_MARGIN, "grad_ratio_max": seams.GRAD_RATIO,
+                                           "yardstick": "the person's own borders (de_in_own, grad_in_own)"},
            "synthetic": {}, "real": {}}  # fmt: skip
     for name in ("ogre", "goblin", "joker"):  # the synthetic subjects the specs name
         if not os.path.exists(os.path.join(models, f"{name}.npz")):
@@ -996,7 +997,9 @@ def seam_measure(source, spec: str, subject_dir, frames, points, avatar_frames=N
     ``grad_avatar_lit`` after the bare face's colour matrix (the mean of the
     measured frames'), i.e. the avatar's own face in the person's light — what
     its own borders look like with nothing of the transfer but the light.
-    Reference columns only: the targets stay against the input's rings."""
+    Reference columns only: the targets stay against the input frame, the
+    same component's rings at the person's own tracked shape (``*_own``;
+    ``pyengine.avatar.seams``), the output's rings over the input beside them."""
     import numpy as np
 
     from ..avatar import colour, seams
@@ -1008,7 +1011,7 @@ def seam_measure(source, spec: str, subject_dir, frames, points, avatar_frames=N
     for rgb, pts in zip(frames, points):
         rgb = np.asarray(rgb)[..., :3]
         drawn = render_avatar(av, rgb, pts)
-        per.append(seams.frame_seams(rgb, drawn, av.transfer_shape(pts)["target_points"]))
+        per.append(seams.frame_seams(rgb, drawn, av.transfer_shape(pts)["target_points"], input_points=pts))
         if avatar_frames is not None:
             av.colour_filter.reset()
             m = av.analyse(rgb, pts).colour_matrices.get("face")
