@@ -79,7 +79,9 @@ def test_the_persons_own_rings_read_the_persons_features(scene):
 
 def test_the_verdict_tells_a_face_from_a_seam(scene):
     inp, out, person, avatar = scene
-    s = seams.summarise([seams.frame_seams(inp, out, avatar, input_points=person)] * 2)
+    per = [seams.frame_seams(inp, out, avatar, input_points=person)] * 2
+    s = seams.summarise(per, own=INNER_COMPONENTS)  # one subject's texture on both sides of each border
+    joins = seams.summarise(per)  # the same borders taken as joins between two subjects
     for c in INNER_COMPONENTS:
         # at the output's geometry the input is bare skin: the features' own contrast reads as a seam
         assert s[c]["de_excess"] == pytest.approx(_de(FEATURES[c], SKIN), rel=0.02)
@@ -87,7 +89,10 @@ def test_the_verdict_tells_a_face_from_a_seam(scene):
         # against the person's own borders it is the face it is
         assert s[c]["de_excess_own"] == pytest.approx(0.0, abs=1e-3)
         assert s[c]["grad_ratio_own"] == pytest.approx(1.0, rel=1e-6)
-        assert s[c]["ok_own_geometry"] is True and s[c]["ok"] is True
+        assert s[c]["ok_own_geometry"] is True
+        assert s[c]["yardstick"] == "own" and s[c]["ok"] is True
+        # a join must meet both yardsticks: the step under the output's rings fails it
+        assert joins[c]["yardstick"] == "both" and joins[c]["ok_own_geometry"] is True and joins[c]["ok"] is False
     # a real seam on the same face: the avatar's mouth component 10 levels darker than its skin
     # on one side of its border (inside ring = the lips, a step added at the lips' edge)
     seam = out.copy()
@@ -96,7 +101,7 @@ def test_the_verdict_tells_a_face_from_a_seam(scene):
     inside = r["rings"]["mouth"][0]
     lips = np.asarray(FEATURES["mouth"]) - 40
     seam[y0:y1, x0:x1][inside] = lips
-    t = seams.summarise([seams.frame_seams(inp, seam, avatar, input_points=person)])
+    t = seams.summarise([seams.frame_seams(inp, seam, avatar, input_points=person)], own=("mouth",))
     want = _de(lips, SKIN)
     assert t["mouth"]["de_out"] == pytest.approx(want, rel=0.02)
     assert t["mouth"]["de_excess_own"] == pytest.approx(want - _de(FEATURES["mouth"], SKIN), abs=0.5)
@@ -108,6 +113,21 @@ def test_without_the_persons_shape_the_yardsticks_are_one(scene):
     got = seams.frame_seams(inp, out, avatar)
     for c, f in got.items():
         assert f["de_in_own"] == f["de_in"] and f["grad_in_own"] == f["grad_in"], c
-    s = seams.summarise([got])
-    for c, f in s.items():
-        assert f["ok"] == f["ok_output_geometry"] == f["ok_own_geometry"], c
+    for own in ((), INNER_COMPONENTS):
+        for c, f in seams.summarise([got], own=own).items():
+            assert f["ok"] == f["ok_output_geometry"] == f["ok_own_geometry"], (c, own)
+
+
+def test_a_step_only_the_persons_own_borders_see_fails_either_kind(scene):
+    """The input has the features where the avatar draws them and bare skin at the person's own
+    shape: under the output's rings nothing changed (the old yardstick passes), against the
+    person's own borders the features are a step the person's face does not have."""
+    _, out, person, avatar = scene
+    inp = out.copy()
+    per = [seams.frame_seams(inp, out, avatar, input_points=person)]
+    for own in ((), INNER_COMPONENTS):
+        s = seams.summarise(per, own=own)
+        for c, colour in FEATURES.items():
+            assert s[c]["de_excess"] == pytest.approx(0.0, abs=1e-4) and s[c]["ok_output_geometry"] is True
+            assert s[c]["de_excess_own"] == pytest.approx(_de(colour, SKIN), rel=0.02)
+            assert s[c]["ok_own_geometry"] is False and s[c]["ok"] is False, (c, own)

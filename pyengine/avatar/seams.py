@@ -35,8 +35,10 @@ synthetic face on a real person) the output's rings fall partly off the
 person's lips and brows, so ``de_in`` reads how far the two shapes differ
 rather than a face: a seamless face (the avatar's own, in the person's
 light) drawn at its own shape fails it, and passes against the person's
-own borders (DESIGN §6, docs/BENCHMARKS.md session 9). Where the shapes
-agree the two are one. ``b`` is a fraction of the avatar's outer-eye-corner
+own borders (DESIGN §6, docs/BENCHMARKS.md session 9). A border with one
+subject's texture on both sides is judged against the person's own
+borders alone; a join between two subjects against both
+(:func:`summarise`). Where the shapes agree the two are one. ``b`` is a fraction of the avatar's outer-eye-corner
 distance (``band`` = 0.08: ~5 px on a 640×360 talking head), so the rings
 follow the face's size in the frame. The rings of an inner component lie
 where it touches the bare face only (not at its openings, which the
@@ -218,17 +220,27 @@ def _skin_side(crop, bare, inside, outside, across, normal, b: float, cutoff: fl
     return ins, out, across & near_out & (_dist(ins) <= 0.5 * b + 1), normal
 
 
-def summarise(per_frame: list[dict]) -> dict:
+def summarise(per_frame: list[dict], own: tuple[str, ...] | list[str] = ()) -> dict:
     """Means over frames per component, with the targets' verdicts.
 
-    Against the person's own borders (the yardstick, module docstring):
+    Against the person's own borders (module docstring):
     ``de_excess_own`` = ΔE_out − ΔE_in_own (target ≤ :data:`DE_MARGIN`),
     ``grad_ratio_own`` = grad_out / grad_in_own (target ≤ :data:`GRAD_RATIO`),
-    both within: ``ok_own_geometry`` = ``ok``. Against the output's rings
-    over the input, as first measured: ``de_excess`` = ΔE_out − ΔE_in,
-    ``grad_ratio`` = grad_out / grad_in, ``ok_output_geometry`` (kept for
-    comparison; no verdict of ``ok``). Frames measured without the person's
-    shape have ``*_in_own`` = ``*_in``, so the two verdicts are one."""
+    both within: ``ok_own_geometry``. Against the output's rings over the
+    input, as first measured: ``de_excess`` = ΔE_out − ΔE_in, ``grad_ratio``
+    = grad_out / grad_in, both within: ``ok_output_geometry``.
+
+    ``ok``: for the components named in ``own`` (one subject's texture on
+    both sides of the border: no join, so no seam but what the transfer's
+    light could add) ``ok_own_geometry`` alone — the output's rings over the
+    input fail even a seamless face there, the avatar's own face in the
+    person's light (DESIGN §6). For every other component (a join between
+    two subjects' textures, the silhouette) both: each yardstick passes
+    steps the other sees (a stylised face's colour step against a person
+    whose own brows are dark; a step at a person's soft nose), so a join
+    must meet the target against both. ``yardstick`` says which
+    (``"own"``/``"both"``). Frames measured without the person's shape have
+    ``*_in_own`` = ``*_in``, so the two verdicts are one."""
     out = {}
     comps = [c for c in ("face",) + INNER_COMPONENTS if any(c in f for f in per_frame)]
     for c in comps:
@@ -247,6 +259,8 @@ def summarise(per_frame: list[dict]) -> dict:
             if "light_in_own" in m:
                 m["light_excess_own"] = m["light_out"] - m["light_in_own"]
             m["ok_own_geometry"] = bool(m["de_excess_own"] <= DE_MARGIN and m["grad_ratio_own"] <= GRAD_RATIO)
-        m["ok"] = m.get("ok_own_geometry", m["ok_output_geometry"])
+        ok_own = m.get("ok_own_geometry", m["ok_output_geometry"])
+        m["yardstick"] = "own" if c in own else "both"
+        m["ok"] = ok_own if c in own else bool(ok_own and m["ok_output_geometry"])
         out[c] = {k: (round(v, 3) if isinstance(v, float) else v) for k, v in m.items()}
     return out

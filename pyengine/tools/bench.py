@@ -938,7 +938,8 @@ def seams_section(args, work: str, models: str, frames, points, source) -> dict:
     from .synth import training_set
 
     out = {"band": seams.BAND, "targets": {"de_excess_max": seams.DE_MARGIN, "grad_ratio_max": seams.GRAD_RATIO,
-                                           "yardstick": "the person's own borders (de_in_own, grad_in_own)"},
+                                           "yardstick": "own borders: the person's own (de_in_own, grad_in_own); "
+                                                        "joins between subjects: both (and de_in, grad_in)"},
            "synthetic": {}, "real": {}}  # fmt: skip
     for name in ("ogre", "goblin", "joker"):  # the synthetic subjects the specs name
         if not os.path.exists(os.path.join(models, f"{name}.npz")):
@@ -1016,10 +1017,11 @@ def seam_measure(source, spec: str, subject_dir, frames, points, avatar_frames=N
             av.colour_filter.reset()
             m = av.analyse(rgb, pts).colour_matrices.get("face")
             face_m.append(colour.identity_matrix() if m is None else m)
-    res = seams.summarise(per)
     face = av.models["face"]
+    own = [c for c in av.models if c != "face" and av.models[c] is face]
+    res = seams.summarise(per, own=own)
     for c, r in res.items():
-        r["border"] = "seam" if c == "face" or av.models[c] is not face else "own"
+        r["border"] = "own" if c in own else "seam"
     if avatar_frames is not None and any(r["border"] == "own" for r in res.values()):
         lit_m = np.mean(face_m, axis=0)
         for key, m in (("avatar", None), ("avatar_lit", lit_m)):
