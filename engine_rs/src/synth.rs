@@ -136,7 +136,7 @@ pub struct CloneOutput {
 const BLOCK: usize = 2048;
 
 /// Edge-clamped bilinear sample of `img`'s RGB at `(x, y)`.
-#[inline]
+#[inline(always)]
 fn bilinear(img: &Image<'_>, x: f64, y: f64, out: &mut [f32]) {
     let (w, h, ch) = (img.width, img.height, img.channels);
     let x = if x.is_nan() {
@@ -194,8 +194,9 @@ fn dot_blocks(row: &[f32], t: &[f32]) -> f64 {
     acc
 }
 
-/// OpenCV's `saturate_cast<uchar>(float)`: round half to even, saturate.
-#[inline(always)]
+/// OpenCV's `saturate_cast<uchar>(float)`: round half to even, saturate (the
+/// definition [`saturate_u8_lanes`] is held to).
+#[cfg(test)]
 fn saturate_u8(v: f32) -> u8 {
     // clamp first (NaN stays NaN, and `as u8` maps it to 0); then adding and
     // subtracting 2^23 rounds to an integer in the default rounding mode,
@@ -203,6 +204,18 @@ fn saturate_u8(v: f32) -> u8 {
     const MAGIC: f32 = 8_388_608.0;
     let v = v.clamp(0.0, 255.0);
     ((v + MAGIC) - MAGIC) as u8
+}
+
+/// [`saturate_u8`] in a form the compiler vectorises: `max` maps NaN to 0
+/// (as `clamp` then `as u8` do), and the rounded value, an integer in
+/// 0..=255, converts exactly by truncation.
+#[inline(always)]
+#[allow(clippy::manual_clamp)] // (clamp keeps NaN, where `max` maps it to 0, as wanted here)
+fn saturate_u8_lanes(v: f32) -> u8 {
+    const MAGIC: f32 = 8_388_608.0;
+    let v = v.max(0.0).min(255.0);
+    // SAFETY: v is finite and in 0..=255, so the rounded value fits an i32.
+    unsafe { ((v + MAGIC) - MAGIC).to_int_unchecked::<i32>() as u8 }
 }
 
 impl CloneComponent {
@@ -295,7 +308,36 @@ impl CloneComponent {
 
     /// One frame: `points` are the frame's landmarks (`x, y` pairs, frame
     /// pixels); `blend` picks the blended alpha (Eq. 17) or the hard one.
+    ///
+    /// On an x86-64 CPU with AVX2 the same arithmetic is compiled for AVX2's
+    /// 8-lane registers ([`CloneComponent::run_portable`] is the baseline
+    /// build): the same operations in the same order, no fused multiply-adds
+    /// (Rust never contracts them), so the outputs are bit-identical
+    /// (`avx2_matches_portable`).
     pub fn run(&self, frame: &Image<'_>, points: &[f64], blend: bool) -> CloneOutput {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::is_x86_feature_detected!("avx2") {
+                // SAFETY: the CPU has AVX2, checked just above.
+                return unsafe { self.run_avx2(frame, points, blend) };
+            }
+        }
+        self.run_portable(frame, points, blend)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn run_avx2(&self, frame: &Image<'_>, points: &[f64], blend: bool) -> CloneOutput {
+        self.run_body(frame, points, blend)
+    }
+
+    /// [`CloneComponent::run`] built for the target's baseline instruction set.
+    pub fn run_portable(&self, frame: &Image<'_>, points: &[f64], blend: bool) -> CloneOutput {
+        self.run_body(frame, points, blend)
+    }
+
+    #[inline(always)]
+    fn run_body(&self, frame: &Image<'_>, points: &[f64], blend: bool) -> CloneOutput {
         let np = self.n_probe();
         let mut samples = vec![0f32; 3 * np];
         for ((v, w), out) in self
@@ -371,7 +413,7 @@ impl CloneComponent {
         let texture: Vec<u8> = x
             .iter()
             .zip(alpha)
-            .map(|(&v, &a)| saturate_u8(v * a))
+            .map(|(&v, &a)| saturate_u8_lanes(v * a))
             .collect();
         CloneOutput {
             texture,
@@ -582,6 +624,55 @@ mod tests {
             for (ta, tb) in a.texture.iter().zip(&b.texture) {
                 assert!(ta.abs_diff(*tb) <= 1);
             }
+        }
+    }
+
+    /// The AVX2 build and the baseline build give the same bits, float32 and packed.
+    #[test]
+    fn avx2_matches_portable() {
+        for seed in 1..6u64 {
+            let (comp, frame, pts) = random_component(seed);
+            let img = Image {
+                data: &frame,
+                width: 40,
+                height: 30,
+                channels: 3,
+            };
+            for c in [comp.clone(), comp.pack()] {
+                for blend in [false, true] {
+                    let a = c.run(&img, &pts, blend);
+                    let b = c.run_portable(&img, &pts, blend);
+                    assert_eq!(a.samples, b.samples, "seed {seed}");
+                    assert_eq!(a.lambda, b.lambda, "seed {seed}");
+                    assert_eq!(a.box_values, b.box_values, "seed {seed}");
+                    assert_eq!(a.texture, b.texture, "seed {seed}");
+                }
+            }
+        }
+    }
+
+    /// The vectorisable rounding is OpenCV's on every float32 in and around 0..=255
+    /// (each half step and its neighbours), the infinities and NaN.
+    #[test]
+    fn saturate_lanes_match_the_definition() {
+        let mut vals = vec![
+            f32::NAN,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            -0.0,
+            1e30,
+            -1e30,
+        ];
+        for k in -20..=1100 {
+            let v = k as f32 * 0.25;
+            vals.extend([
+                v,
+                f32::from_bits(v.to_bits() + 1),
+                f32::from_bits(v.to_bits().max(1) - 1),
+            ]);
+        }
+        for v in vals {
+            assert_eq!(saturate_u8_lanes(v), saturate_u8(v), "{v:e}");
         }
     }
 
