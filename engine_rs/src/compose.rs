@@ -89,8 +89,24 @@ pub fn composite_fused(
     threads: usize,
     portable: bool,
 ) -> Result<(), ComposeError> {
+    let kernel = if portable {
+        crate::raster::Kernel::Portable
+    } else {
+        crate::raster::Kernel::best()
+    };
+    composite_fused_kernel(frame, layers, threads, kernel)
+}
+
+/// [`composite_fused`] with any of the per-pixel kernels ([`crate::raster::Kernel`];
+/// one this CPU does not run is replaced by the best it does).
+pub fn composite_fused_kernel(
+    frame: &mut Frame<'_>,
+    layers: &[Layer<'_>],
+    threads: usize,
+    kernel: crate::raster::Kernel,
+) -> Result<(), ComposeError> {
     validate(frame, layers)?;
-    crate::raster::composite_with(frame, layers, threads, portable);
+    crate::raster::composite_with(frame, layers, threads, kernel);
     Ok(())
 }
 

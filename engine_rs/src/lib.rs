@@ -34,8 +34,9 @@ mod skia;
 #[cfg(feature = "wgpu")]
 mod gpu;
 
-pub use compose::{composite, composite_fused, Backend};
+pub use compose::{composite, composite_fused, composite_fused_kernel, Backend};
 pub use layer::{ComposeError, Frame, Layer};
+pub use raster::Kernel;
 
 /// A description of the GPU adapter the wgpu backend renders on, or why
 /// there is none (no Vulkan driver); the device is created on first use.

@@ -2,7 +2,9 @@
 //! values, the colour matrix, source-over, threading and argument checks.
 
 use engine_rs::layer::{setup_triangle, to_fixed, SUBPIXEL};
-use engine_rs::{composite, composite_fused, Backend, Frame, Layer};
+use engine_rs::{
+    composite, composite_fused, composite_fused_kernel, Backend, Frame, Kernel, Layer,
+};
 
 /// xorshift64*: deterministic test randomness without a crate.
 struct Rng(u64);
@@ -806,6 +808,25 @@ fn simd_kernel_matches_portable_bit_for_bit() {
             "kernels differ (color {color:?}, keep {})",
             keep.is_some()
         );
+        // each SIMD kernel this CPU runs, on its own, against the portable one
+        for kernel in [Kernel::Sse2, Kernel::Avx2] {
+            if !kernel.available() {
+                println!("SKIPPED: the {kernel:?} kernel (this CPU does not run it)");
+                continue;
+            }
+            let mut c = [40u8, 90, 140, 255].repeat(120 * 100);
+            let mut f = Frame {
+                data: &mut c,
+                width: 120,
+                height: 100,
+            };
+            composite_fused_kernel(&mut f, &layers, 2, kernel).unwrap();
+            assert!(
+                c == b,
+                "{kernel:?} differs from portable (color {color:?}, keep {})",
+                keep.is_some()
+            );
+        }
     }
 }
 
