@@ -355,11 +355,13 @@ impl CloneComponent {
             }
             bilinear(frame, x, y, out);
         }
-        // λ_I = P t − o
+        // λ_I = P t − o (a plain loop, not an iterator's `collect`: that is a function of its own,
+        // which the AVX2 build would not inline, and these are most of the multiply-adds)
         let m = 3 * np;
-        let lambda: Vec<f64> = (0..self.k_in())
-            .map(|i| dot_blocks(&self.project[i * m..(i + 1) * m], &samples) - self.offset[i])
-            .collect();
+        let mut lambda: Vec<f64> = Vec::with_capacity(self.k_in());
+        for i in 0..self.k_in() {
+            lambda.push(dot_blocks(&self.project[i * m..(i + 1) * m], &samples) - self.offset[i]);
+        }
         // Eq. 15 and the mean row's 1
         let (ki, ko) = (self.k_in(), self.k_out());
         let mut coef: Vec<f32> = (0..ko)
