@@ -551,6 +551,16 @@ mod tests {
         (comp, frame, pts)
     }
 
+    /// [`random_component`]'s 40 x 30 RGB frame as an [`Image`].
+    fn test_image(frame: &[u8]) -> Image<'_> {
+        Image {
+            data: frame,
+            width: 40,
+            height: 30,
+            channels: 3,
+        }
+    }
+
     #[test]
     fn quant_rows_are_within_half_a_step() {
         let data: Vec<f32> = (0..300)
@@ -581,12 +591,7 @@ mod tests {
     fn packed_matches_float32_within_its_steps() {
         for seed in 1..6u64 {
             let (comp, frame, pts) = random_component(seed);
-            let img = Image {
-                data: &frame,
-                width: 40,
-                height: 30,
-                channels: 3,
-            };
+            let img = test_image(&frame);
             let a = comp.run(&img, &pts, true);
             let packed = comp.clone().pack();
             assert!(packed.rebuild.is_empty() && packed.project == comp.project);
@@ -634,12 +639,7 @@ mod tests {
     fn avx2_matches_portable() {
         for seed in 1..6u64 {
             let (comp, frame, pts) = random_component(seed);
-            let img = Image {
-                data: &frame,
-                width: 40,
-                height: 30,
-                channels: 3,
-            };
+            let img = test_image(&frame);
             for c in [comp.clone(), comp.pack()] {
                 for blend in [false, true] {
                     let a = c.run(&img, &pts, blend);
