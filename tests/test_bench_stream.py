@@ -41,7 +41,7 @@ def test_bench_children_import_this_pyengine_not_the_current_directorys(checkout
 def test_bench_stream_reports_its_figures(work, checkout_cwd, capsys):
     # run from a directory with a stray pyengine/ package: the measured children must not import it
     rc = main(["bench", "stream", "--frames", "10", "--long-factor", "2", "--hd-frames", "4", "--streams", "2",
-               "--workdir", str(work), "--json", "--quiet"])  # fmt: skip
+               "--rounds", "2", "--workdir", str(work), "--json", "--quiet"])  # fmt: skip
     assert rc == 0
     out = json.loads(capsys.readouterr().out)
     for k in ("fps_end_to_end", "fps_codec_only", "ratio_to_ceiling", "peak_rss_mb", "stages_ms"):
@@ -63,6 +63,15 @@ def test_bench_stream_reports_its_figures(work, checkout_cwd, capsys):
         assert k in hd
     assert hd["ratio_to_ceiling"] == round(hd["fps_end_to_end"] / hd["fps_codec_only"], 4)
     assert set(hd["stages_ms"]) == set(out["stages_ms"]) and hd["frames_tracked"] == 4
+    # two rounds each: both listed, the reported figures those of the round with the lower ratio (the lower
+    # middle of two), each round's ratio its own fps pair's
+    for entry in (out, hd):
+        rounds = entry["rounds"]
+        assert len(rounds) == 2
+        for r in rounds:
+            assert r["ratio_to_ceiling"] == round(r["fps_end_to_end"] / r["fps_codec_only"], 4)
+        low = min(rounds, key=lambda r: r["ratio_to_ceiling"])
+        assert {k: entry[k] for k in low} == low
     # two streams in one process against two processes: every frame of both, the aggregate fps
     st = out["streams"]
     assert st["n"] == 2 and st["one_process"]["frames_tracked"] == 20
@@ -73,6 +82,15 @@ def test_bench_stream_reports_its_figures(work, checkout_cwd, capsys):
     assert st["fits_batched"] is True and one["fits_batched"] >= 20 and 1.0 <= one["mean_batch"] <= 2.0
     assert st["one_process_unbatched"]["frames_tracked"] == 20
     assert st["ratio_batched_to_unbatched"] == round(one["fps"] / st["one_process_unbatched"]["fps"], 4)
+
+
+@pytest.mark.parametrize("bad", ["0", "-1", "two"])
+def test_bench_stream_rounds_must_be_a_positive_integer(bad, capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["bench", "stream", "--rounds", bad, "--json"])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert "--rounds" in err and "expected an integer >= 1" in err and "Traceback" not in err
 
 
 def test_bench_stream_child_errors_keep_their_exit_code(work, monkeypatch, capsys):

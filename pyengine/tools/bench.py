@@ -525,6 +525,19 @@ def bench_compose(args) -> dict:
 # bench stream
 
 
+def _at_least_one(text: str) -> int:
+    """argparse type: an integer >= 1."""
+    import argparse
+
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {n}")
+    return n
+
+
 def _stream_args(p):
     p.add_argument("--frames", type=int, default=600, help="frames of the generated 640x480 video (default 600)")
     p.add_argument("--long-factor", type=int, default=10, help="the long video is this many times longer (default 10)")
@@ -539,6 +552,8 @@ def _stream_args(p):
                    "(default 150; 0: no hd entry)")  # fmt: skip
     p.add_argument("--streams", type=int, default=1, help="also run N streams at once, in one process and in N "
                    "processes (default 1: no streams entry)")  # fmt: skip
+    p.add_argument("--rounds", type=_at_least_one, default=1, help="codec-only and end-to-end runs alternated N "
+                   "times per entry; the round with the median ratio reported, every round listed (default 1)")
     p.add_argument("--workdir", default=None, help="keep the generated videos and models here (default: a temp dir)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.add_argument("--quiet", action="store_true")
@@ -776,6 +791,26 @@ def _hd_video(args, work: str) -> tuple[str, float]:
     return path, round(float(np.median(sizes)), 1)
 
 
+def _stream_rounds(base: dict, video: str, work: str, tag: str, rounds: int) -> dict:
+    """The codec-only ceiling and the end-to-end run of ``video``, alternated ``rounds`` times (each
+    pair back to back, so a busy machine slows both alike): :func:`_stream_entry` of the round whose
+    ratio is the median (the lower middle one for an even count: a round as measured, its figures
+    consistent with each other), and with more than one round every round's fps and ratio."""
+    import os
+
+    pairs = []
+    for _ in range(rounds):
+        codec = _run_child({**base, "kind": "codec", "input": video, "output": os.path.join(work, f"codec{tag}.mp4")})
+        e2e = _run_child({**base, "kind": "engine", "input": video, "output": os.path.join(work, f"e2e{tag}.mp4")})
+        pairs.append((codec, e2e))
+    entries = [_stream_entry(c, e) for c, e in pairs]
+    order = sorted(range(rounds), key=lambda k: (entries[k]["ratio_to_ceiling"] or 0.0, k))
+    out = entries[order[(rounds - 1) // 2]]
+    if rounds > 1:
+        out["rounds"] = [{k: e[k] for k in ("fps_codec_only", "fps_end_to_end", "ratio_to_ceiling")} for e in entries]
+    return out
+
+
 def _stream_entry(codec: dict, e2e: dict) -> dict:
     return {
         "fps_codec_only": codec["fps"],
@@ -834,11 +869,10 @@ def bench_stream(args) -> dict:
         "backend": args.backend,
     }  # fmt: skip
     out = {"frames": args.frames, "size": [640, 480], "codec": args.codec, "preset": args.preset, "crf": args.crf}
-    _log(args, "codec-only ceiling (decode -> RGBA -> encode, the same conversions as the engine)")
-    codec = _run_child({**base, "kind": "codec", "input": short, "output": os.path.join(work, "codec.mp4")})
-    _log(args, "end to end (track + transfer + composite)")
-    e2e = _run_child({**base, "kind": "engine", "input": short, "output": os.path.join(work, "e2e.mp4")})
-    out.update(_stream_entry(codec, e2e))
+    _log(args, "codec-only ceiling (decode -> RGBA -> encode, the same conversions as the engine), then end to "
+               f"end (track + transfer + composite), {args.rounds} round(s)")  # fmt: skip
+    out.update(_stream_rounds(base, short, work, "", args.rounds))
+    short_rss = out["peak_rss_mb"]
     if args.long_factor > 1:
         _log(args, f"end to end on the {args.long_factor}x longer video (peak RSS)")
         lg = _run_child({**base, "kind": "engine", "input": long, "output": os.path.join(work, "e2e_long.mp4")})
@@ -846,14 +880,12 @@ def bench_stream(args) -> dict:
             "frames": lg["frames_out"], "frames_tracked": lg.get("frames_tracked"), "fps_end_to_end": lg["fps"],
             "peak_rss_mb": lg["peak_rss_mb"],
         }  # fmt: skip
-        out["peak_rss_ratio_long_to_short"] = round(lg["peak_rss_mb"] / e2e["peak_rss_mb"], 3)
+        out["peak_rss_ratio_long_to_short"] = round(lg["peak_rss_mb"] / short_rss, 3)
     if args.hd_frames > 0:
         hd, face_px = _hd_video(args, work)
         _log(args, "hd: codec-only ceiling and end to end at 1920x1080")
-        hd_codec = _run_child({**base, "kind": "codec", "input": hd, "output": os.path.join(work, "codec_hd.mp4")})
-        hd_e2e = _run_child({**base, "kind": "engine", "input": hd, "output": os.path.join(work, "e2e_hd.mp4")})
         out["hd"] = {"frames": args.hd_frames, "size": [1920, 1080], "face_px": face_px,
-                     **_stream_entry(hd_codec, hd_e2e)}  # fmt: skip
+                     **_stream_rounds(base, hd, work, "_hd", args.rounds)}  # fmt: skip
     if args.streams > 1:
         n = args.streams
         _log(args, f"{n} streams at once: in one process, then in {n} processes")
